@@ -1,0 +1,29 @@
+# Two commands do all the set-up on a fresh machine:
+#   make demo   creates .venv if missing, installs, runs the payload walk
+#   make test   creates .venv if missing, installs with the test extra, runs pytest
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+export OPENBLAS_NUM_THREADS := 1
+export OMP_NUM_THREADS := 1
+
+.PHONY: demo test bench clean
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[test]"
+	touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/acmpc run configs/walk_payload.toml --out out/walk_payload
+	@echo "plots: out/walk_payload/*.png  summary: out/walk_payload/summary.json"
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+bench: $(VENV)/.installed
+	$(PY) solvers/bench_tick.py
+
+clean:
+	rm -rf out .pytest_cache

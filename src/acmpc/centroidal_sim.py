@@ -1,0 +1,172 @@
+"""Closed loop on the exact centroidal dynamics: RK4 plant at ``plant.rate_hz``, MPC at ``mpc.rate_hz``.
+
+Forces are held between MPC ticks; a corner whose contact is not active at
+the plant's current time applies nothing.  The disturbance (payload weight
+plus explicit force) is unknown to the controller: it only sees the state.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import Scenario
+from .controller import AdaptiveMpcController, FootCorners, rot_z
+from .model import GRAVITY, ContactForces, Disturbance, rk4_step
+from .planning import FeetGeometry, plan_walk
+from .qp import QPSettings, make_backend
+from .robot import RobotParams, load_robot, robot_preset
+from .runlog import RunLog, friction_violation
+
+
+@dataclass
+class Setup:
+    """Everything a run is made of, built from a `Scenario`."""
+
+    scenario: Scenario
+    robot: RobotParams
+    controller: AdaptiveMpcController
+    duration_s: float
+    x0: np.ndarray
+
+
+def foot_corners(robot: RobotParams) -> FootCorners:
+    """Sole corner offsets about each sole centre (sole frame) [m]."""
+    out = []
+    for sole in (robot.left, robot.right):
+        centre = sole.corners.mean(axis=0)
+        out.append(np.asarray(sole.corners, float) - centre)
+    return FootCorners(left=out[0], right=out[1])
+
+
+def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
+    """Robot, plan, backend and controller for a scenario (the simulator is separate)."""
+    robot = load_robot(robot_preset(sc.robot.name))
+    feet = FeetGeometry(
+        foot_spacing=robot.foot_spacing,
+        sole_half_extents=tuple(robot.left.half_extents),
+        com_height=robot.com_height,
+        com_offset=tuple(robot.com_offset),
+    )
+    plan, reference = plan_walk(sc.walk, feet)
+    backend = make_backend(
+        solver or sc.solver.name,
+        QPSettings(eps_abs=sc.solver.eps_abs, warm_start=sc.solver.warm_start, dense=sc.solver.dense),
+    )
+    mpc = sc.effective_mpc()
+    controller = AdaptiveMpcController(
+        mass=robot.mass,
+        corners=foot_corners(robot),
+        plan=plan,
+        reference=reference,
+        settings=mpc,
+        gains=sc.effective_gains(),
+        backend=backend,
+        payload_offset=np.asarray(sc.payload.offset, float),
+    )
+    duration = sc.duration_s if sc.duration_s > 0 else plan.duration
+    c0, _, _ = reference.sample(0.0)
+    x0 = np.concatenate([c0, np.zeros(6)])
+    return Setup(scenario=sc, robot=robot, controller=controller, duration_s=float(duration), x0=x0)
+
+
+def true_disturbance(sc: Scenario, t: float) -> np.ndarray:
+    """theta [N] (world) acting at time t: payload weight plus the explicit force."""
+    if t < sc.payload.start_s:
+        return np.zeros(3)
+    return sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float)
+
+
+def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = False) -> dict[str, Any]:
+    """Run the closed loop; write log.npz, summary.json (and plots) to out_dir; return the summary.
+
+    On an exception or Ctrl-C the log so far is written with ``partial: true``
+    and the exception is re-raised.
+    """
+    sc = setup.scenario
+    ctrl = setup.controller
+    s = ctrl.settings
+    m = setup.robot.mass
+    dt_plant = 1.0 / sc.plant.rate_hz
+    ticks_every = max(1, int(round(sc.plant.rate_hz / s.rate_hz)))
+    n_steps = int(round(setup.duration_s * sc.plant.rate_hz))
+    log = RunLog(
+        meta=dict(
+            sim="centroidal",
+            robot=setup.robot.name,
+            solver=ctrl.backend.name,
+            adaptive=bool(sc.controller.adaptive),
+            stability_constraints=bool(sc.controller.stability_constraints),
+            mass_kg=m,
+            payload_mass_kg=sc.payload.mass,
+            payload_offset_m=list(sc.payload.offset),
+            disturbance_force_N=list(sc.payload.force),
+            mpc_rate_hz=s.rate_hz,
+            horizon=s.horizon,
+            horizon_dt_s=s.dt,
+            plant_rate_hz=sc.plant.rate_hz,
+            lyapunov_scope=s.lyapunov,
+            eta_scope=s.eta,
+            eta_form=s.eta_form,
+        )
+    )
+    x = setup.x0.copy()
+    fell = False
+    partial = True
+    error: str | None = None
+    wall0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_steps, unit="ms", desc="centroidal", leave=False)
+    forces = np.zeros((8, 3))
+    t = 0.0
+    try:
+        for i in range(n_steps):
+            t = i * dt_plant
+            ctrl.commit_touchdowns(t)
+            theta = true_disturbance(sc, t)
+            heading = float(ctrl.reference.heading(t))
+            offset_w = rot_z(heading) @ np.asarray(sc.payload.offset, float)
+            if i % ticks_every == 0:
+                out = ctrl.step(t, x, payload_point=x[0:3] + offset_w)
+                forces = out.forces
+                com_ref, _, _ = ctrl.reference.sample(t)
+                yaw = ctrl.horizon_contacts(t).yaw[0]
+                viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
+                log.record_tick(out, x, com_ref, theta, viol)
+                if bar is not None:
+                    bar.update(ticks_every)
+            active, points = ctrl.current_contacts(t)
+            contacts = ContactForces(points=points, forces=forces, active=active)
+            x = rk4_step(x, dt_plant, m, contacts, Disturbance(theta, x[0:3] + offset_w), disturbance_offset=offset_w)
+            if not np.all(np.isfinite(x)) or x[2] < sc.plant.fall_height_ratio * setup.robot.com_height:
+                fell = True
+                break
+        partial = False
+    except BaseException as exc:  # noqa: BLE001 - the log must be written whatever happened
+        error = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        wall = time.perf_counter() - wall0
+        simulated = (t + dt_plant) if n_steps else 0.0
+        summary = log.summary(fell=fell, wall_time_s=wall, duration_s=simulated, partial=partial, error=error)
+        if out_dir is not None:
+            log.save(out_dir, summary)
+            if sc.output.plots and log.rows:
+                try:
+                    from .plots import write_plots
+
+                    write_plots(out_dir, log.arrays())
+                except Exception as exc:  # plots are a convenience: never lose the run over them
+                    summary["plot_error"] = str(exc)
+                    log.save(out_dir, summary)
+    return summary
+

@@ -1,0 +1,83 @@
+"""Command line: ``acmpc run CONFIG [--set key=value ...] [--out DIR] [--solver NAME]``.
+
+Exit status: 0 done, 1 the run raised (its partial log is written),
+2 bad configuration or arguments, 130 interrupted (partial log written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from .exceptions import ConfigError, SolverUnavailableError
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="acmpc", description="Adaptive stable centroidal MPC")
+    sub = p.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a closed-loop scenario from a TOML config")
+    run.add_argument("config", help="scenario TOML file (see configs/)")
+    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override a config field, e.g. --set payload.mass=10")
+    run.add_argument("--out", default=None, help="output directory (default out/<config name>)")
+    run.add_argument("--solver", default=None, help="QP backend name (overrides solver.name)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    sub.add_parser("solvers", help="list the QP backends installed here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small QPs: one BLAS thread is faster and steadier
+    args = _parser().parse_args(argv)
+    if args.command == "solvers":
+        from .qp import available_backends
+
+        print("\n".join(available_backends()))
+        return 0
+    return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .config import load_scenario
+
+    overrides = list(args.overrides)
+    if args.solver:
+        overrides.append(f"solver.name={args.solver}")
+    if args.no_plots:
+        overrides.append("output.plots=false")
+    if args.no_progress:
+        overrides.append("output.progress=false")
+    try:
+        sc = load_scenario(args.config, overrides)
+        if sc.sim == "pybullet":
+            raise ConfigError("sim", "the PyBullet closed loop is not in this version; allowed here: centroidal")
+        from .centroidal_sim import build_setup, run_centroidal
+
+        setup = build_setup(sc)
+    except (ConfigError, SolverUnavailableError) as exc:
+        print(f"acmpc: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("out") / Path(args.config).stem
+    try:
+        summary = run_centroidal(setup, out, progress=sc.output.progress and sys.stderr.isatty())
+    except KeyboardInterrupt:
+        print(f"acmpc: interrupted; partial log in {out}", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001
+        print(f"acmpc: run failed ({type(exc).__name__}: {exc}); partial log in {out}", file=sys.stderr)
+        return 1
+    keys = [
+        "fell", "distance_m", "theta_rel_err", "com_err_rms_m", "com_height_err_final_m",
+        "friction_violation_max_N", "qp_failures", "lyapunov_slack_ticks", "eta_slack_ticks",
+        "mpc_tick_ms", "real_time_factor",
+    ]
+    print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
+    print(f"summary, log and plots in {out}/")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,253 @@
+"""Scenario configuration: TOML files read into frozen, validated dataclasses.
+
+Every field can be overridden with ``--set section.key=value`` (the value is
+parsed as TOML, bare words as strings).  An unknown key or a bad value raises
+`ConfigError` naming the dotted key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .adaptation import AdaptiveGains
+from .exceptions import ConfigError
+from .mpc import MpcSettings
+from .planning import WalkCommand
+
+SIM_KINDS = ("centroidal", "pybullet")
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The simulated plant: integration rate [Hz]; fall when the CoM drops below ``fall_height_ratio`` of its nominal height."""
+
+    rate_hz: float = 1000.0
+    fall_height_ratio: float = 0.7
+
+    def __post_init__(self) -> None:
+        _positive("rate_hz", self.rate_hz)
+        if not 0.0 < self.fall_height_ratio < 1.0:
+            raise ConfigError("fall_height_ratio", f"must be in (0, 1), got {self.fall_height_ratio!r}")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Robot preset name (see `acmpc.robot.robot_preset`)."""
+
+    name: str = "talos"
+
+
+@dataclass(frozen=True)
+class PayloadConfig:
+    """The unknown disturbance: a payload of ``mass`` [kg] whose weight acts at ``offset`` [m]
+    from the CoM (heading frame: x forward, y left, z up), plus an explicit constant
+    ``force`` [N] (world) at the same point, from ``start_s`` [s] on."""
+
+    mass: float = 0.0
+    offset: tuple[float, float, float] = (0.35, 0.0, 0.0)
+    force: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not _is_number(self.mass) or self.mass < 0:
+            raise ConfigError("mass", f"must be a number >= 0 [kg], got {self.mass!r}")
+        if not _is_number(self.start_s) or self.start_s < 0:
+            raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """``adaptive``: estimate theta (off: theta_hat = 0, the nominal MPC);
+    ``stability_constraints``: the Lyapunov and angular-momentum constraints."""
+
+    adaptive: bool = True
+    stability_constraints: bool = True
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """QP backend by name (any that `acmpc.qp.available_backends` lists) and its tolerance."""
+
+    name: str = "piqp"
+    eps_abs: float = 1e-6
+    warm_start: bool = True
+    dense: bool = False
+
+    def __post_init__(self) -> None:
+        _positive("eps_abs", self.eps_abs)
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    plots: bool = True
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole closed-loop run."""
+
+    sim: str = "centroidal"
+    duration_s: float = 0.0  # [s]; 0 = the walk plan's duration
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    walk: WalkCommand = field(default_factory=WalkCommand)
+    payload: PayloadConfig = field(default_factory=PayloadConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    adaptation: AdaptiveGains = field(default_factory=AdaptiveGains)
+    mpc: MpcSettings = field(default_factory=MpcSettings)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    def __post_init__(self) -> None:
+        if self.sim not in SIM_KINDS:
+            raise ConfigError("sim", f"got {self.sim!r}, allowed: {', '.join(SIM_KINDS)}")
+        if not _is_number(self.duration_s) or self.duration_s < 0:
+            raise ConfigError("duration_s", f"must be a number >= 0 [s], got {self.duration_s!r}")
+
+    def effective_mpc(self) -> MpcSettings:
+        """MPC settings with the stability constraints switched off when the controller says so."""
+        if self.controller.stability_constraints:
+            return self.mpc
+        return dataclasses.replace(self.mpc, lyapunov="off", eta="off")
+
+    def effective_gains(self) -> AdaptiveGains:
+        return dataclasses.replace(self.adaptation, enabled=self.controller.adaptive)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _positive(name: str, v: Any) -> None:
+    if not _is_number(v) or v <= 0:
+        raise ConfigError(name, f"must be a number > 0, got {v!r}")
+
+
+def _type_name(default: Any) -> str:
+    if isinstance(default, bool):
+        return "true or false"
+    if isinstance(default, int):
+        return "an integer"
+    if isinstance(default, float):
+        return "a number"
+    if isinstance(default, str):
+        return "a string"
+    if isinstance(default, tuple):
+        return f"a list of {len(default)} numbers"
+    return "a value"
+
+
+def _coerce(key: str, value: Any, default: Any) -> Any:
+    """Check ``value`` against the type of the field's default; convert lists to tuples."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"expected true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"expected an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if not _is_number(value):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    if isinstance(default, tuple) or default is None:
+        if _is_number(value) and isinstance(default, tuple):
+            return tuple(float(value) for _ in default)
+        if isinstance(value, (list, tuple)) and all(_is_number(v) for v in value):
+            if isinstance(default, tuple) and len(value) != len(default):
+                raise ConfigError(key, f"expected {len(default)} numbers, got {len(value)}: {value!r}")
+            return tuple(float(v) for v in value)
+        if default is None and _is_number(value):
+            return float(value)
+        raise ConfigError(key, f"expected {_type_name(default)}, got {value!r}")
+    return value
+
+
+def _build(cls: type, data: dict, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(prefix or "<root>", f"expected a table, got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        dotted = f"{prefix}.{key}" if prefix else key
+        if key not in fields:
+            raise ConfigError(dotted, f"unknown key; allowed: {', '.join(sorted(fields))}")
+        f = fields[key]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = _build(type(default), value, dotted)
+        else:
+            kwargs[key] = _coerce(dotted, value, default)
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        if prefix and not exc.field.startswith(prefix + "."):
+            raise ConfigError(f"{prefix}.{exc.field}", str(exc).split(": ", 1)[-1]) from None
+        raise
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``a.b=value`` -> (["a", "b"], value parsed as TOML, or the bare string)."""
+    if "=" not in text:
+        raise ConfigError(text, "an override must look like section.key=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(text, "an override must look like section.key=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.split("."), value
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """Apply ``--set`` overrides to a raw TOML dict (a new dict is returned)."""
+    import copy
+
+    out = copy.deepcopy(data)
+    for text in overrides:
+        path, value = parse_override(text)
+        node = out
+        for part in path[:-1]:
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(".".join(path), f"{part} is not a table")
+            node = nxt
+        node[path[-1]] = value
+    return out
+
+
+def scenario_from_dict(data: dict) -> Scenario:
+    """Validate a raw dict (as read from TOML) into a `Scenario`."""
+    return _build(Scenario, data, "")
+
+
+def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
+    """Read a TOML scenario file and apply ``--set`` overrides."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError("config", f"cannot read {p}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("config", f"{p} is not valid TOML: {exc}") from None
+    return scenario_from_dict(apply_overrides(data, overrides or []))
+
+
+def scenario_to_dict(sc: Scenario) -> dict:
+    """Plain dict of a scenario (for the run directory's record)."""
+    return dataclasses.asdict(sc)

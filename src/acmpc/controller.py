@@ -1,0 +1,366 @@
+"""The control tick: plan -> adaptation -> QP build -> backend solve -> corner forces.
+
+`AdaptiveMpcController.step` never raises on a failed or infeasible solve:
+it falls back to the previous plan shifted to the current time (counted in
+`TickInfo.fallback`), or, with no previous plan, to the adaptive law's force
+spread over the active corners and clipped into their friction pyramids.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .adaptation import AdaptiveGains, ThetaEstimator, lyapunov_rate, tracking_errors, tracking_force
+from .mpc import N_CORNERS, HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
+from .planning import ComReference, ContactPlan, Footstep
+from .qp import QPBackend, QPStatus
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """Rotation about the world z axis by ``yaw`` [rad]."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class FootCorners:
+    """Corner offsets [m] of each sole about its centre, sole frame, (4, 3) each (left, right)."""
+
+    left: np.ndarray
+    right: np.ndarray
+
+    def of(self, foot: int) -> np.ndarray:
+        return self.left if foot == 0 else self.right
+
+
+@dataclass
+class Footholds:
+    """Where footsteps actually landed: global footstep index -> (centre [m] world, yaw [rad])."""
+
+    landed: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
+
+    def place(self, step: Footstep) -> tuple[np.ndarray, float]:
+        """Actual placement of ``step``, or its plan if it has not landed (yet)."""
+        return self.landed.get(step.index, (np.asarray(step.position, float), float(step.yaw)))
+
+
+@dataclass
+class TickInfo:
+    """What one tick did, for the log (world frame)."""
+
+    t: float
+    status: str
+    fallback: bool
+    solve_ms: float
+    tick_ms: float
+    build_ms: float
+    theta_hat: np.ndarray
+    u_t: np.ndarray
+    u_s: np.ndarray
+    z1: np.ndarray
+    z2: np.ndarray
+    lyapunov_rate: float  # V_dot with the applied u_s (should be <= 0)
+    lyapunov_slack: float
+    eta_slack: float
+    eta_margin: float  # max(|eta0|, alpha_bar) - |eta_pred(1)| (>= 0 satisfied)
+    eta_form: str
+    sqp_iterations: int
+
+
+@dataclass
+class TickOutput:
+    forces: np.ndarray  # (8, 3) [N] world, zero on inactive corners
+    active: np.ndarray  # (8,) bool
+    points: np.ndarray  # (8, 3) [m] world corner positions at this tick
+    info: TickInfo
+
+
+class AdaptiveMpcController:
+    """Adaptive stable centroidal MPC (or the nominal one with adaptation and stability constraints off)."""
+
+    def __init__(
+        self,
+        mass: float,
+        corners: FootCorners,
+        plan: ContactPlan,
+        reference: ComReference,
+        settings: MpcSettings,
+        gains: AdaptiveGains,
+        backend: QPBackend,
+        payload_offset: np.ndarray | None = None,
+    ):
+        self.mass = float(mass)
+        self.corners = corners
+        self.plan = plan
+        self.reference = reference
+        self.settings = settings
+        self.gains = gains
+        self.backend = backend
+        self.qp = MpcQP(settings, gains, mass)
+        self.estimator = ThetaEstimator.from_gains(gains, mass)
+        self.footholds = Footholds()
+        self.payload_offset = None if payload_offset is None else np.asarray(payload_offset, float)
+        self.step_adjustments: dict[int, np.ndarray] = {}  # footstep index -> latest delta (2,) [m]
+        self._prev: QPSolutionView | None = None
+        self._prev_t: float | None = None
+        self._warm: np.ndarray | None = None
+        self.settings_warm_start = True
+        self._f_applied = np.zeros((N_CORNERS, 3))
+        self.period = 1.0 / settings.rate_hz
+        self.failures = 0
+
+    # ----------------------------------------------------------- contacts
+    def horizon_contacts(self, t: float) -> HorizonContacts:
+        """Contact schedule and geometry at the knots t + k dt, k = 0..N-1."""
+        s = self.settings
+        N, S = s.horizon, s.step_slots
+        active = np.zeros((N, N_CORNERS), bool)
+        points = np.zeros((N, N_CORNERS, 3))
+        yaw = np.zeros((N, N_CORNERS))
+        slot = np.full((N, N_CORNERS), -1, int)
+        slot_of: dict[int, int] = {}
+        slot_yaw = np.zeros(S)
+        slot_footstep = np.full(S, -1, int)
+        for k in range(N):
+            tk = t + k * s.dt + 1e-9
+            for foot, step in enumerate(self.plan.stance(tk)):
+                if step is None:
+                    continue
+                cols = slice(4 * foot, 4 * foot + 4)
+                adjustable = step.t_start > t + 1e-9 and step.index not in self.footholds.landed
+                if adjustable:
+                    centre, fyaw = np.asarray(step.position, float), float(step.yaw)
+                    if step.index not in slot_of and len(slot_of) < S:
+                        sidx = len(slot_of)
+                        slot_of[step.index] = sidx
+                        slot_yaw[sidx] = fyaw
+                        slot_footstep[sidx] = step.index
+                    slot[k, cols] = slot_of.get(step.index, -1)
+                else:
+                    centre, fyaw = self.footholds.place(step)
+                active[k, cols] = True
+                points[k, cols] = centre + self.corners.of(foot) @ rot_z(fyaw).T
+                yaw[k, cols] = fyaw
+        return HorizonContacts(
+            active=active,
+            points=points,
+            yaw=yaw,
+            slot=slot,
+            slot_yaw=slot_yaw,
+            slot_used=slot_footstep >= 0,
+            slot_footstep=slot_footstep,
+        )
+
+    def current_contacts(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(active (8,), corner points (8, 3)) at time t from the plan and the footholds."""
+        active = np.zeros(N_CORNERS, bool)
+        points = np.zeros((N_CORNERS, 3))
+        for foot, step in enumerate(self.plan.stance(t + 1e-9)):
+            if step is None:
+                continue
+            centre, fyaw = self.footholds.place(step)
+            active[4 * foot : 4 * foot + 4] = True
+            points[4 * foot : 4 * foot + 4] = centre + self.corners.of(foot) @ rot_z(fyaw).T
+        return active, points
+
+    def commit_touchdowns(self, t: float) -> None:
+        """Land every footstep whose touchdown time has come at its adjusted location (centroidal sim)."""
+        for step in self.plan.footsteps:
+            if step.t_start <= t + 1e-9 and step.index not in self.footholds.landed:
+                delta = self.step_adjustments.get(step.index, np.zeros(2))
+                centre = np.asarray(step.position, float) + rot_z(step.yaw)[:, :2] @ delta
+                self.footholds.landed[step.index] = (centre, float(step.yaw))
+
+    # ----------------------------------------------------------- tick
+    def payload_arm(self, t: float, com: np.ndarray, payload_point: np.ndarray | None) -> np.ndarray:
+        """p_theta - c at the knots [m] world: measured now, rotated with the planned heading."""
+        N, dt = self.settings.horizon, self.settings.dt
+        times = t + dt * np.arange(N)
+        heading = np.atleast_1d(self.reference.heading(times))
+        if payload_point is not None:
+            arm0 = np.asarray(payload_point, float) - com
+        elif self.payload_offset is not None:
+            arm0 = rot_z(float(heading[0])) @ self.payload_offset
+        else:
+            return np.zeros((N, 3))
+        return np.array([rot_z(float(h - heading[0])) @ arm0 for h in heading])
+
+    def step(self, t: float, x: np.ndarray, payload_point: np.ndarray | None = None) -> TickOutput:
+        """One MPC tick at time t [s] on the measured state x = (c, h_l, h_w) (world)."""
+        t_tick = time.perf_counter()
+        s = self.settings
+        N, dt = s.horizon, s.dt
+        m = self.mass
+        gains = self.gains
+        k1, k2, beta = gains.k1_vec, gains.k2_vec, gains.beta_vec
+        times = t + dt * np.arange(N + 1)
+        com_ref, vel_ref, acc_ref = self.reference.sample(times)
+        z1, z2 = tracking_errors(x[0:3], x[3:6], m, com_ref[0], vel_ref[0], k1)
+        theta_hat = self.estimator.update(z2, self.period).copy()
+        u_t = tracking_force(z1, z2, acc_ref[0], theta_hat, m, k1, k2)
+        contacts = self.horizon_contacts(t)
+        tick = TickInput(
+            x0=np.asarray(x, float).copy(),
+            com_ref=com_ref,
+            vel_ref=vel_ref,
+            acc_ref=acc_ref,
+            theta_hat=theta_hat,
+            payload_arm=self.payload_arm(t, x[0:3], payload_point),
+            contacts=contacts,
+            f_prev=self._f_applied,
+        )
+        self._warm = None
+        lin = self._shifted_linearization(t, tick)
+        solve_ms = 0.0
+        build_ms = 0.0
+        status = "solved"
+        view: QPSolutionView | None = None
+        iterations = 0
+        initvals = self._warm if self.settings_warm_start else None
+        z_good: np.ndarray | None = None
+        for _ in range(s.sqp_iterations):
+            tb = time.perf_counter()
+            reduced = self.qp.build(tick, lin)
+            build_ms += 1e3 * (time.perf_counter() - tb)
+            x_init = None if initvals is None else reduced.restrict(initvals)
+            result = self.backend.solve(reduced.problem, x_init)
+            solve_ms += 1e3 * (result.solve_time_s + result.setup_time_s)
+            iterations += 1
+            if result.status is not QPStatus.SOLVED or result.x is None:
+                status = result.status.value if hasattr(result.status, "value") else str(result.status)
+                break  # keep the last good SQP iterate, if any
+            z_good = reduced.expand(result.x)
+            view = self.qp.unpack(z_good, tick.x0)
+            lin = self._linearization_from(view, tick)
+            initvals = z_good
+        active0 = contacts.active[0]
+        fallback = view is None
+        if fallback:
+            self.failures += 1
+            forces = self._fallback_forces(t, u_t, active0)
+        else:
+            forces = view.forces[0] * active0[:, None]
+            self._prev, self._prev_t = view, t
+            for sidx, idx in enumerate(contacts.slot_footstep):
+                if idx >= 0:
+                    self.step_adjustments[int(idx)] = view.delta[sidx].copy()
+        self._f_applied = forces.copy()
+        u_s = forces.sum(axis=0) - u_t
+        hw0 = x[6:9]
+        if view is not None:
+            eta_margin = max(float(np.linalg.norm(hw0)), s.alpha_bar) - float(np.linalg.norm(view.states[1, 6:9]))
+            ls = float(view.slack_lyapunov.max()) if view.slack_lyapunov.size else 0.0
+            es = float(view.slack_eta.max()) if view.slack_eta.size else 0.0
+        else:
+            eta_margin, ls, es = float("nan"), 0.0, 0.0
+        eta_form = "off" if s.eta == "off" else ("contraction" if np.linalg.norm(hw0) > s.alpha_bar else "alpha_bar")
+        info = TickInfo(
+            t=t,
+            status=status,
+            fallback=fallback,
+            solve_ms=solve_ms,
+            build_ms=build_ms,
+            tick_ms=1e3 * (time.perf_counter() - t_tick),
+            theta_hat=theta_hat,
+            u_t=u_t,
+            u_s=u_s,
+            z1=z1,
+            z2=z2,
+            lyapunov_rate=lyapunov_rate(z1, z2, u_s, m, k1, k2, beta),
+            lyapunov_slack=ls,
+            eta_slack=es,
+            eta_margin=eta_margin,
+            eta_form=eta_form,
+            sqp_iterations=iterations,
+        )
+        _, points = self.current_contacts(t)
+        return TickOutput(forces=forces, active=active0.copy(), points=points, info=info)
+
+    # ----------------------------------------------------------- linearisation
+    def _linearization_from(self, view: QPSolutionView, tick: TickInput) -> Linearization:
+        N = self.settings.horizon
+        return Linearization(
+            com=view.states[:N, 0:3].copy(),
+            forces=view.forces.copy(),
+            delta=view.delta.copy(),
+            h_ang=view.states[:, 6:9].copy(),
+            h_lin=view.states[:N, 3:6].copy(),
+            u_s=view.u_s.copy(),
+        )
+
+    def _nominal_forces(self, tick: TickInput) -> np.ndarray:
+        """Weight (plus estimate) spread evenly over the active corners at each knot."""
+        act = tick.contacts.active
+        n_act = np.maximum(act.sum(axis=1), 1)
+        fz = (self.mass * 9.81 - tick.theta_hat[2]) / n_act
+        out = np.zeros(act.shape + (3,))
+        out[..., 2] = fz[:, None] * act
+        return out
+
+    def _shifted_linearization(self, t: float, tick: TickInput) -> Linearization:
+        """The previous solution shifted to the knots of this tick (the reference on the first tick)."""
+        s = self.settings
+        N, S, dt = s.horizon, s.step_slots, s.dt
+        nominal = self._nominal_forces(tick)
+        prev = self._prev
+        if prev is None:
+            com = tick.com_ref[:N].copy()
+            com[0] = tick.x0[0:3]
+            h_lin = self.mass * tick.vel_ref[:N]
+            h_ang = np.zeros((N + 1, 3))
+            forces = nominal
+            u_s = np.zeros((N, 3))
+            delta = np.zeros((S, 2))
+        else:
+            tau = (t - self._prev_t) / dt  # knots elapsed since the previous solution
+            grid = np.arange(N + 1)
+            q = np.clip(grid + tau, 0, N)
+            states = np.column_stack([np.interp(q, grid, prev.states[:, i]) for i in range(9)])
+            com = states[:N, 0:3]
+            com[0] = tick.x0[0:3]
+            h_lin = states[:N, 3:6]
+            h_ang = states[:, 6:9]
+            h_ang[0] = tick.x0[6:9]
+            idx = np.minimum(np.floor(np.arange(N) + tau + 1e-9).astype(int), N - 1)
+            forces = prev.forces[idx].copy()
+            act = tick.contacts.active
+            missing = act & (forces[..., 2] <= 1e-6)
+            forces[missing] = nominal[missing]
+            u_s = prev.u_s[idx].copy()
+            delta = np.zeros((S, 2))
+            for sidx, fidx in enumerate(tick.contacts.slot_footstep):
+                if fidx >= 0 and int(fidx) in self.step_adjustments:
+                    delta[sidx] = self.step_adjustments[int(fidx)]
+            states[0] = tick.x0
+            self._warm = self.qp.pack(
+                QPSolutionView(
+                    states=states,
+                    forces=forces * act[:, :, None],
+                    u_s=u_s,
+                    delta=delta,
+                    slack_lyapunov=np.zeros(self.qp.layout.n_lyap),
+                    slack_eta=np.zeros(self.qp.layout.n_eta_slack),
+                )
+            )
+        return Linearization(com=com, forces=forces, delta=delta, h_ang=h_ang, h_lin=h_lin, u_s=u_s)
+
+    def _fallback_forces(self, t: float, u_t: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """Shifted previous plan at time t; with none, u_t spread over active corners, clipped to the pyramids."""
+        s = self.settings
+        forces = np.zeros((N_CORNERS, 3))
+        if self._prev is not None:
+            k = int(min(math.floor((t - self._prev_t) / s.dt + 1e-9), s.horizon - 1))
+            forces = self._prev.forces[k] * active[:, None]
+        if not np.any(forces[:, 2] > 0) and np.any(active):
+            forces[active] = u_t / active.sum()
+        fz = np.clip(forces[:, 2], 0.0, s.f_max)
+        forces[:, 2] = fz
+        tang = np.linalg.norm(forces[:, 0:2], axis=1)
+        limit = s.mu_bar * fz  # inside the pyramid for any yaw: |f_t| <= mu_bar f_z
+        scale = np.where(tang > limit, limit / np.maximum(tang, 1e-12), 1.0)
+        forces[:, 0:2] *= scale[:, None]
+        return forces * active[:, None]

@@ -1,0 +1,23 @@
+"""The exception tree of acmpc: shallow, each carrying what went wrong."""
+
+from __future__ import annotations
+
+
+class AcmpcError(Exception):
+    """Base class of every error raised by acmpc."""
+
+
+class ConfigError(AcmpcError, ValueError):
+    """A configuration field is unknown or has an invalid value.
+
+    ``field`` is the dotted key (``mpc.horizon``); the message names the
+    value received and what is allowed.
+    """
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        super().__init__(f"{field}: {message}")
+
+
+class SolverUnavailableError(AcmpcError):
+    """The requested QP backend is not installed; the message lists what is."""

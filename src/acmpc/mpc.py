@@ -1,0 +1,769 @@
+"""The adaptive stable centroidal MPC as one convex QP per tick (FORMULATION section 3).
+
+Decision vector (fixed layout for a run, world frame unless stated):
+
+- ``x(k) = (c, h_l, h_w)`` for k = 1..N (x(0) is the measurement),
+- ``f(k, j)`` [N], 8 sole corners (left 0-3, right 4-7), k = 0..N-1,
+- ``u_s(k)`` [N], the MPC's correction to the adaptive law, k = 0..N-1,
+- ``delta(s)`` [m], adjustment of the s-th upcoming footstep in its own
+  (yawed) frame, s = 0..S-1,
+- slacks of the Lyapunov and angular-momentum constraints (>= 0).
+
+The prediction is forward Euler with step ``dt``; the torque
+``(p_j - c) x f_j`` is bilinear and is linearised around a point
+(``Linearization``), normally the previous solution shifted by one tick.
+Inactive corners keep their columns (the pattern is fixed) with zero
+coefficients in the dynamics, so the regulariser drives them to zero and the
+controller never applies them.
+
+The builder (`MpcQP.build`) returns a `qpsolvers.Problem`; it imports no
+solver.  `nonlinear_residuals` evaluates the exact (un-linearised)
+constraints, used by the tests to check every linearisation against finite
+differences and by the controller to report true margins.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as sp
+
+from .adaptation import AdaptiveGains
+from .exceptions import ConfigError
+from .model import GRAVITY
+from .sparse import SparsePattern
+
+N_CORNERS = 8
+CORNERS_PER_FOOT = 4
+INF = np.inf
+
+
+class ConstraintScope(enum.Enum):
+    """Where the Lyapunov / angular-momentum constraints are imposed."""
+
+    OFF = "off"
+    FIRST = "first"  # at k = 0 only (exact at the measured state)
+    HORIZON = "horizon"  # every knot (linearised)
+
+
+class EtaForm(enum.Enum):
+    """Form of the angular-momentum contraction ||eta(k+1)|| <= max(||eta(k)||, alpha_bar)."""
+
+    LINEARIZED = "linearized"  # tangent half-space of the ball at the linearisation point
+    POLYHEDRAL = "polyhedral"  # inscribed box |eta_i| <= r / sqrt(3) (conservative)
+
+
+def _enum(cls, value, name: str):
+    if isinstance(value, cls):
+        return value
+    try:
+        return cls(value)
+    except ValueError:
+        allowed = ", ".join(m.value for m in cls)
+        raise ConfigError(name, f"got {value!r}, allowed: {allowed}") from None
+
+
+def _pos_vec(value, n: int, name: str, allow_zero: bool = True) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape == ():
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ConfigError(name, f"expected a number or a list of {n} finite numbers, got {value!r}")
+    if np.any(arr < 0) or (not allow_zero and np.any(arr == 0)):
+        raise ConfigError(name, f"must be {'>=' if allow_zero else '>'} 0, got {arr.tolist()}")
+    return arr
+
+
+@dataclass(frozen=True)
+class MpcSettings:
+    """MPC horizon, weights and constraint options.
+
+    Units: dt [s]; weights are on [m] (z1, delta), [kg m^2/s] (eta), [N] (u_s,
+    forces, force rate per knot); f_min/f_max [N] per corner; alpha_bar
+    [kg m^2/s]; step bounds [m] in the footstep frame.
+    """
+
+    horizon: int = 10
+    dt: float = 0.1
+    rate_hz: float = 50.0
+    mu: float = 0.7
+    f_min: float = 0.0
+    f_max: float = 1500.0
+    w_z1: tuple[float, float, float] = (1.0e3, 1.0e3, 1.0e3)
+    w_eta: tuple[float, float, float] = (10.0, 10.0, 10.0)
+    w_step: tuple[float, float] = (1.0e4, 1.0e4)
+    w_symmetry: tuple[float, float, float] = (1.0e-3, 1.0e-3, 1.0e-3)
+    w_us: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    w_force_rate: float = 1.0e-3
+    w_slack_lyapunov: float = 1.0e3
+    w_slack_eta: float = 1.0e3
+    hessian_floor: float = 1.0e-6
+    lyapunov: str = "first"
+    eta: str = "first"
+    eta_form: str = "linearized"
+    alpha_bar: float = 0.3
+    step_lower: tuple[float, float] = (-0.05, -0.03)
+    step_upper: tuple[float, float] = (0.05, 0.03)
+    predict_with_theta_hat: bool = True
+    sqp_iterations: int = 1
+    step_slots: int = 3
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 2:
+            raise ConfigError("horizon", f"must be an integer >= 2, got {self.horizon!r}")
+        for name in ("dt", "rate_hz", "mu", "f_max", "hessian_floor", "w_slack_lyapunov", "w_slack_eta"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
+                raise ConfigError(name, f"must be a number > 0, got {v!r}")
+        if not 0.0 <= self.f_min < self.f_max:
+            raise ConfigError("f_min", f"must satisfy 0 <= f_min < f_max, got {self.f_min!r}")
+        if self.alpha_bar < 0:
+            raise ConfigError("alpha_bar", f"must be >= 0, got {self.alpha_bar!r}")
+        if self.w_force_rate < 0:
+            raise ConfigError("w_force_rate", f"must be >= 0, got {self.w_force_rate!r}")
+        _pos_vec(self.w_z1, 3, "w_z1")
+        _pos_vec(self.w_eta, 3, "w_eta")
+        _pos_vec(self.w_step, 2, "w_step")
+        _pos_vec(self.w_symmetry, 3, "w_symmetry")
+        _pos_vec(self.w_us, 3, "w_us")
+        lo = np.asarray(self.step_lower, float)
+        hi = np.asarray(self.step_upper, float)
+        if lo.shape != (2,) or hi.shape != (2,) or np.any(lo > 0) or np.any(hi < 0):
+            raise ConfigError("step_lower", f"need step_lower <= 0 <= step_upper (2 values each), got {self.step_lower!r}, {self.step_upper!r}")
+        _enum(ConstraintScope, self.lyapunov, "lyapunov")
+        _enum(ConstraintScope, self.eta, "eta")
+        _enum(EtaForm, self.eta_form, "eta_form")
+        if not isinstance(self.sqp_iterations, int) or self.sqp_iterations < 1:
+            raise ConfigError("sqp_iterations", f"must be an integer >= 1, got {self.sqp_iterations!r}")
+        if not isinstance(self.step_slots, int) or self.step_slots < 1:
+            raise ConfigError("step_slots", f"must be an integer >= 1, got {self.step_slots!r}")
+        if 1.0 / self.rate_hz > self.dt + 1e-12:
+            raise ConfigError("rate_hz", f"the MPC period 1/rate_hz must not exceed the knot step dt={self.dt}, got rate {self.rate_hz}")
+
+    @property
+    def mu_bar(self) -> float:
+        """Friction coefficient of the pyramid inscribed in the cone, mu / sqrt(2)."""
+        return self.mu / np.sqrt(2.0)
+
+    @property
+    def lyapunov_scope(self) -> ConstraintScope:
+        return ConstraintScope(self.lyapunov)
+
+    @property
+    def eta_scope(self) -> ConstraintScope:
+        return ConstraintScope(self.eta)
+
+    @property
+    def eta_form_enum(self) -> EtaForm:
+        return EtaForm(self.eta_form)
+
+
+@dataclass
+class HorizonContacts:
+    """Contact data over the horizon, world frame.
+
+    active (N, 8) bool; nominal corner positions ``points`` (N, 8, 3) [m] with
+    every adjustable footstep at its desired location; ``yaw`` (N, 8) [rad] of
+    each corner's sole; ``slot`` (N, 8) int, the adjustable-footstep slot of the
+    corner's footstep (-1: the foot is fixed on the ground or swinging);
+    ``slot_yaw`` (S,) [rad]; ``slot_used`` (S,) bool; ``slot_footstep`` (S,)
+    global footstep index (-1 if unused).
+    """
+
+    active: np.ndarray
+    points: np.ndarray
+    yaw: np.ndarray
+    slot: np.ndarray
+    slot_yaw: np.ndarray
+    slot_used: np.ndarray
+    slot_footstep: np.ndarray
+
+
+@dataclass
+class TickInput:
+    """Everything the QP needs at one tick (world frame).
+
+    x0 (9,) measured state; com_ref/vel_ref/acc_ref (N+1, 3) the reference at
+    the knots; theta_hat (3,) [N]; payload_arm (N, 3) [m], p_theta - c at each
+    knot; f_prev (8, 3) [N] the forces applied at the previous tick.
+    """
+
+    x0: np.ndarray
+    com_ref: np.ndarray
+    vel_ref: np.ndarray
+    acc_ref: np.ndarray
+    theta_hat: np.ndarray
+    payload_arm: np.ndarray
+    contacts: HorizonContacts
+    f_prev: np.ndarray
+
+
+@dataclass
+class Linearization:
+    """Point around which the bilinear terms are linearised.
+
+    com (N, 3) [m] (com[0] must be the measured CoM), forces (N, 8, 3) [N],
+    delta (S, 2) [m], h_ang (N+1, 3), h_lin (N, 3) and u_s (N, 3) (for the
+    whole-horizon Lyapunov constraint).
+    """
+
+    com: np.ndarray
+    forces: np.ndarray
+    delta: np.ndarray
+    h_ang: np.ndarray
+    h_lin: np.ndarray
+    u_s: np.ndarray
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """S(v) with S(v) y = v x y; v (..., 3) -> (..., 3, 3)."""
+    v = np.asarray(v)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def yaw_planar(yaw: np.ndarray) -> np.ndarray:
+    """R(yaw) E: the world displacement of a footstep frame (dx, dy) shift, (..., 3, 2)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.zeros(np.shape(yaw) + (3, 2))
+    out[..., 0, 0] = c
+    out[..., 0, 1] = -s
+    out[..., 1, 0] = s
+    out[..., 1, 1] = c
+    return out
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Index layout of the decision vector and of the constraint rows."""
+
+    N: int
+    S: int
+    n_lyap: int
+    n_eta_slack: int
+    n_eta_rows: int
+
+    @property
+    def off_f(self) -> int:
+        return 9 * self.N
+
+    @property
+    def off_u(self) -> int:
+        return self.off_f + 3 * N_CORNERS * self.N
+
+    @property
+    def off_d(self) -> int:
+        return self.off_u + 3 * self.N
+
+    @property
+    def off_sv(self) -> int:
+        return self.off_d + 2 * self.S
+
+    @property
+    def off_se(self) -> int:
+        return self.off_sv + self.n_lyap
+
+    @property
+    def n(self) -> int:
+        return self.off_se + self.n_eta_slack
+
+    def x(self, k, i) -> np.ndarray:
+        """Column of state component i (0..8) at knot k (1..N)."""
+        return 9 * (np.asarray(k) - 1) + np.asarray(i)
+
+    def f(self, k, j, a) -> np.ndarray:
+        return self.off_f + (np.asarray(k) * N_CORNERS + np.asarray(j)) * 3 + np.asarray(a)
+
+    def u(self, k, a) -> np.ndarray:
+        return self.off_u + 3 * np.asarray(k) + np.asarray(a)
+
+    def d(self, s, b) -> np.ndarray:
+        return self.off_d + 2 * np.asarray(s) + np.asarray(b)
+
+    # equality rows: dynamics 9N, then u_s definitions 3N
+    @property
+    def n_eq(self) -> int:
+        return 12 * self.N
+
+    def dyn_row(self, k, i) -> np.ndarray:
+        return 9 * np.asarray(k) + np.asarray(i)
+
+    def us_row(self, k, a) -> np.ndarray:
+        return 9 * self.N + 3 * np.asarray(k) + np.asarray(a)
+
+    # inequality rows: pyramids 32N, Lyapunov n_lyap, eta n_eta_rows
+    @property
+    def off_lyap_row(self) -> int:
+        return 4 * N_CORNERS * self.N
+
+    @property
+    def off_eta_row(self) -> int:
+        return self.off_lyap_row + self.n_lyap
+
+    @property
+    def n_in(self) -> int:
+        return self.off_eta_row + self.n_eta_rows
+
+
+@dataclass
+class ReducedQP:
+    """The problem handed to the solver, and which layout columns it keeps."""
+
+    problem: qpsolvers.Problem
+    keep: np.ndarray  # (n,) bool over the full layout
+
+    def expand(self, x: np.ndarray) -> np.ndarray:
+        """Full-layout decision vector (dropped entries zero)."""
+        z = np.zeros(self.keep.size)
+        z[self.keep] = x
+        return z
+
+    def restrict(self, z: np.ndarray) -> np.ndarray:
+        """Full-layout vector -> this problem's variables (for warm starts)."""
+        return z[self.keep]
+
+
+@dataclass
+class QPSolutionView:
+    """A QP solution unpacked into named arrays (world frame)."""
+
+    states: np.ndarray  # (N+1, 9), states[0] = x0
+    forces: np.ndarray  # (N, 8, 3)
+    u_s: np.ndarray  # (N, 3)
+    delta: np.ndarray  # (S, 2)
+    slack_lyapunov: np.ndarray
+    slack_eta: np.ndarray
+
+
+class MpcQP:
+    """Builds the tick's QP with a fixed sparsity pattern (no solver inside)."""
+
+    def __init__(self, settings: MpcSettings, gains: AdaptiveGains, mass: float):
+        self.settings = settings
+        self.gains = gains
+        self.mass = float(mass)
+        N, S = settings.horizon, settings.step_slots
+        ly = settings.lyapunov_scope
+        et = settings.eta_scope
+        n_lyap = {ConstraintScope.OFF: 0, ConstraintScope.FIRST: 1, ConstraintScope.HORIZON: N}[ly]
+        n_eta = {ConstraintScope.OFF: 0, ConstraintScope.FIRST: 1, ConstraintScope.HORIZON: N}[et]
+        eta_rows_first = 6 if settings.eta_form_enum is EtaForm.POLYHEDRAL else 1
+        n_eta_rows = 0 if n_eta == 0 else eta_rows_first + (N - 1 if et is ConstraintScope.HORIZON else 0)
+        self.layout = L = Layout(N=N, S=S, n_lyap=n_lyap, n_eta_slack=n_eta, n_eta_rows=n_eta_rows)
+        self.k1 = gains.k1_vec
+        self.k2 = gains.k2_vec
+        self.beta = gains.beta_vec
+        self._build_patterns()
+        self._hessian_pattern()
+        self._q_const = np.zeros(L.n)
+        self._q_const[L.off_sv : L.off_sv + L.n_lyap] = settings.w_slack_lyapunov
+        self._q_const[L.off_se : L.off_se + L.n_eta_slack] = settings.w_slack_eta
+
+    # ------------------------------------------------------------------ pattern
+    def _build_patterns(self) -> None:
+        L = self.layout
+        N, S = L.N, L.S
+        A = SparsePattern((L.n_eq, L.n))
+        k_all = np.arange(N)
+        k_pos = np.arange(1, N)
+        i9 = np.arange(9)
+        a3 = np.arange(3)
+        j8 = np.arange(N_CORNERS)
+        # x(k+1) - x(k) - ...
+        A.add("x_next", L.dyn_row(k_all[:, None], i9), L.x(k_all[:, None] + 1, i9))
+        A.add("x_prev", L.dyn_row(k_pos[:, None], i9), L.x(k_pos[:, None], i9))
+        A.add("c_hl", L.dyn_row(k_pos[:, None], a3), L.x(k_pos[:, None], 3 + a3))
+        A.add("hl_f", L.dyn_row(k_all[:, None, None], 3 + a3[None, None, :]), L.f(k_all[:, None, None], j8[None, :, None], a3))
+        A.add(
+            "hw_f",
+            L.dyn_row(k_all[:, None, None, None], 6 + a3[None, None, :, None]),
+            L.f(k_all[:, None, None, None], j8[None, :, None, None], a3[None, None, None, :]),
+        )
+        A.add("hw_c", L.dyn_row(k_pos[:, None, None], 6 + a3[None, :, None]), L.x(k_pos[:, None, None], a3[None, None, :]))
+        s_all = np.arange(S)
+        b2 = np.arange(2)
+        A.add(
+            "hw_d",
+            L.dyn_row(k_all[:, None, None, None], 6 + a3[None, None, :, None]),
+            L.d(s_all[None, :, None, None], b2[None, None, None, :]),
+        )
+        A.add("us_self", L.us_row(k_all[:, None], a3), L.u(k_all[:, None], a3))
+        A.add("us_f", L.us_row(k_all[:, None, None], a3[None, None, :]), L.f(k_all[:, None, None], j8[None, :, None], a3))
+        A.add("us_c", L.us_row(k_pos[:, None], a3), L.x(k_pos[:, None], a3))
+        A.add("us_hl", L.us_row(k_pos[:, None], a3), L.x(k_pos[:, None], 3 + a3))
+        A.finalize()
+        A.set("x_next", 1.0)
+        A.set("x_prev", -1.0)
+        A.set("c_hl", -self.settings.dt / self.mass)
+        A.set("us_self", 1.0)
+        A.set("us_c", np.broadcast_to(-self.mass * self.k1 * self.k2, (N - 1, 3)))
+        A.set("us_hl", np.broadcast_to(-(self.k1 + self.k2), (N - 1, 3)))
+        self._A = A
+
+        G = SparsePattern((L.n_in, L.n))
+        r4 = np.arange(4)
+        G.add(
+            "pyramid",
+            (4 * (k_all[:, None, None, None] * N_CORNERS + j8[None, :, None, None]) + r4[None, None, :, None]),
+            L.f(k_all[:, None, None, None], j8[None, :, None, None], a3[None, None, None, :]),
+        )
+        if L.n_lyap:
+            G.add("lyap_u0", L.off_lyap_row, L.u(0, a3))
+            G.add("lyap_slack", L.off_lyap_row + np.arange(L.n_lyap), L.off_sv + np.arange(L.n_lyap))
+            if L.n_lyap > 1:
+                rows = L.off_lyap_row + k_pos[:, None]
+                G.add("lyap_c", rows, L.x(k_pos[:, None], a3))
+                G.add("lyap_hl", rows, L.x(k_pos[:, None], 3 + a3))
+                G.add("lyap_u", rows, L.u(k_pos[:, None], a3))
+        if L.n_eta_rows:
+            first_rows = 6 if self.settings.eta_form_enum is EtaForm.POLYHEDRAL else 1
+            r_first = L.off_eta_row + np.arange(first_rows)
+            G.add("eta_first", r_first[:, None], L.x(1, 6 + a3)[None, :])
+            G.add("eta_first_slack", r_first, L.off_se)
+            if L.n_eta_slack > 1:
+                rows = L.off_eta_row + first_rows + np.arange(N - 1)
+                G.add("eta_next", rows[:, None], L.x(k_pos[:, None] + 1, 6 + a3))
+                G.add("eta_prev", rows[:, None], L.x(k_pos[:, None], 6 + a3))
+                G.add("eta_slack", rows, L.off_se + k_pos)
+        G.finalize()
+        if L.n_lyap:
+            G.set("lyap_slack", -1.0)
+        if L.n_eta_rows:
+            G.set("eta_first_slack", -1.0)
+            if L.n_eta_slack > 1:
+                G.set("eta_slack", -1.0)
+        self._G = G
+
+    def _hessian_pattern(self) -> None:
+        """P of 1/2 z'Pz: weights, corner symmetry and the force-rate coupling.
+
+        Everything but the force-rate term is constant over a run; the rate
+        term couples f(k, j) and f(k-1, j) only when the corner is active at
+        both knots, so its values (not its pattern) change with the schedule.
+        """
+        s = self.settings
+        L = self.layout
+        N, S = L.N, L.S
+        P = SparsePattern((L.n, L.n))
+        diag = np.full(L.n, s.hessian_floor)
+        k1n = np.arange(1, N + 1)
+        a3 = np.arange(3)
+        diag[L.x(k1n[:, None], a3)] += 2.0 * np.asarray(s.w_z1, float)
+        diag[L.x(k1n[:, None], 6 + a3)] += 2.0 * np.asarray(s.w_eta, float)
+        diag[L.u(np.arange(N)[:, None], a3)] += 2.0 * np.asarray(s.w_us, float)
+        diag[L.d(np.arange(S)[:, None], np.arange(2))] += 2.0 * np.asarray(s.w_step, float)
+        kk = np.arange(N)
+        j8 = np.arange(N_CORNERS)
+        self._fidx = fidx = L.f(kk[:, None, None], j8[None, :, None], a3[None, None, :])  # (N, 8, 3)
+        # corner symmetry: |1/4 sum f - f_v|^2 per foot -> 2 Q (I - 11'/4) per component
+        wsym = np.asarray(s.w_symmetry, float)
+        diag[fidx] += 2.0 * wsym * 0.75
+        self._diag_const = diag
+        P.add("diag", np.arange(L.n), np.arange(L.n))
+        if N > 1:
+            lo = fidx[1:].ravel()
+            hi = fidx[:-1].ravel()
+            P.add("rate_lo", lo, hi)
+            P.add("rate_hi", hi, lo)
+        pairs = [(p, q) for p in range(CORNERS_PER_FOOT) for q in range(CORNERS_PER_FOOT) if p != q]
+        pp = np.array([p for p, _ in pairs])
+        qq = np.array([q for _, q in pairs])
+        foot = np.arange(2)
+        rows = L.f(kk[:, None, None, None], (foot[None, :, None, None] * 4 + pp[None, None, :, None]), a3)
+        cols = L.f(kk[:, None, None, None], (foot[None, :, None, None] * 4 + qq[None, None, :, None]), a3)
+        P.add("sym", rows, cols)
+        P.finalize()
+        P.set("sym", np.broadcast_to(-2.0 * wsym / 4.0, (N, 2, len(pairs), 3)))
+        self._Ppat = P
+
+    def _hessian(self, active: np.ndarray) -> tuple["sp.csc_matrix", np.ndarray]:
+        """P for this tick's schedule, and the rate weight of knot 0 per corner (for q)."""
+        wr = self.settings.w_force_rate
+        N = self.layout.N
+        act = active.astype(float)
+        w = np.empty((N, N_CORNERS))
+        w[0] = wr * act[0]
+        w[1:] = wr * act[1:] * act[:-1]  # only between knots where the corner is active at both
+        diag = self._diag_const.copy()
+        rate_diag = 2.0 * w.copy()
+        rate_diag[:-1] += 2.0 * w[1:]
+        diag[self._fidx] += rate_diag[:, :, None]
+        P = self._Ppat
+        P.set("diag", diag)
+        if N > 1:
+            off = np.broadcast_to((-2.0 * w[1:])[:, :, None], (N - 1, N_CORNERS, 3))
+            P.set("rate_lo", off)
+            P.set("rate_hi", off)
+        return P.matrix(), w[0]
+
+    # ------------------------------------------------------------------ build
+    def build(self, tick: TickInput, lin: Linearization) -> "ReducedQP":
+        """The tick's QP with the inactive corners' forces (and unused footstep slots) removed.
+
+        Solvers factor what they are given, explicit zeros included: the
+        reduced problem is 2-3x faster to solve than the fixed-layout one.
+        """
+        full = self.build_full(tick, lin)
+        L = self.layout
+        keep = np.ones(L.n, bool)
+        keep[self._fidx] = tick.contacts.active[:, :, None]
+        keep[L.d(np.arange(L.S)[:, None], np.arange(2))] = tick.contacts.slot_used[:, None]
+        n_pyr = 4 * N_CORNERS * L.N
+        rows = np.ones(L.n_in, bool)
+        rows[:n_pyr] = np.repeat(tick.contacts.active.ravel(), 4)
+        P = full.P[keep][:, keep]
+        A = full.A[:, keep]
+        G = full.G[rows][:, keep]
+        for M in (P, A, G):
+            M.eliminate_zeros()
+        problem = qpsolvers.Problem(P.tocsc(), full.q[keep], G.tocsc(), full.h[rows], A.tocsc(), full.b, full.lb[keep], full.ub[keep])
+        return ReducedQP(problem=problem, keep=keep)
+
+    def build_full(self, tick: TickInput, lin: Linearization) -> qpsolvers.Problem:
+        """The QP on the fixed layout: ``min 1/2 z'Pz + q'z  s.t.  Gz <= h, Az = b, lb <= z <= ub``."""
+        s = self.settings
+        L = self.layout
+        N, S = L.N, L.S
+        m, dt = self.mass, s.dt
+        k1, k2 = self.k1, self.k2
+        con = tick.contacts
+        act = con.active.astype(float)  # (N, 8)
+        theta_p = tick.theta_hat if s.predict_with_theta_hat else np.zeros(3)
+        x0 = tick.x0
+        c0, hl0, hw0 = x0[0:3], x0[3:6], x0[6:9]
+
+        # linearisation of (p_j - c) x f_j
+        p_bar = con.points.copy()
+        dslot = con.slot
+        has_slot = dslot >= 0
+        if np.any(has_slot):
+            planar = yaw_planar(con.slot_yaw)  # (S, 3, 2)
+            shift = np.einsum("sab,sb->sa", planar, lin.delta)  # (S, 3)
+            p_bar[has_slot] += shift[dslot[has_slot]]
+        a_bar = p_bar - lin.com[:, None, :]  # (N, 8, 3)
+        f_bar = lin.forces * act[:, :, None]
+        S_a = skew(a_bar)  # (N, 8, 3, 3)
+        S_f = skew(f_bar)  # (N, 8, 3, 3)
+
+        A = self._A
+        A.set("hl_f", np.broadcast_to((-dt * act)[:, :, None], (N, N_CORNERS, 3)))
+        A.set("hw_f", -dt * act[:, :, None, None] * S_a)
+        sum_Sf = S_f.sum(axis=1)  # (N, 3, 3) (inactive already zero)
+        A.set("hw_c", -dt * sum_Sf[1:])
+        # delta coupling: + dt * sum_{j on slot s} S(f_bar_j) R_s E
+        hw_d = np.zeros((N, S, 3, 2))
+        if np.any(has_slot):
+            planar = yaw_planar(con.slot_yaw)
+            contrib = np.einsum("kjab,kjbc->kjac", S_f, planar[np.where(has_slot, dslot, 0)])  # (N, 8, 3, 2)
+            contrib *= has_slot[:, :, None, None]
+            for sidx in range(S):
+                mask = (dslot == sidx)[:, :, None, None]
+                hw_d[:, sidx] = (contrib * mask).sum(axis=1)
+        A.set("hw_d", dt * hw_d)
+        A.set("us_f", np.broadcast_to(-act[:, :, None], (N, N_CORNERS, 3)))
+        Aeq = A.matrix()
+
+        b = np.zeros(L.n_eq)
+        dyn = b[: 9 * N].reshape(N, 9)
+        dyn[:, 3:6] = dt * (m * GRAVITY + theta_p)
+        # torque of the estimated payload (p_theta - c) x theta, arm held constant per knot
+        dyn[:, 6:9] = dt * np.cross(tick.payload_arm, theta_p)
+        # constant of the bilinear linearisation: dt * sum_j S(f_bar) (R E delta_bar - c_bar)
+        shift_bar = p_bar - con.points  # R E delta_bar at slotted corners, else 0
+        dyn[:, 6:9] += dt * np.einsum("kjab,kjb->ka", S_f, shift_bar - lin.com[:, None, :])
+        # knot 0: the measured state and c(0) are constants
+        dyn[0, 0:3] += c0 + dt * hl0 / m
+        dyn[0, 3:6] += hl0
+        dyn[0, 6:9] += hw0 + dt * sum_Sf[0] @ c0
+        # u_s definitions: u_s - F - m k1 k2 c - (k1+k2) h_l = -u0
+        u0 = (
+            m * k1 * k2 * tick.com_ref[:N]
+            + (k1 + k2) * m * tick.vel_ref[:N]
+            + m * (tick.acc_ref[:N] - GRAVITY)
+            - tick.theta_hat
+        )
+        us_b = b[9 * N :].reshape(N, 3)
+        us_b[:] = -u0
+        us_b[0] += m * k1 * k2 * c0 + (k1 + k2) * hl0
+
+        # inequalities
+        G = self._G
+        mu_bar = s.mu_bar
+        cy, sy = np.cos(con.yaw), np.sin(con.yaw)  # (N, 8)
+        pyr = np.empty((N, N_CORNERS, 4, 3))
+        pyr[:, :, 0] = np.stack([cy, sy, np.full_like(cy, -mu_bar)], axis=-1)
+        pyr[:, :, 1] = np.stack([-cy, -sy, np.full_like(cy, -mu_bar)], axis=-1)
+        pyr[:, :, 2] = np.stack([-sy, cy, np.full_like(cy, -mu_bar)], axis=-1)
+        pyr[:, :, 3] = np.stack([sy, -cy, np.full_like(cy, -mu_bar)], axis=-1)
+        pyr *= act[:, :, None, None]  # inactive corner: row 0 z <= 1, never binding
+        G.set("pyramid", pyr)
+        h = np.zeros(L.n_in)
+        h[: 4 * N_CORNERS * N] = np.repeat((1.0 - act).ravel(), 4)
+        z1_0 = c0 - tick.com_ref[0]
+        z2_0 = k1 * z1_0 + hl0 / m - tick.vel_ref[0]
+        if L.n_lyap:
+            G.set("lyap_u0", self.beta * z2_0 / m)
+            h[L.off_lyap_row] = np.sum(k1 * z1_0**2) - np.sum(z1_0 * z2_0) + np.sum(self.beta * k2 * z2_0**2)
+            if L.n_lyap > 1:
+                gc, ghl, gu, const = self._lyapunov_linear(tick, lin)
+                G.set("lyap_c", gc)
+                G.set("lyap_hl", ghl)
+                G.set("lyap_u", gu)
+                h[L.off_lyap_row + 1 : L.off_lyap_row + N] = const
+        if L.n_eta_rows:
+            r0 = max(float(np.linalg.norm(hw0)), s.alpha_bar)
+            if s.eta_form_enum is EtaForm.POLYHEDRAL:
+                rows = np.vstack([np.eye(3), -np.eye(3)])
+                G.set("eta_first", rows)
+                h[L.off_eta_row : L.off_eta_row + 6] = r0 / np.sqrt(3.0)
+                first_rows = 6
+            else:
+                G.set("eta_first", _direction(lin.h_ang[1], hw0))
+                h[L.off_eta_row] = r0
+                first_rows = 1
+            if L.n_eta_slack > 1:
+                nxt = np.array([_direction(lin.h_ang[k + 1], lin.h_ang[k]) for k in range(1, N)])
+                norms = np.linalg.norm(lin.h_ang[1:N], axis=1)
+                outside = norms > s.alpha_bar
+                prev = np.array([_direction(lin.h_ang[k], lin.h_ang[k]) for k in range(1, N)]) * outside[:, None]
+                G.set("eta_next", nxt)
+                G.set("eta_prev", -prev)
+                h[L.off_eta_row + first_rows : L.off_eta_row + first_rows + N - 1] = np.where(outside, 0.0, s.alpha_bar)
+        Gin = G.matrix()
+
+        # linear cost
+        q = self._q_const.copy()
+        kk = np.arange(1, N + 1)
+        a3 = np.arange(3)
+        q[L.x(kk[:, None], a3)] = -2.0 * np.asarray(s.w_z1, float) * tick.com_ref[1 : N + 1]
+        P, w_rate0 = self._hessian(con.active)
+        q[L.f(0, np.arange(N_CORNERS)[:, None], a3)] += -2.0 * w_rate0[:, None] * tick.f_prev
+
+        # bounds
+        lb = np.full(L.n, -INF)
+        ub = np.full(L.n, INF)
+        fmax = s.f_max
+        fl = lb[L.off_f : L.off_u].reshape(N, N_CORNERS, 3)
+        fu = ub[L.off_f : L.off_u].reshape(N, N_CORNERS, 3)
+        # inactive corners are decoupled (zero dynamics coefficients, no pyramid):
+        # a wide box keeps them away from any degenerate vertex
+        fl[..., 0:2] = -mu_bar * fmax
+        fu[..., 0:2] = mu_bar * fmax
+        fl[..., 2] = np.where(con.active, s.f_min, -fmax)
+        fu[..., 2] = fmax
+        dl = lb[L.off_d : L.off_sv].reshape(S, 2)
+        du = ub[L.off_d : L.off_sv].reshape(S, 2)
+        dl[:] = np.asarray(s.step_lower, float)
+        du[:] = np.asarray(s.step_upper, float)
+        lb[L.off_sv :] = 0.0
+        return qpsolvers.Problem(P, q, Gin, h, Aeq, b, lb, ub)
+
+    def _lyapunov_linear(self, tick: TickInput, lin: Linearization):
+        """Gradient rows and right-hand side of the linearised Lyapunov decrease at k = 1..N-1."""
+        m = self.mass
+        k1, k2, beta = self.k1, self.k2, self.beta
+        N = self.layout.N
+        c = lin.com[1:N]
+        hl = lin.h_lin[1:N]
+        us = lin.u_s[1:N]
+        z1 = c - tick.com_ref[1:N]
+        z2 = k1 * z1 + hl / m - tick.vel_ref[1:N]
+        g = -np.sum(k1 * z1 * z1, 1) + np.sum(z1 * z2, 1) - np.sum(beta * k2 * z2 * z2, 1) + np.sum(beta * z2 * us, 1) / m
+        dg_dz1 = -2.0 * k1 * z1 + z2
+        dg_dz2 = z1 - 2.0 * beta * k2 * z2 + beta * us / m
+        gc = dg_dz1 + k1 * dg_dz2
+        ghl = dg_dz2 / m
+        gu = beta * z2 / m
+        const = np.sum(gc * c, 1) + np.sum(ghl * hl, 1) + np.sum(gu * us, 1) - g
+        return gc, ghl, gu, const
+
+    # ------------------------------------------------------------------ helpers
+    def unpack(self, z: np.ndarray, x0: np.ndarray) -> QPSolutionView:
+        """Named arrays of a decision vector."""
+        L = self.layout
+        N, S = L.N, L.S
+        states = np.vstack([x0[None, :], z[: 9 * N].reshape(N, 9)])
+        return QPSolutionView(
+            states=states,
+            forces=z[L.off_f : L.off_u].reshape(N, N_CORNERS, 3).copy(),
+            u_s=z[L.off_u : L.off_d].reshape(N, 3).copy(),
+            delta=z[L.off_d : L.off_sv].reshape(S, 2).copy(),
+            slack_lyapunov=z[L.off_sv : L.off_se].copy(),
+            slack_eta=z[L.off_se : L.n].copy(),
+        )
+
+    def pack(self, view: QPSolutionView) -> np.ndarray:
+        """Inverse of `unpack` (used for warm starts and tests)."""
+        L = self.layout
+        z = np.zeros(L.n)
+        z[: 9 * L.N] = view.states[1:].ravel()
+        z[L.off_f : L.off_u] = view.forces.ravel()
+        z[L.off_u : L.off_d] = view.u_s.ravel()
+        z[L.off_d : L.off_sv] = view.delta.ravel()
+        z[L.off_sv : L.off_se] = view.slack_lyapunov
+        z[L.off_se : L.n] = view.slack_eta
+        return z
+
+    def nonlinear_residuals(self, z: np.ndarray, tick: TickInput) -> dict[str, np.ndarray]:
+        """Exact (un-linearised) constraint functions at z.
+
+        ``dynamics`` (9N,) and ``u_s`` (3N,): residuals of the Euler prediction
+        and of the u_s definition (= 0 when satisfied); ``lyapunov`` (n_lyap,)
+        and ``eta`` (N or 1,): values of the constraint functions before
+        slacks (<= 0 when satisfied; eta uses the exact norm).
+        """
+        s = self.settings
+        L = self.layout
+        N = L.N
+        m, dt = self.mass, s.dt
+        view = self.unpack(z, tick.x0)
+        con = tick.contacts
+        act = con.active.astype(float)
+        theta_p = tick.theta_hat if s.predict_with_theta_hat else np.zeros(3)
+        pts = con.points.copy()
+        has_slot = con.slot >= 0
+        if np.any(has_slot):
+            shift = np.einsum("sab,sb->sa", yaw_planar(con.slot_yaw), view.delta)
+            pts[has_slot] += shift[con.slot[has_slot]]
+        X = view.states
+        F = view.forces * act[:, :, None]
+        res = np.zeros((N, 9))
+        for k in range(N):
+            c, hl, hw = X[k, 0:3], X[k, 3:6], X[k, 6:9]
+            torque = np.cross(pts[k] - c, F[k]).sum(0) + np.cross(tick.payload_arm[k], theta_p)
+            nxt = np.concatenate([c + dt * hl / m, hl + dt * (F[k].sum(0) + m * GRAVITY + theta_p), hw + dt * torque])
+            res[k] = X[k + 1] - nxt
+        k1, k2, beta = self.k1, self.k2, self.beta
+        z1 = X[:N, 0:3] - tick.com_ref[:N]
+        z2 = k1 * z1 + X[:N, 3:6] / m - tick.vel_ref[:N]
+        u_t = m * (-(k1 + k2) * z2 + k1 * k1 * z1 - GRAVITY + tick.acc_ref[:N]) - tick.theta_hat
+        us_res = view.u_s - (F.sum(1) - u_t)
+        g = -np.sum(k1 * z1 * z1, 1) + np.sum(z1 * z2, 1) - np.sum(beta * k2 * z2 * z2, 1) + np.sum(beta * z2 * view.u_s, 1) / m
+        hw_norm = np.linalg.norm(X[:, 6:9], axis=1)
+        eta = hw_norm[1:] - np.maximum(hw_norm[:-1], s.alpha_bar)
+        return {
+            "dynamics": res.ravel(),
+            "u_s": us_res.ravel(),
+            "lyapunov": g[: L.n_lyap] if L.n_lyap else g[:0],
+            "eta": eta[: L.n_eta_slack] if L.n_eta_slack else eta[:0],
+            "lyapunov_all": g,
+            "eta_all": eta,
+        }
+
+
+def _direction(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Unit vector along v, else along fallback, else e_x."""
+    for cand in (v, fallback):
+        n = float(np.linalg.norm(cand))
+        if n > 1e-9:
+            return cand / n
+    return np.array([1.0, 0.0, 0.0])

@@ -1,0 +1,746 @@
+"""Footstep and centre-of-mass reference planning for walking.
+
+Frames: everything is expressed in the world frame (z up, ground at z = 0).
+The *heading frame* is the world frame rotated by the robot's yaw about z:
+x forward, y to the left.
+
+`plan_walk` turns a `WalkCommand` (velocities, step timing) and the robot's
+`FeetGeometry` into
+
+- a `ContactPlan`: the footsteps (sole centres, yaws, contact intervals) and
+  the swing-foot trajectories between them, and
+- a `ComReference`: a linear-inverted-pendulum (LIPM) CoM trajectory at
+  constant height, obtained offline from Kajita's ZMP preview control.
+
+Timeline (``T = single_support_s + double_support_s``, ``n = n_steps``)::
+
+    [0, t_i)                      initial stand (double support), t_i = initial_stand_s
+    step k = 1..n:  lift-off      t_i + (k-1) T
+                    touchdown     t_i + (k-1) T + single_support_s
+                    then double support for double_support_s (except after the last step)
+    [last touchdown, duration]    final stand, duration = last touchdown + final_stand_s
+
+All times are computed as exact (rational) sums of the given durations and
+rounded once, so they land on the nominal values without accumulated drift.
+
+Footstep placement: a virtual "body pose" (x, y, yaw) advances at every step
+by ``(forward_speed T, dy_k, yaw_rate T)`` in the heading frame at mid-step
+yaw, and the swing foot lands at that pose offset by ``+-foot_spacing / 2``
+along the pose's lateral axis.  For lateral motion the body's lateral
+increment is taken only on the steps of the foot leading in the direction of
+motion (``dy_k = 2 lateral_speed T``, 0 on the trailing foot's steps): the
+stance then widens and closes back to ``foot_spacing``, it never narrows (the
+feet cannot collide), and the average lateral velocity is still
+``lateral_speed``.  The last step brings the swing foot next to the stance
+foot (side by side, same yaw, ``foot_spacing`` apart).
+
+ZMP reference (piecewise linear in time, continuous):
+
+- initial stand: at the CoM's initial ground projection (feet midpoint plus
+  ``com_offset`` rotated by the start yaw); during the last
+  ``min(double_support_s, initial_stand_s)`` before the first lift-off it
+  moves linearly to the centre of the first stance foot;
+- single support: at the centre of the stance sole;
+- double support between steps: moves linearly from the previous stance
+  foot's centre to the new one (the foot that just landed);
+- final stand: moves linearly, over ``double_support_s`` from the last
+  touchdown, from the last stance foot's centre to the final feet midpoint,
+  then stays there.  With ``n_steps = 0`` it stays at the initial CoM
+  projection (a pure stand: the CoM does not move).
+
+The initial ZMP shift needs time: with ``initial_stand_s`` much shorter than
+about 1 s (a few ``sqrt(com_height / g)``) the CoM cannot reach the first
+stance foot in time and the LIPM ZMP of the reference leaves the sole.
+
+CoM reference: cart-table model per horizontal axis (state c, c_dot, c_ddot,
+jerk input, ZMP output ``c - com_height / g * c_ddot``), infinite-horizon LQ
+tracking with a ``preview_s`` (1.6 s) preview of the ZMP reference
+(Kajita et al., ICRA 2003), gains from ``scipy.linalg.solve_discrete_are``
+with weights ``Q_ZMP = 1`` on the ZMP error and ``R_JERK = 1e-8`` on the jerk;
+the gains beyond the window are lumped on its last sample (exact for a
+reference that stays constant, so the CoM settles exactly on the final
+ZMP).  The reference is padded with its final value; the samples cover
+``[0, duration + preview_s]``.  z is the constant ``com_height``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+from functools import lru_cache
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from acmpc.exceptions import ConfigError
+
+GRAVITY_ACC = 9.81  # [m/s^2] magnitude of gravity (world -z)
+LEFT = 0
+RIGHT = 1
+
+# Limits used by validation.
+MAX_FORWARD_SPEED = 1.0  # [m/s]
+MAX_LATERAL_SPEED = 0.5  # [m/s]
+MAX_YAW_RATE = 1.0  # [rad/s]
+MAX_DT = 0.05  # [s]
+
+# Preview-control defaults (cart-table model, jerk input).
+PREVIEW_S = 1.6  # [s] preview window
+Q_ZMP = 1.0  # weight on the squared ZMP tracking error [1/m^2]
+R_JERK = 1e-8  # weight on the squared CoM jerk [s^6/m^2] (tuned: ZMP error < 4 mm while walking)
+
+
+# --------------------------------------------------------------------------
+# validation helpers
+# --------------------------------------------------------------------------
+
+
+def _real(field: str, value: object) -> float:
+    """``value`` as a finite float, else ConfigError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(field, f"got {value!r}; expected a real number")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ConfigError(field, f"got {value!r}; expected a finite number")
+    return v
+
+
+def _positive(field: str, value: object) -> float:
+    v = _real(field, value)
+    if v <= 0.0:
+        raise ConfigError(field, f"got {value!r}; expected a number > 0")
+    return v
+
+
+def _non_negative(field: str, value: object) -> float:
+    v = _real(field, value)
+    if v < 0.0:
+        raise ConfigError(field, f"got {value!r}; expected a number >= 0")
+    return v
+
+
+def _bounded(field: str, value: object, bound: float, unit: str) -> float:
+    v = _real(field, value)
+    if abs(v) > bound:
+        raise ConfigError(field, f"got {value!r}; expected |value| <= {bound} {unit}")
+    return v
+
+
+def _vec2(field: str, value: object) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(field, f"got {value!r}; expected 2 finite numbers") from None
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise ConfigError(field, f"got {value!r}; expected 2 finite numbers")
+    return arr
+
+
+def _rot(yaw: float) -> np.ndarray:
+    """2-D rotation matrix of angle ``yaw`` [rad] about world z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+# --------------------------------------------------------------------------
+# inputs
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WalkCommand:
+    """A walking command: constant velocities in the heading frame and step timing.
+
+    forward_speed [m/s] along the current heading (|.| <= 1.0), lateral_speed
+    [m/s] (+ = left, |.| <= 0.5), yaw_rate [rad/s] (|.| <= 1.0), n_steps: number
+    of swing steps (0 = stand), single/double support durations [s] (> 0),
+    initial/final stand durations [s] (>= 0), first_foot: "left" | "right".
+    The last step brings the feet side by side.
+    """
+
+    forward_speed: float = 0.2
+    lateral_speed: float = 0.0
+    yaw_rate: float = 0.0
+    n_steps: int = 10
+    single_support_s: float = 0.6
+    double_support_s: float = 0.2
+    initial_stand_s: float = 1.0
+    final_stand_s: float = 2.0
+    first_foot: str = "right"
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ConfigError (field ``walk.<name>``) on an invalid value."""
+        n = self.n_steps
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+            raise ConfigError("walk.n_steps", f"got {n!r}; expected an integer >= 0")
+        if n < 0:
+            raise ConfigError("walk.n_steps", f"got {n!r}; expected an integer >= 0")
+        _bounded("walk.forward_speed", self.forward_speed, MAX_FORWARD_SPEED, "m/s")
+        _bounded("walk.lateral_speed", self.lateral_speed, MAX_LATERAL_SPEED, "m/s")
+        _bounded("walk.yaw_rate", self.yaw_rate, MAX_YAW_RATE, "rad/s")
+        _positive("walk.single_support_s", self.single_support_s)
+        _positive("walk.double_support_s", self.double_support_s)
+        _non_negative("walk.initial_stand_s", self.initial_stand_s)
+        _non_negative("walk.final_stand_s", self.final_stand_s)
+        if self.first_foot not in ("left", "right"):
+            raise ConfigError(
+                "walk.first_foot", f"got {self.first_foot!r}; expected 'left' or 'right'"
+            )
+
+    @property
+    def step_period(self) -> float:
+        """Single + double support duration [s]."""
+        return float(Fraction(self.single_support_s) + Fraction(self.double_support_s))
+
+
+@dataclass(frozen=True)
+class FeetGeometry:
+    """What the planner needs of the robot.
+
+    foot_spacing [m]: lateral distance between the sole centres when standing;
+    sole_half_extents (x, y) [m]: half length / half width of the rectangular
+    sole about its centre (sole frame: x forward); com_height [m]: constant CoM
+    height above the ground (LIPM); com_offset (x, y) [m]: CoM horizontal
+    offset from the feet midpoint at t = 0, heading frame (must lie inside the
+    double-support rectangle).
+    """
+
+    foot_spacing: float
+    sole_half_extents: tuple[float, float]
+    com_height: float
+    com_offset: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ConfigError (field ``feet.<name>``) on an invalid value."""
+        spacing = _positive("feet.foot_spacing", self.foot_spacing)
+        half = _vec2("feet.sole_half_extents", self.sole_half_extents)
+        if np.any(half <= 0.0):
+            raise ConfigError(
+                "feet.sole_half_extents",
+                f"got {self.sole_half_extents!r}; expected two numbers > 0 [m]",
+            )
+        if spacing < 2.0 * half[1]:
+            raise ConfigError(
+                "feet.foot_spacing",
+                f"got {self.foot_spacing!r}; expected >= 2 * sole half width "
+                f"= {2.0 * half[1]!r} m (soles must not overlap)",
+            )
+        _positive("feet.com_height", self.com_height)
+        off = _vec2("feet.com_offset", self.com_offset)
+        if abs(off[0]) >= half[0] or abs(off[1]) >= spacing / 2.0 + half[1]:
+            raise ConfigError(
+                "feet.com_offset",
+                f"got {self.com_offset!r}; expected inside the double-support "
+                f"rectangle |x| < {half[0]!r}, |y| < {spacing / 2.0 + half[1]!r} m",
+            )
+
+
+# --------------------------------------------------------------------------
+# contact plan
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Footstep:
+    """One contact of one foot.
+
+    foot: 0 = left, 1 = right; position (3,) [m]: sole centre, world, z = 0;
+    yaw [rad] about world z; contact on [t_start, t_end) [s] (t_start = 0 for
+    the initial stance, t_end = inf for the last one of each foot); index in
+    ContactPlan.footsteps.
+    """
+
+    foot: int
+    position: np.ndarray
+    yaw: float
+    t_start: float
+    t_end: float
+    index: int
+
+    def corners(self, half_extents: tuple[float, float]) -> np.ndarray:
+        """(4, 2) [m] world xy of the sole rectangle's corners (counter-clockwise)."""
+        hx, hy = half_extents
+        local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+        return self.position[:2] + local @ _rot(self.yaw).T
+
+
+def _min_jerk(s: float) -> tuple[float, float, float]:
+    """Quintic 10s^3 - 15s^4 + 6s^5 and its first two derivatives in s."""
+    s2 = s * s
+    return (
+        s2 * s * (10.0 - 15.0 * s + 6.0 * s2),
+        30.0 * s2 * (1.0 - s) ** 2,
+        60.0 * s * (1.0 - s) * (1.0 - 2.0 * s),
+    )
+
+
+def _bump(s: float) -> tuple[float, float, float]:
+    """64 s^3 (1-s)^3 (peak 1 at s = 1/2, zero value/slope/curvature at 0 and 1) and derivatives."""
+    u = s * (1.0 - s)
+    du = 1.0 - 2.0 * s
+    return (
+        64.0 * u**3,
+        192.0 * u * u * du,
+        192.0 * (2.0 * u * du * du - 2.0 * u * u),
+    )
+
+
+class ContactPlan:
+    """The footsteps of a walk and the swing trajectories between them.
+
+    footsteps: all footsteps (including the two initial stance footsteps,
+    t_start = 0) sorted by t_start then foot; duration [s]: end of the final
+    stand.
+    """
+
+    def __init__(self, footsteps: tuple[Footstep, ...], duration: float):
+        self.footsteps: tuple[Footstep, ...] = tuple(footsteps)
+        self.duration: float = float(duration)
+        self._per_foot: tuple[list[Footstep], list[Footstep]] = (
+            [f for f in self.footsteps if f.foot == LEFT],
+            [f for f in self.footsteps if f.foot == RIGHT],
+        )
+        self._starts = tuple([f.t_start for f in fs] for fs in self._per_foot)
+
+    @staticmethod
+    def _check_foot(foot: int) -> int:
+        if isinstance(foot, bool) or foot not in (LEFT, RIGHT):
+            raise ConfigError("foot", f"got {foot!r}; expected 0 (left) or 1 (right)")
+        return int(foot)
+
+    def footsteps_of(self, foot: int) -> list[Footstep]:
+        """The footsteps of ``foot`` (0 = left, 1 = right) in time order."""
+        return list(self._per_foot[self._check_foot(foot)])
+
+    def _last_started(self, foot: int, t: float) -> int:
+        """Index (in the foot's list) of the last footstep with t_start <= t (0 before t = 0)."""
+        return max(bisect.bisect_right(self._starts[foot], t) - 1, 0)
+
+    def contact(self, foot: int, t: float) -> Footstep | None:
+        """Footstep of ``foot`` in contact at time t [s] (None while it swings).
+
+        Before t = 0 the initial stance is returned.
+        """
+        foot = self._check_foot(foot)
+        fs = self._per_foot[foot][self._last_started(foot, t)]
+        if t < fs.t_end or t < 0.0:
+            return fs
+        return None
+
+    def stance(self, t: float) -> tuple[Footstep | None, Footstep | None]:
+        """(left, right): the footstep in contact at time t [s], None while that foot swings.
+
+        Contact holds on [t_start, t_end).
+        """
+        return self.contact(LEFT, t), self.contact(RIGHT, t)
+
+    def next_footstep(self, foot: int, t: float) -> Footstep | None:
+        """First footstep of ``foot`` with t_start > t [s] (None if there is none)."""
+        foot = self._check_foot(foot)
+        i = bisect.bisect_right(self._starts[foot], t)
+        fs = self._per_foot[foot]
+        return fs[i] if i < len(fs) else None
+
+    def footsteps_between(self, t0: float, t1: float) -> list[Footstep]:
+        """Footsteps whose t_start lies in (t0, t1] [s], in index order."""
+        return [f for f in self.footsteps if t0 < f.t_start <= t1]
+
+    def swing_trajectory(
+        self, foot: int, t: float, height: float = 0.05
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+        """Sole-centre (position (3,) [m], velocity (3,) [m/s], acceleration (3,) [m/s^2], yaw [rad]), world.
+
+        Valid while ``foot`` swings at time t [s], from its lift-off footstep to
+        the next one: minimum-jerk (quintic) in x, y and yaw with zero end
+        velocities and accelerations; z = height * 64 s^3 (1-s)^3 with s the
+        swing phase in [0, 1] (peak ``height`` [m] mid-swing, zero velocity and
+        acceleration at both ends).  None if the foot is in contact at t.
+        """
+        foot = self._check_foot(foot)
+        fs = self._per_foot[foot]
+        i = self._last_started(foot, t)
+        prev = fs[i]
+        if t < prev.t_end or t < 0.0 or i + 1 >= len(fs):
+            return None
+        nxt = fs[i + 1]
+        span = nxt.t_start - prev.t_end  # [s] swing duration
+        s = min(max((t - prev.t_end) / span, 0.0), 1.0)
+        m, dm, ddm = _min_jerk(s)
+        b, db, ddb = _bump(s)
+        dxy = nxt.position[:2] - prev.position[:2]
+        pos = np.empty(3)
+        vel = np.empty(3)
+        acc = np.empty(3)
+        pos[:2] = prev.position[:2] + m * dxy
+        vel[:2] = dm / span * dxy
+        acc[:2] = ddm / span**2 * dxy
+        pos[2] = height * b
+        vel[2] = height * db / span
+        acc[2] = height * ddb / span**2
+        yaw = prev.yaw + m * (nxt.yaw - prev.yaw)
+        return pos, vel, acc, yaw
+
+    def foot_yaw(self, foot: int, t: np.ndarray | float) -> np.ndarray | float:
+        """Yaw [rad] of ``foot`` at times t [s]: stance yaw, or the minimum-jerk swing yaw."""
+        foot = self._check_foot(foot)
+        fs = self._per_foot[foot]
+        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        starts = np.asarray(self._starts[foot])
+        yaws = np.array([f.yaw for f in fs])
+        ends = np.array([f.t_end for f in fs])
+        i = np.clip(np.searchsorted(starts, tt, side="right") - 1, 0, len(fs) - 1)
+        out = yaws[i].copy()
+        swing = (tt >= ends[i]) & (i + 1 < len(fs))
+        if np.any(swing):
+            j = i[swing]
+            span = starts[j + 1] - ends[j]
+            s = np.clip((tt[swing] - ends[j]) / span, 0.0, 1.0)
+            m = s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
+            out[swing] = yaws[j] + m * (yaws[j + 1] - yaws[j])
+        return out if np.ndim(t) else float(out[0])
+
+
+# --------------------------------------------------------------------------
+# CoM reference
+# --------------------------------------------------------------------------
+
+
+class ComReference:
+    """LIPM CoM reference sampled every ``dt`` [s] (world frame, constant height).
+
+    times (K,) [s]; position, velocity, acceleration (K, 3) [m, m/s, m/s^2];
+    the planned ZMP reference is the piecewise-linear curve through
+    (zmp_knot_times [s], zmp_knots (., 2) [m]).
+    """
+
+    def __init__(
+        self,
+        times: np.ndarray,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        acceleration: np.ndarray,
+        zmp_knot_times: np.ndarray,
+        zmp_knots: np.ndarray,
+        com_height: float,
+        plan: ContactPlan,
+    ):
+        self.times = np.asarray(times, dtype=float)
+        self.position = np.asarray(position, dtype=float)
+        self.velocity = np.asarray(velocity, dtype=float)
+        self.acceleration = np.asarray(acceleration, dtype=float)
+        self.zmp_knot_times = np.asarray(zmp_knot_times, dtype=float)
+        self.zmp_knots = np.asarray(zmp_knots, dtype=float)
+        self.com_height = float(com_height)
+        self._plan = plan
+        for a in (self.times, self.position, self.velocity, self.acceleration):
+            a.setflags(write=False)
+
+    @property
+    def dt(self) -> float:
+        """Sampling period [s]."""
+        return float(self.times[1] - self.times[0]) if len(self.times) > 1 else 0.0
+
+    @property
+    def t_end(self) -> float:
+        """Time of the last sample [s] (>= plan duration)."""
+        return float(self.times[-1])
+
+    def sample(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CoM position [m], velocity [m/s], acceleration [m/s^2] at times t [s], world.
+
+        Shapes (n, 3) for an array t, (3,) for a scalar.  Linear interpolation
+        between samples; before 0 the first sample is held, after the last
+        sample its position is held with zero velocity and acceleration.
+        """
+        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        ts = self.times
+        if len(ts) == 1:
+            idx = np.zeros(tt.shape, dtype=int)
+            w = np.zeros(tt.shape)
+        else:
+            u = np.clip((tt - ts[0]) / (ts[1] - ts[0]), 0.0, len(ts) - 1.0)
+            idx = np.minimum(np.floor(u).astype(int), len(ts) - 2)
+            w = u - idx
+        j = np.minimum(idx + 1, len(ts) - 1)
+        w = w[:, None]
+        pos = (1.0 - w) * self.position[idx] + w * self.position[j]
+        vel = (1.0 - w) * self.velocity[idx] + w * self.velocity[j]
+        acc = (1.0 - w) * self.acceleration[idx] + w * self.acceleration[j]
+        after = tt > ts[-1]
+        vel[after] = 0.0
+        acc[after] = 0.0
+        if np.ndim(t) == 0:
+            return pos[0], vel[0], acc[0]
+        return pos, vel, acc
+
+    def zmp(self, t: np.ndarray | float) -> np.ndarray:
+        """Planned ZMP/CoP reference [m] (world xy) at times t [s]: (n, 2) or (2,)."""
+        tt = np.asarray(t, dtype=float)
+        out = np.stack(
+            [np.interp(tt, self.zmp_knot_times, self.zmp_knots[:, k]) for k in (0, 1)],
+            axis=-1,
+        )
+        return out
+
+    def lipm_zmp(self, t: np.ndarray | float) -> np.ndarray:
+        """ZMP of the CoM reference itself, c_xy - c_ddot_xy * com_height / g [m]: (n, 2) or (2,)."""
+        c, _, a = self.sample(t)
+        return c[..., :2] - a[..., :2] * self.com_height / GRAVITY_ACC
+
+    def heading(self, t: np.ndarray | float) -> np.ndarray:
+        """Planned base yaw [rad] at times t [s]: mean of the two feet's yaws.
+
+        A swinging foot's yaw follows its minimum-jerk swing yaw, so the
+        heading is smooth; yaws are not wrapped.
+        """
+        yl = self._plan.foot_yaw(LEFT, t)
+        yr = self._plan.foot_yaw(RIGHT, t)
+        return 0.5 * (np.asarray(yl) + np.asarray(yr))
+
+
+# --------------------------------------------------------------------------
+# preview control
+# --------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=32)
+def _preview_gains(
+    dt: float, com_height: float, n_preview: int, q: float, r: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Cart-table model (A, B, C) and preview-control gains (K, f).
+
+    State x = (c, c_dot, c_ddot) along one axis, input the jerk [m/s^3],
+    output the ZMP p = c - com_height / g c_ddot.  Minimises
+    sum q (p_k - p_ref_k)^2 + r u_k^2; the optimal law is
+    u_k = -K x_k + sum_{i=1..N} f_i p_ref_{k+i} (Kajita et al., 2003; the
+    feedforward form of Kajita's "Introduction to Humanoid Robotics", ch. 4).
+    """
+    A = np.array([[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    B = np.array([[dt**3 / 6.0], [dt * dt / 2.0], [dt]])
+    C = np.array([[1.0, 0.0, -com_height / GRAVITY_ACC]])
+    P = solve_discrete_are(A, B, q * C.T @ C, np.array([[r]]))
+    denom = float(r + (B.T @ P @ B)[0, 0])
+    K = (B.T @ P @ A) / denom  # (1, 3)
+    Acl_T = (A - B @ K).T
+    f = np.empty(n_preview)
+    X = q * C.T  # (3, 1): ((A - B K)^T)^(i-1) C^T q
+    for i in range(n_preview):
+        f[i] = (B.T @ X)[0, 0] / denom
+        X = Acl_T @ X
+    # Tail: the gains beyond the window, applied to the last previewed value
+    # (the optimal law for a reference that stays constant after the window).
+    # Without it the truncated sum of f misses K[0] by ~1 % and the CoM would
+    # settle off the final ZMP.
+    tail = (B.T @ np.linalg.solve(np.eye(3) - Acl_T, X))[0, 0] / denom
+    f[-1] += tail
+    for a in (A, B, C, K, f):
+        a.setflags(write=False)
+    return A, B, C, K, f
+
+
+def _preview_control(
+    zmp_ref: np.ndarray,
+    x0: np.ndarray,
+    n_samples: int,
+    dt: float,
+    com_height: float,
+    preview_s: float,
+    q: float,
+    r: float,
+) -> np.ndarray:
+    """Run the preview controller offline on both axes.
+
+    zmp_ref (n_samples + N, 2) [m] padded reference; x0 (3, 2) initial
+    (c, c_dot, c_ddot) per axis.  Returns the states, shape (n_samples, 3, 2).
+    """
+    n_prev = int(math.ceil(preview_s / dt - 1e-9))
+    A, B, _, K, f = _preview_gains(dt, com_height, n_prev, q, r)
+    # feed-forward term for each k: sum_i f_i p_ref[k + i], i = 1..N
+    windows = np.lib.stride_tricks.sliding_window_view(zmp_ref[1:], n_prev, axis=0)
+    ff = windows[:n_samples] @ f  # (n_samples, 2)
+    Acl = A - B @ K
+    states = np.empty((n_samples, 3, 2))
+    x = np.array(x0, dtype=float)
+    b = B[:, 0]
+    for k in range(n_samples):
+        states[k] = x
+        x = Acl @ x + np.outer(b, ff[k])
+    return states
+
+
+# --------------------------------------------------------------------------
+# plan_walk
+# --------------------------------------------------------------------------
+
+
+def plan_walk(
+    cmd: WalkCommand,
+    feet: FeetGeometry,
+    start_xy: tuple[float, float] | np.ndarray = (0.0, 0.0),
+    start_yaw: float = 0.0,
+    dt: float = 0.005,
+    preview_s: float = PREVIEW_S,
+) -> tuple[ContactPlan, ComReference]:
+    """Footsteps and LIPM CoM reference for ``cmd``.
+
+    start_xy [m]: world xy of the initial feet midpoint; start_yaw [rad]:
+    initial heading (the left foot at +foot_spacing/2 on its left); dt [s]:
+    CoM sampling period (0 < dt <= min(0.05, double_support_s)); preview_s
+    [s]: preview window (>= 1.6).  See the module docstring for the footstep
+    and ZMP-reference schemes.  The CoM samples cover [0, duration +
+    preview_s] so that the CoM has settled at the last sample.
+    """
+    if not isinstance(cmd, WalkCommand):
+        raise ConfigError("walk", f"got {type(cmd).__name__}; expected a WalkCommand")
+    if not isinstance(feet, FeetGeometry):
+        raise ConfigError("feet", f"got {type(feet).__name__}; expected a FeetGeometry")
+    cmd.validate()
+    feet.validate()
+    start = _vec2("plan.start_xy", start_xy)
+    yaw0 = _real("plan.start_yaw", start_yaw)
+    dt = _positive("plan.dt", dt)
+    dt_max = min(MAX_DT, float(cmd.double_support_s))
+    if dt > dt_max:
+        raise ConfigError("plan.dt", f"got {dt!r}; expected 0 < dt <= {dt_max!r} s")
+    preview_s = _real("plan.preview_s", preview_s)
+    if preview_s < PREVIEW_S:
+        raise ConfigError("plan.preview_s", f"got {preview_s!r}; expected >= {PREVIEW_S} s")
+
+    footsteps, duration, zmp_t, zmp_xy = _footsteps_and_zmp(cmd, feet, start, yaw0)
+    plan = ContactPlan(footsteps, duration)
+
+    # ---- CoM by preview control ------------------------------------------
+    t_last = duration + preview_s
+    n_samples = int(math.ceil(t_last / dt - 1e-9)) + 1
+    times = np.arange(n_samples) * dt
+    n_prev = int(math.ceil(preview_s / dt - 1e-9))
+    t_ref = np.arange(n_samples + n_prev) * dt  # padded: np.interp holds the last knot
+    ref = np.stack([np.interp(t_ref, zmp_t, zmp_xy[:, k]) for k in (0, 1)], axis=-1)
+    c0 = start + _rot(yaw0) @ np.asarray(feet.com_offset, dtype=float)
+    # Work relative to c0 (exactly at rest for a pure stand, better conditioned).
+    states = _preview_control(
+        ref - c0, np.zeros((3, 2)), n_samples, dt, float(feet.com_height), preview_s,
+        Q_ZMP, R_JERK,
+    )
+    states[:, 0, :] += c0
+    pos = np.empty((n_samples, 3))
+    vel = np.zeros((n_samples, 3))
+    acc = np.zeros((n_samples, 3))
+    pos[:, :2] = states[:, 0, :]
+    pos[:, 2] = feet.com_height
+    vel[:, :2] = states[:, 1, :]
+    acc[:, :2] = states[:, 2, :]
+    com = ComReference(times, pos, vel, acc, zmp_t, zmp_xy, feet.com_height, plan)
+    return plan, com
+
+
+def _footsteps_and_zmp(
+    cmd: WalkCommand, feet: FeetGeometry, start: np.ndarray, yaw0: float
+) -> tuple[tuple[Footstep, ...], float, np.ndarray, np.ndarray]:
+    """Footsteps, duration [s] and the ZMP reference knots (times [s], xy [m])."""
+    n = int(cmd.n_steps)
+    ss = Fraction(cmd.single_support_s)
+    ds = Fraction(cmd.double_support_s)
+    t_init = Fraction(cmd.initial_stand_s)
+    period = ss + ds
+    half = feet.foot_spacing / 2.0
+    side = (half, -half)  # lateral offset of the left / right sole in the body frame
+
+    # ---- footstep poses ----------------------------------------------------
+    Tf = float(period)
+    body = start.copy()
+    body_yaw = yaw0
+    # (foot, xy, yaw, t_start) of each placed footstep, initial stance first
+    placed: list[tuple[int, np.ndarray, float, Fraction]] = [
+        (LEFT, start + _rot(yaw0) @ np.array([0.0, half]), yaw0, Fraction(0)),
+        (RIGHT, start + _rot(yaw0) @ np.array([0.0, -half]), yaw0, Fraction(0)),
+    ]
+    lift_offs: list[Fraction] = []
+    swing = LEFT if cmd.first_foot == "left" else RIGHT
+    leading = LEFT if cmd.lateral_speed > 0 else RIGHT
+    for k in range(1, n + 1):
+        t_lift = t_init + (k - 1) * period
+        lift_offs.append(t_lift)
+        t_touch = t_lift + ss
+        if k < n:
+            dyaw = cmd.yaw_rate * Tf
+            dy = 2.0 * cmd.lateral_speed * Tf if swing == leading else 0.0
+            step = np.array([cmd.forward_speed * Tf, dy])
+            body = body + _rot(body_yaw + 0.5 * dyaw) @ step
+            body_yaw = body_yaw + dyaw
+            xy = body + _rot(body_yaw) @ np.array([0.0, side[swing]])
+            yaw = body_yaw
+        else:  # last step: next to the stance foot, side by side
+            stance = next(p for p in reversed(placed) if p[0] != swing)
+            yaw = stance[2]
+            xy = stance[1] + _rot(yaw) @ np.array([0.0, side[swing] - side[1 - swing]])
+        placed.append((swing, xy, yaw, t_touch))
+        swing = 1 - swing
+
+    if n > 0:
+        t_last_touch = t_init + (n - 1) * period + ss
+        duration = t_last_touch + Fraction(cmd.final_stand_s)
+    else:
+        t_last_touch = None
+        duration = t_init + Fraction(cmd.final_stand_s)
+
+    # lift-off of each placed footstep: the lift-off of the next one of that foot
+    ends: list[Fraction | None] = [None] * len(placed)
+    last_of_foot = {LEFT: 0, RIGHT: 1}
+    lift_iter = iter(lift_offs)
+    for j in range(2, len(placed)):
+        foot = placed[j][0]
+        ends[last_of_foot[foot]] = next(lift_iter)
+        last_of_foot[foot] = j
+    footsteps = tuple(
+        Footstep(
+            foot=f,
+            position=_frozen3(xy),
+            yaw=float(yaw),
+            t_start=float(ts),
+            t_end=math.inf if ends[j] is None else float(ends[j]),
+            index=j,
+        )
+        for j, (f, xy, yaw, ts) in enumerate(placed)
+    )
+
+    # ---- ZMP reference knots -------------------------------------------------
+    c0 = start + _rot(yaw0) @ np.asarray(feet.com_offset, dtype=float)
+    knots: list[tuple[Fraction, np.ndarray]] = [(Fraction(0), c0)]
+    if n > 0:
+        # stance foot during step k = the foot not swinging; its current footstep
+        first_swing = placed[2][0]
+        stance_fs = placed[1 - first_swing]  # initial stance footstep of the other foot
+        shift = min(ds, t_init)
+        if t_init - shift > 0:
+            knots.append((t_init - shift, c0))
+        if t_init > 0:
+            knots.append((t_init, stance_fs[1]))
+        else:
+            knots[0] = (Fraction(0), stance_fs[1])
+        for k in range(1, n + 1):
+            landed = placed[k + 1]
+            t_touch = landed[3]
+            knots.append((t_touch, stance_fs[1]))  # end of single support
+            if k < n:
+                knots.append((t_touch + ds, landed[1]))  # end of double support
+                stance_fs = landed
+        mid = 0.5 * (footsteps[-1].position[:2] + footsteps[-2].position[:2])
+        knots.append((t_last_touch + ds, mid))
+    zmp_t = np.array([float(t) for t, _ in knots])
+    zmp_xy = np.array([xy for _, xy in knots], dtype=float)
+    return footsteps, float(duration), zmp_t, zmp_xy
+
+
+def _frozen3(xy: np.ndarray) -> np.ndarray:
+    p = np.array([xy[0], xy[1], 0.0])
+    p.setflags(write=False)
+    return p

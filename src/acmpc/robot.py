@@ -1,0 +1,426 @@
+"""Robot parameters read from the URDF/SRDF through Pinocchio.
+
+A `RobotSpec` (what a config gives) names the model files, the reference
+configuration and the sole/hand frames; `load_robot` turns it into the
+`RobotParams` the controller needs (mass, CoM height, sole corners, centroidal
+inertia, ...).  Conventions: SI units, world frame z up, gravity -9.81 z;
+Pinocchio configuration order with a free-flyer root
+``q = (base xyz [m], base quaternion xyzw, joints [rad])``.
+
+Model files come from the ``example-robot-data`` package (cmeel layout:
+``<site-packages>/cmeel.prefix/share/example-robot-data/robots``).  This
+module does not import pybullet.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import os
+import sysconfig
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from acmpc.exceptions import ConfigError
+
+__all__ = [
+    "RobotSpec",
+    "SoleGeometry",
+    "RobotParams",
+    "robot_preset",
+    "robot_names",
+    "robots_dir",
+    "resolve_robot_path",
+    "load_pinocchio_model",
+    "load_robot",
+    "centroidal_state",
+]
+
+_ERD = "example-robot-data"
+_FLAT_TOL = 1e-3  # [m] max height of a sole corner above/below z = 0 at q_ref
+
+
+# ---------------------------------------------------------------------------
+# Specs and presets
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """What a config gives about the robot (immutable).
+
+    urdf / srdf: paths relative to example-robot-data's ``robots/`` dir, or absolute.
+    reference_configuration: SRDF name (e.g. ``half_sitting``); None = neutral config.
+    joint_overrides: ((joint name, angle [rad]), ...) applied after the reference.
+    sole_offset: [m] sole frame -> sole plane centre, in the sole frame.
+    sole_half_extents: (half length x, half width y) [m]; None = from the URDF
+      collision geometry of the sole's body (box bottom face, or the bounding
+      rectangle of the spheres' lowest points), about the sole centre.
+    hand_frames: (left, right) hand/gripper frame names.
+    """
+
+    name: str
+    urdf: str
+    srdf: str | None
+    reference_configuration: str | None
+    joint_overrides: tuple[tuple[str, float], ...]
+    left_sole_frame: str
+    right_sole_frame: str
+    sole_offset: tuple[float, float, float]
+    sole_half_extents: tuple[float, float] | None
+    hand_frames: tuple[str, str]
+
+
+_PRESETS: dict[str, RobotSpec] = {
+    "talos": RobotSpec(
+        name="talos",
+        urdf="talos_data/robots/talos_reduced_box.urdf",
+        srdf="talos_data/srdf/talos.srdf",
+        reference_configuration="half_sitting",
+        # half_sitting has both ankles rolled by -0.0017 rad (corners +-0.1 mm
+        # off the ground); zeroing the ankle roll makes the soles exactly flat
+        joint_overrides=(("leg_left_6_joint", 0.0), ("leg_right_6_joint", 0.0)),
+        left_sole_frame="left_sole_link",
+        right_sole_frame="right_sole_link",
+        sole_offset=(0.0, 0.0, 0.0),
+        sole_half_extents=None,  # box 0.21 x 0.13 -> (0.105, 0.065)
+        hand_frames=("gripper_left_base_link", "gripper_right_base_link"),
+    ),
+    "g1": RobotSpec(
+        name="g1",
+        urdf="g1_description/urdf/g1_29dof_rev_1_0.urdf",
+        srdf=None,
+        reference_configuration=None,
+        # knee bend with the feet kept flat (hip + knee + ankle pitch = 0)
+        joint_overrides=(
+            ("left_hip_pitch_joint", -0.20),
+            ("left_knee_joint", 0.42),
+            ("left_ankle_pitch_joint", -0.22),
+            ("right_hip_pitch_joint", -0.20),
+            ("right_knee_joint", 0.42),
+            ("right_ankle_pitch_joint", -0.22),
+            ("left_shoulder_roll_joint", 0.15),
+            ("right_shoulder_roll_joint", -0.15),
+        ),
+        left_sole_frame="left_ankle_roll_link",
+        right_sole_frame="right_ankle_roll_link",
+        # 4 contact spheres r = 5 mm centred at x in {-0.05, 0.12}, z = -0.03:
+        # lowest points x -0.05..0.12 (centre 0.035), z = -0.035
+        sole_offset=(0.035, 0.0, -0.035),
+        sole_half_extents=None,  # -> (0.085, 0.03)
+        hand_frames=("left_rubber_hand", "right_rubber_hand"),
+    ),
+}
+
+
+def robot_names() -> tuple[str, ...]:
+    """Names accepted by `robot_preset`."""
+    return tuple(_PRESETS)
+
+
+def robot_preset(name: str) -> RobotSpec:
+    """The built-in `RobotSpec` called ``name`` ("talos", "g1")."""
+    try:
+        return _PRESETS[name]
+    except (KeyError, TypeError):
+        raise ConfigError(
+            "robot.name", f"unknown robot {name!r}; allowed: {', '.join(_PRESETS)}"
+        ) from None
+
+
+# ---------------------------------------------------------------------------
+# Files
+# ---------------------------------------------------------------------------
+
+
+def _share_dir() -> Path:
+    """``.../share`` holding ``example-robot-data`` (the URDF ``package://`` root)."""
+    candidates: list[Path] = []
+    try:
+        dist = importlib.metadata.distribution(_ERD)
+        candidates.append(Path(str(dist.locate_file("cmeel.prefix/share"))))
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    for key in ("purelib", "platlib"):
+        candidates.append(Path(sysconfig.get_paths()[key]) / "cmeel.prefix" / "share")
+    for env in ("CMAKE_PREFIX_PATH", "AMENT_PREFIX_PATH"):
+        for prefix in os.environ.get(env, "").split(os.pathsep):
+            if prefix:
+                candidates.append(Path(prefix) / "share")
+    for cand in candidates:
+        if (cand / _ERD / "robots").is_dir():
+            return cand
+    raise ConfigError(
+        "robot.urdf",
+        "cannot find example-robot-data (looked in: "
+        + ", ".join(str(c) for c in candidates)
+        + "); install the example-robot-data package",
+    )
+
+
+def robots_dir() -> Path:
+    """example-robot-data's ``robots/`` directory."""
+    return _share_dir() / _ERD / "robots"
+
+
+def resolve_robot_path(path: str, field: str = "robot.urdf") -> str:
+    """Absolute path of ``path`` (absolute, or relative to `robots_dir`); must exist."""
+    p = Path(path)
+    if not p.is_absolute():
+        p = robots_dir() / p
+    if not p.is_file():
+        raise ConfigError(field, f"file not found: {str(p)!r} (from {path!r})")
+    return str(p)
+
+
+def load_pinocchio_model(spec: RobotSpec) -> pin.Model:
+    """Pinocchio model of ``spec.urdf`` with a free-flyer root joint (no caching)."""
+    return pin.buildModelFromUrdf(resolve_robot_path(spec.urdf), pin.JointModelFreeFlyer())
+
+
+def _load_collision_model(spec: RobotSpec, model: pin.Model) -> pin.GeometryModel:
+    return pin.buildGeomFromUrdf(
+        model, resolve_robot_path(spec.urdf), pin.COLLISION, package_dirs=[str(_share_dir())]
+    )
+
+
+# ---------------------------------------------------------------------------
+# Results
+# ---------------------------------------------------------------------------
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class SoleGeometry:
+    """One foot's rectangular sole.
+
+    corners: (4, 3) [m] corner offsets r_j in the sole frame, including
+      ``sole_offset``; order (+x,+y), (+x,-y), (-x,-y), (-x,+y).
+    half_extents: (half length x, half width y) [m].
+    """
+
+    frame: str
+    corners: np.ndarray
+    half_extents: tuple[float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class RobotParams:
+    """Robot parameters at the reference configuration (feet flat on z = 0).
+
+    mass [kg]; com_height [m] above the sole plane; com_offset (2,) [m] CoM
+    minus the midpoint of the sole centres, heading frame; foot_spacing [m]
+    lateral distance between the sole centres; inertia (3,3) [kg m^2]
+    centroidal composite inertia about the CoM, world axes; hands_offset (3,)
+    [m] hands midpoint minus CoM, heading frame; q_ref Pinocchio
+    configuration with the sole plane at z = 0.  The heading frame is the
+    world frame yawed by the mean yaw of the soles.
+    """
+
+    name: str
+    mass: float
+    com_height: float
+    com_offset: np.ndarray
+    foot_spacing: float
+    inertia: np.ndarray
+    left: SoleGeometry
+    right: SoleGeometry
+    hands_offset: np.ndarray
+    q_ref: np.ndarray
+    spec: RobotSpec
+
+
+# ---------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------
+
+
+def _frame_id(model: pin.Model, name: str, field: str) -> int:
+    if not model.existFrame(name):
+        raise ConfigError(field, f"frame {name!r} not in the model")
+    return model.getFrameId(name)
+
+
+def _reference_q(spec: RobotSpec, model: pin.Model) -> np.ndarray:
+    """Reference configuration (before the base height is fixed)."""
+    q = pin.neutral(model)
+    if spec.reference_configuration is not None:
+        if spec.srdf is None:
+            raise ConfigError(
+                "robot.reference_configuration",
+                f"{spec.reference_configuration!r} given but robot.srdf is None",
+            )
+        pin.loadReferenceConfigurations(model, resolve_robot_path(spec.srdf, "robot.srdf"), False)
+        names = [entry.key() for entry in model.referenceConfigurations]
+        if spec.reference_configuration not in names:
+            raise ConfigError(
+                "robot.reference_configuration",
+                f"{spec.reference_configuration!r} not in the SRDF; allowed: {', '.join(names)}",
+            )
+        q = np.array(model.referenceConfigurations[spec.reference_configuration], dtype=float)
+    for joint, angle in spec.joint_overrides:
+        if not model.existJointName(joint):
+            raise ConfigError("robot.joint_overrides", f"joint {joint!r} not in the model")
+        jid = model.getJointId(joint)
+        if model.joints[jid].nq != 1:
+            raise ConfigError("robot.joint_overrides", f"joint {joint!r} is not a 1-DoF joint")
+        i = model.joints[jid].idx_q
+        lo, hi = model.lowerPositionLimit[i], model.upperPositionLimit[i]
+        if not lo <= angle <= hi:
+            raise ConfigError(
+                "robot.joint_overrides",
+                f"{joint} = {angle} rad outside its limits [{lo}, {hi}]",
+            )
+        q[i] = float(angle)
+    return q
+
+
+def _footprint_from_collision(
+    spec: RobotSpec, model: pin.Model, geom: pin.GeometryModel, frame_id: int, field: str
+) -> tuple[float, float]:
+    """Half extents of the sole rectangle from the collision boxes/spheres of the sole's body.
+
+    Points are expressed in the sole frame; the rectangle is the bounding
+    rectangle of the lowest points (box bottom face corners, sphere bottoms),
+    and must be centred on ``sole_offset`` (x, y) to within 1 mm.
+    """
+    frame = model.frames[frame_id]
+    pts: list[np.ndarray] = []
+    for go in geom.geometryObjects:
+        if go.parentJoint != frame.parentJoint:
+            continue
+        M = frame.placement.actInv(go.placement)  # geometry in the sole frame
+        g = go.geometry
+        kind = type(g).__name__
+        if kind == "Box":
+            h = np.asarray(g.halfSide, dtype=float)
+            local = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
+            world = (M.rotation @ local.T).T + M.translation
+            zmin = world[:, 2].min()
+            pts.extend(world[world[:, 2] < zmin + 1e-9])
+        elif kind == "Sphere":
+            pts.append(M.translation - np.array([0.0, 0.0, float(g.radius)]))
+    if not pts:
+        raise ConfigError(
+            field,
+            f"no box/sphere collision geometry on the body of frame {frame.name!r}; "
+            "give robot.sole_half_extents",
+        )
+    p = np.array(pts)
+    lo, hi = p[:, :2].min(axis=0), p[:, :2].max(axis=0)
+    centre = 0.5 * (lo + hi)
+    off = np.asarray(spec.sole_offset[:2], dtype=float)
+    if np.any(np.abs(centre - off) > 1e-3):
+        raise ConfigError(
+            "robot.sole_offset",
+            f"collision footprint of {frame.name!r} is centred at {centre.tolist()} (sole frame), "
+            f"sole_offset gives {off.tolist()}",
+        )
+    half = np.round(np.minimum(hi - off, off - lo), 12)
+    return float(half[0]), float(half[1])
+
+
+def _corners(offset: np.ndarray, half: tuple[float, float]) -> np.ndarray:
+    ax, ay = half
+    signs = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
+    c = np.zeros((4, 3))
+    c[:, 0] = signs[:, 0] * ax
+    c[:, 1] = signs[:, 1] * ay
+    return c + offset
+
+
+def _yaw_matrix(yaw: float) -> np.ndarray:
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    return np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+
+
+def load_robot(spec: RobotSpec) -> RobotParams:
+    """Read `RobotParams` of ``spec`` from its URDF/SRDF (reference config, feet on z = 0)."""
+    model = load_pinocchio_model(spec)
+    data = model.createData()
+    fid = {
+        "left": _frame_id(model, spec.left_sole_frame, "robot.left_sole_frame"),
+        "right": _frame_id(model, spec.right_sole_frame, "robot.right_sole_frame"),
+    }
+    hand_ids = [_frame_id(model, h, "robot.hand_frames") for h in spec.hand_frames]
+    offset = np.asarray(spec.sole_offset, dtype=float)
+    if offset.shape != (3,):
+        raise ConfigError("robot.sole_offset", f"expected 3 numbers, got {spec.sole_offset!r}")
+
+    # sole rectangles
+    soles: dict[str, SoleGeometry] = {}
+    geom = None
+    for side, f in fid.items():
+        if spec.sole_half_extents is None:
+            if geom is None:
+                geom = _load_collision_model(spec, model)
+            half = _footprint_from_collision(spec, model, geom, f, "robot.sole_half_extents")
+        else:
+            half = tuple(float(h) for h in spec.sole_half_extents)
+            if len(half) != 2 or min(half) <= 0.0:
+                raise ConfigError(
+                    "robot.sole_half_extents", f"expected 2 positive numbers, got {spec.sole_half_extents!r}"
+                )
+        soles[side] = SoleGeometry(model.frames[f].name, _frozen(_corners(offset, half)), half)  # type: ignore[arg-type]
+
+    # reference configuration, base height so that the sole plane is z = 0
+    q = _reference_q(spec, model)
+    pin.framesForwardKinematics(model, data, q)
+    centres = np.array([data.oMf[f].act(offset) for f in fid.values()])
+    q[2] -= centres[:, 2].mean()
+    pin.framesForwardKinematics(model, data, q)
+    for side, f in fid.items():
+        M = data.oMf[f]
+        zc = np.array([M.act(r)[2] for r in soles[side].corners])
+        if np.abs(zc).max() > _FLAT_TOL:
+            raise ConfigError(
+                "robot.reference_configuration",
+                f"{side} sole is not flat on z = 0 at the reference configuration: corner heights {zc.tolist()} m",
+            )
+    centres = np.array([data.oMf[f].act(offset) for f in fid.values()])
+    mid = centres.mean(axis=0)
+
+    # heading frame: mean sole yaw
+    xaxes = sum(data.oMf[f].rotation[:, 0] for f in fid.values())
+    R_h = _yaw_matrix(float(np.arctan2(xaxes[1], xaxes[0])))
+
+    mass = float(pin.computeTotalMass(model))
+    com = np.array(pin.centerOfMass(model, data, q), dtype=float)
+    pin.ccrba(model, data, q, np.zeros(model.nv))
+    inertia = np.array(data.Ig.inertia, dtype=float)
+    hands = np.mean([data.oMf[h].translation for h in hand_ids], axis=0)
+
+    return RobotParams(
+        name=spec.name,
+        mass=mass,
+        com_height=float(com[2] - mid[2]),
+        com_offset=_frozen((R_h.T @ (com - mid))[:2]),
+        foot_spacing=float(abs((R_h.T @ (centres[0] - centres[1]))[1])),
+        inertia=_frozen(inertia),
+        left=soles["left"],
+        right=soles["right"],
+        hands_offset=_frozen(R_h.T @ (hands - com)),
+        q_ref=_frozen(q),
+        spec=spec,
+    )
+
+
+def centroidal_state(model: pin.Model, data: pin.Data, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Measured state x = (c [m], h_l [kg m/s], h_w [kg m^2/s]) in R^9, world frame.
+
+    From `pinocchio.computeCentroidalMomentum`; h_w is about the CoM.  Updates
+    ``data`` (kinematics, ``data.com[0]``, ``data.hg``).
+    """
+    hg = pin.computeCentroidalMomentum(model, data, q, v)
+    x = np.empty(9)
+    x[0:3] = data.com[0]
+    x[3:6] = hg.linear
+    x[6:9] = hg.angular
+    return x

@@ -1,0 +1,154 @@
+"""The QP builder: every linearisation against finite differences, and the pattern is fixed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from acmpc.adaptation import AdaptiveGains
+from acmpc.mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, TickInput
+
+MASS = 90.27
+
+
+def random_tick(rng: np.random.Generator, N: int, S: int) -> TickInput:
+    active = rng.random((N, 8)) < 0.7
+    points = rng.normal(scale=0.3, size=(N, 8, 3))
+    points[..., 2] = 0.0
+    yaw = rng.uniform(-1.0, 1.0, size=(N, 8))
+    slot = np.where(rng.random((N, 8)) < 0.4, rng.integers(0, S, size=(N, 8)), -1)
+    contacts = HorizonContacts(
+        active=active,
+        points=points,
+        yaw=yaw,
+        slot=slot,
+        slot_yaw=rng.uniform(-1, 1, size=S),
+        slot_used=np.ones(S, bool),
+        slot_footstep=np.arange(S),
+    )
+    x0 = np.concatenate([[0.1, 0.0, 0.88], rng.normal(size=3) * 5, rng.normal(size=3) * 2])
+    return TickInput(
+        x0=x0,
+        com_ref=np.array([0.0, 0.0, 0.88]) + rng.normal(scale=0.05, size=(N + 1, 3)),
+        vel_ref=rng.normal(scale=0.1, size=(N + 1, 3)),
+        acc_ref=rng.normal(scale=0.5, size=(N + 1, 3)),
+        theta_hat=rng.normal(scale=50, size=3),
+        payload_arm=rng.normal(scale=0.3, size=(N, 3)),
+        contacts=contacts,
+        f_prev=rng.normal(scale=50, size=(8, 3)),
+    )
+
+
+def random_point(qp: MpcQP, tick: TickInput, rng: np.random.Generator) -> np.ndarray:
+    L = qp.layout
+    z = rng.normal(size=L.n)
+    view = qp.unpack(z, tick.x0)
+    view.states[1:, 0:3] = tick.x0[0:3] + rng.normal(scale=0.05, size=(L.N, 3))
+    view.states[1:, 3:6] *= 5.0
+    view.states[1:, 6:9] *= 2.0  # |h_w| above alpha_bar: the contraction branch is active
+    view.forces *= 100.0
+    view.u_s *= 20.0
+    view.delta *= 0.02
+    return qp.pack(view)
+
+
+def lin_at(qp: MpcQP, z: np.ndarray, tick: TickInput) -> Linearization:
+    v = qp.unpack(z, tick.x0)
+    N = qp.layout.N
+    return Linearization(
+        com=v.states[:N, 0:3].copy(),
+        forces=v.forces,
+        delta=v.delta,
+        h_ang=v.states[:, 6:9].copy(),
+        h_lin=v.states[:N, 3:6].copy(),
+        u_s=v.u_s,
+    )
+
+
+def fd_jacobian(fun, z: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    f0 = fun(z)
+    J = np.zeros((f0.size, z.size))
+    for i in range(z.size):
+        dz = np.zeros_like(z)
+        dz[i] = eps
+        J[:, i] = (fun(z + dz) - fun(z - dz)) / (2 * eps)
+    return J
+
+
+def assert_close(name: str, got: np.ndarray, want: np.ndarray, tol: float) -> None:
+    err = np.max(np.abs(got - want)) / max(1.0, np.max(np.abs(want)))
+    assert err <= tol, f"{name}: relative error {err:.3e} > {tol:.1e}\ngot  {got}\nwant {want}"
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_linearisations_match_finite_differences(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    N, S = 5, 2
+    settings = MpcSettings(horizon=N, step_slots=S, lyapunov="horizon", eta="horizon", eta_form="linearized", alpha_bar=0.05)
+    qp = MpcQP(settings, AdaptiveGains(), MASS)
+    tick = random_tick(rng, N, S)
+    z = random_point(qp, tick, rng)
+    prob = qp.build_full(tick, lin_at(qp, z, tick))
+    A, G = prob.A.toarray(), prob.G.toarray()
+    L = qp.layout
+
+    def eq_fun(zz: np.ndarray) -> np.ndarray:
+        r = qp.nonlinear_residuals(zz, tick)
+        return np.concatenate([r["dynamics"], r["u_s"]])
+
+    # value at the linearisation point, and the Jacobian
+    assert_close("equality value", A @ z - prob.b, eq_fun(z), 1e-9)
+    assert_close("equality Jacobian", A, fd_jacobian(eq_fun, z), 1e-6)
+
+    def lyap_fun(zz: np.ndarray) -> np.ndarray:
+        return qp.nonlinear_residuals(zz, tick)["lyapunov_all"]
+
+    rows = slice(L.off_lyap_row, L.off_lyap_row + N)
+    slack = z[L.off_sv : L.off_sv + N]
+    assert_close("lyapunov value", G[rows] @ z - prob.h[rows], lyap_fun(z) - slack, 1e-9)
+    Jl = fd_jacobian(lyap_fun, z)
+    Jl[:, L.off_sv : L.off_sv + N] -= np.eye(N)
+    assert_close("lyapunov Jacobian", G[rows], Jl, 1e-6)
+
+    def eta_fun(zz: np.ndarray) -> np.ndarray:
+        return qp.nonlinear_residuals(zz, tick)["eta_all"]
+
+    erows = slice(L.off_eta_row, L.off_eta_row + N)
+    eslack = z[L.off_se : L.off_se + N]
+    # at k = 0 the bound is max(|eta(0)|, alpha_bar): the row is n'eta(1) <= r0
+    val = G[erows] @ z - prob.h[erows]
+    assert_close("eta value", val, eta_fun(z) - eslack, 1e-9)
+    Je = fd_jacobian(eta_fun, z)
+    Je[:, L.off_se : L.off_se + N] -= np.eye(N)
+    assert_close("eta Jacobian", G[erows], Je, 1e-6)
+
+
+def test_first_knot_constraints_are_exact_away_from_linearisation_point() -> None:
+    """At k = 0 the state is measured: the Lyapunov row is exactly linear in the QP variables."""
+    rng = np.random.default_rng(5)
+    N, S = 4, 2
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS)
+    tick = random_tick(rng, N, S)
+    z_lin = random_point(qp, tick, rng)
+    prob = qp.build_full(tick, lin_at(qp, z_lin, tick))
+    z = random_point(qp, tick, rng)  # far from the linearisation point
+    L = qp.layout
+    r = qp.nonlinear_residuals(z, tick)
+    row = L.off_lyap_row
+    assert_close("lyapunov k=0", prob.G[row] @ z - prob.h[row], r["lyapunov_all"][:1] - z[L.off_sv], 1e-9)
+    # the first block of the dynamics (k = 0 -> 1) is linear too: exact anywhere
+    assert_close("dynamics k=0", (prob.A @ z - prob.b)[:9], r["dynamics"][:9], 1e-9)
+
+
+def test_pattern_is_fixed_across_ticks() -> None:
+    rng = np.random.default_rng(3)
+    N, S = 6, 3
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS)
+    patterns = set()
+    for _ in range(4):
+        tick = random_tick(rng, N, S)
+        prob = qp.build_full(tick, lin_at(qp, random_point(qp, tick, rng), tick))
+        patterns.add((prob.A.indices.tobytes(), prob.A.indptr.tobytes(), prob.G.indices.tobytes(), prob.P.indptr.tobytes()))
+        assert np.allclose(prob.P.toarray(), prob.P.toarray().T)
+        assert np.linalg.eigvalsh(prob.P.toarray()).min() > 0
+    assert len(patterns) == 1

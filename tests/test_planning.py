@@ -1,0 +1,356 @@
+"""Tests of acmpc.planning: footstep timing, CoM reference, ZMP feasibility, swing, validation."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from acmpc.exceptions import ConfigError
+from acmpc.planning import (
+    ComReference,
+    ContactPlan,
+    FeetGeometry,
+    WalkCommand,
+    plan_walk,
+)
+
+G = 9.81
+FEET = FeetGeometry(foot_spacing=0.2, sole_half_extents=(0.1, 0.05), com_height=0.87)
+COMMANDS = {
+    "default": WalkCommand(),
+    "fwd0.3_lat0.1_yaw0.2": WalkCommand(forward_speed=0.3, lateral_speed=0.1, yaw_rate=0.2),
+}
+
+
+@pytest.fixture(scope="module")
+def plans() -> dict[str, tuple[ContactPlan, ComReference]]:
+    return {k: plan_walk(c, FEET, start_xy=(0.5, -0.3), start_yaw=0.4) for k, c in COMMANDS.items()}
+
+
+def _nominal(cmd: WalkCommand, k: int) -> tuple[float, float]:
+    """(lift-off, touchdown) of step k = 1..n as correctly rounded exact sums."""
+    parts = [cmd.initial_stand_s] + [cmd.single_support_s, cmd.double_support_s] * (k - 1)
+    return math.fsum(parts), math.fsum(parts + [cmd.single_support_s])
+
+
+def _support_margin(plan: ContactPlan, t: float, p: np.ndarray) -> float:
+    """Signed distance [m] of p inside the convex hull of the active soles (> 0 inside)."""
+    pts = np.vstack([f.corners(FEET.sole_half_extents) for f in plan.stance(t) if f is not None])
+    eq = ConvexHull(pts).equations  # unit outward normals: n.x + d <= 0 inside
+    return float(-np.max(eq[:, :2] @ p + eq[:, 2]))
+
+
+# ---------------------------------------------------------------- timings
+
+
+@pytest.mark.parametrize("first", ["left", "right"])
+def test_contact_schedule_alternates_with_exact_times(first: str) -> None:
+    cmd = WalkCommand(n_steps=7, first_foot=first)
+    plan, _ = plan_walk(cmd, FEET)
+    fs = plan.footsteps
+    assert len(fs) == 2 + cmd.n_steps
+    assert [f.index for f in fs] == list(range(len(fs)))
+    assert [f.t_start for f in fs] == sorted(f.t_start for f in fs)
+    assert (fs[0].foot, fs[1].foot, fs[0].t_start, fs[1].t_start) == (0, 1, 0.0, 0.0)
+    swing = 0 if first == "left" else 1
+    for k in range(1, cmd.n_steps + 1):
+        t_lift, t_touch = _nominal(cmd, k)
+        landed = fs[k + 1]
+        assert landed.foot == swing
+        assert landed.t_start == t_touch  # exact, no drift
+        lifted = [f for f in fs if f.foot == swing and f.t_end == t_lift]
+        assert len(lifted) == 1 and lifted[0].index < landed.index
+        assert landed.t_start - lifted[0].t_end == pytest.approx(cmd.single_support_s, abs=1e-12)
+        # single support on [t_lift, t_touch): only the stance foot in contact
+        for t in np.linspace(t_lift, t_touch, 13)[:-1]:
+            st = plan.stance(float(t))
+            assert st[swing] is None and st[1 - swing] is not None
+        # double support after touchdown (or the final stand after the last step)
+        t_ds_end = t_touch + cmd.double_support_s if k < cmd.n_steps else plan.duration
+        for t in np.linspace(t_touch, t_ds_end, 7)[:-1]:
+            st = plan.stance(float(t))
+            assert st[0] is not None and st[1] is not None
+            assert st[swing] is landed
+        swing = 1 - swing
+    # the initial stand is double support
+    for t in np.linspace(-0.5, cmd.initial_stand_s, 9)[:-1]:
+        assert plan.stance(float(t)) == (fs[0], fs[1])
+    assert plan.duration == math.fsum(
+        [cmd.initial_stand_s]
+        + [cmd.single_support_s, cmd.double_support_s] * (cmd.n_steps - 1)
+        + [cmd.single_support_s, cmd.final_stand_s]
+    )
+    # last footstep of each foot lasts forever, every other one ends at a lift-off
+    assert sorted(f.t_end for f in fs)[-2:] == [math.inf, math.inf]
+
+
+@pytest.mark.parametrize("speed", [0.25, -0.2])
+def test_distance_travelled(speed: float) -> None:
+    cmd = WalkCommand(forward_speed=speed, n_steps=9)
+    plan, _ = plan_walk(cmd, FEET, start_xy=(1.0, 2.0), start_yaw=-0.5)
+    period = cmd.single_support_s + cmd.double_support_s
+    t_walk = (cmd.n_steps - 1) * period + cmd.single_support_s  # first lift-off -> last touchdown
+    left, right = plan.stance(plan.duration)
+    disp = 0.5 * (left.position + right.position)[:2] - np.array([1.0, 2.0])
+    heading = np.array([math.cos(-0.5), math.sin(-0.5)])
+    assert abs(disp @ heading - speed * t_walk) <= abs(speed) * period  # within a step length
+    assert heading[0] * disp[1] - heading[1] * disp[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_heading_and_final_stance() -> None:
+    cmd = WalkCommand(forward_speed=0.25, yaw_rate=0.15, n_steps=9)
+    plan, com = plan_walk(cmd, FEET, start_xy=(1.0, 2.0), start_yaw=-0.5)
+    period = cmd.single_support_s + cmd.double_support_s
+    left, right = plan.stance(plan.duration)
+    # feet end side by side: same yaw, foot_spacing apart along the lateral axis
+    assert left.yaw == right.yaw
+    lat = np.array([-math.sin(left.yaw), math.cos(left.yaw)])
+    assert (left.position - right.position)[:2] @ lat == pytest.approx(FEET.foot_spacing, abs=1e-12)
+    assert np.linalg.norm((left.position - right.position)[:2]) == pytest.approx(FEET.foot_spacing)
+    assert left.yaw - (-0.5) == pytest.approx(cmd.yaw_rate * period * (cmd.n_steps - 1))
+    assert com.heading(plan.duration) == pytest.approx(left.yaw)
+    assert com.heading(0.0) == pytest.approx(-0.5)
+    assert np.all(np.diff(com.heading(com.times)) >= -1e-12)  # turning left monotonically
+    assert all(f.position[2] == 0.0 for f in plan.footsteps)
+
+
+def test_lateral_walk_never_narrows_stance() -> None:
+    for vy, first in [(0.1, "right"), (0.1, "left"), (-0.15, "right")]:
+        cmd = WalkCommand(forward_speed=0.0, lateral_speed=vy, n_steps=8, first_foot=first)
+        plan, _ = plan_walk(cmd, FEET)
+        t_touch = [f.t_start for f in plan.footsteps[2:]]
+        widths = []
+        for t in t_touch:
+            left, right = plan.stance(t)
+            widths.append(left.position[1] - right.position[1])
+        assert min(widths) == pytest.approx(FEET.foot_spacing)
+        assert max(widths) == pytest.approx(FEET.foot_spacing + 2 * abs(vy) * 0.8)
+        left, right = plan.stance(plan.duration)
+        mid_y = 0.5 * (left.position[1] + right.position[1])
+        assert abs(mid_y - vy * 7 * 0.8) <= abs(vy) * 0.8 + 1e-12
+
+
+def test_pure_stand() -> None:
+    feet = FeetGeometry(0.2, (0.1, 0.05), 0.87, com_offset=(0.02, -0.01))
+    cmd = WalkCommand(n_steps=0)
+    plan, com = plan_walk(cmd, feet, start_xy=(1.0, -1.0), start_yaw=0.7)
+    assert len(plan.footsteps) == 2
+    assert plan.duration == cmd.initial_stand_s + cmd.final_stand_s
+    for t in np.linspace(-1.0, plan.duration + 1.0, 50):
+        assert plan.stance(float(t)) == plan.footsteps
+        assert plan.swing_trajectory(0, float(t)) is None
+        assert plan.swing_trajectory(1, float(t)) is None
+    assert np.ptp(com.position, axis=0).max() == 0.0
+    assert np.abs(com.velocity).max() == 0.0 and np.abs(com.acceleration).max() == 0.0
+    c = np.array([1.0, -1.0]) + np.array(
+        [[math.cos(0.7), -math.sin(0.7)], [math.sin(0.7), math.cos(0.7)]]
+    ) @ np.array([0.02, -0.01])
+    np.testing.assert_allclose(com.position[0], [c[0], c[1], 0.87], atol=1e-15)
+    assert plan.next_footstep(0, 0.0) is None
+
+
+def test_queries() -> None:
+    cmd = WalkCommand(n_steps=4)
+    plan, _ = plan_walk(cmd, FEET)
+    fs = plan.footsteps
+    # first_foot = right: step 1 right lands at 1.6, step 2 left at 2.4, ...
+    assert plan.next_footstep(1, 0.0) is fs[2] and fs[2].foot == 1
+    assert plan.next_footstep(1, fs[2].t_start) is fs[4]
+    assert plan.next_footstep(0, 0.0) is fs[3]
+    assert plan.next_footstep(0, 100.0) is None
+    assert plan.footsteps_between(0.0, fs[3].t_start) == [fs[2], fs[3]]
+    assert plan.footsteps_between(fs[2].t_start, fs[3].t_start) == [fs[3]]
+    assert plan.footsteps_between(-1.0, 0.0) == [fs[0], fs[1]]
+    assert plan.footsteps_between(5.0, 1.0) == []
+
+
+# ---------------------------------------------------------------- CoM reference
+
+
+@pytest.mark.parametrize("name", list(COMMANDS))
+def test_com_reference_is_consistent(plans, name: str) -> None:
+    plan, com = plans[name]
+    dt = com.dt
+    assert dt == pytest.approx(0.005)
+    np.testing.assert_array_equal(com.position[:, 2], FEET.com_height)
+    assert np.abs(com.velocity[:, 2]).max() == 0.0 and np.abs(com.acceleration[:, 2]).max() == 0.0
+    # jerk is constant over each sample: dv/dt equals the mean acceleration exactly
+    # (up to rounding, tol 1e-8 m/s^2) and dc/dt the mean velocity up to
+    # dt^2/12 * |jerk| (tol 1e-4 m/s for |jerk| < 48 m/s^3)
+    dv = np.diff(com.velocity, axis=0) / dt
+    np.testing.assert_allclose(dv, 0.5 * (com.acceleration[1:] + com.acceleration[:-1]), atol=1e-8)
+    dc = np.diff(com.position, axis=0) / dt
+    np.testing.assert_allclose(dc, 0.5 * (com.velocity[1:] + com.velocity[:-1]), atol=1e-4)
+    # sample: shapes, linear interpolation, clamping
+    p, v, a = com.sample(1.2345)
+    assert p.shape == v.shape == a.shape == (3,)
+    k = int(1.2345 // dt)
+    w = (1.2345 - com.times[k]) / dt
+    np.testing.assert_allclose(p, (1 - w) * com.position[k] + w * com.position[k + 1], atol=1e-12)
+    P, V, A = com.sample(np.array([-1.0, 0.0, com.t_end, com.t_end + 5.0]))
+    assert P.shape == V.shape == A.shape == (4, 3)
+    np.testing.assert_allclose(P[0], com.position[0])
+    np.testing.assert_allclose(P[3], com.position[-1])
+    assert np.all(V[0] == 0.0) and np.all(A[0] == 0.0)
+    assert np.all(V[3] == 0.0) and np.all(A[3] == 0.0)
+    assert com.t_end >= plan.duration
+    assert com.zmp(np.array([0.1, 0.2])).shape == (2, 2) and com.zmp(0.1).shape == (2,)
+
+
+@pytest.mark.parametrize("name", list(COMMANDS))
+def test_lipm_zmp_inside_support_polygon(plans, name: str) -> None:
+    plan, com = plans[name]
+    p = com.position[:, :2] - com.acceleration[:, :2] * FEET.com_height / G
+    margins = np.array([_support_margin(plan, float(t), p[k]) for k, t in enumerate(com.times)])
+    print(f"\n[{name}] min ZMP margin {margins.min() * 1e3:.1f} mm at t = "
+          f"{com.times[margins.argmin()]:.3f} s")
+    assert margins.min() >= 0.01
+    # the CoM settles over the final feet midpoint
+    left, right = plan.stance(plan.duration)
+    mid = 0.5 * (left.position[:2] + right.position[:2])
+    c, v, _ = com.sample(plan.duration)
+    assert np.linalg.norm(c[:2] - mid) < 0.005
+    assert np.linalg.norm(v[:2]) < 0.005
+
+
+def test_zmp_reference_scheme(plans) -> None:
+    plan, com = plans["default"]
+    fs = plan.footsteps
+    # initial stand: at the initial CoM ground projection (feet midpoint, no offset here)
+    np.testing.assert_allclose(com.zmp(0.3), 0.5 * (fs[0].position[:2] + fs[1].position[:2]))
+    np.testing.assert_allclose(com.zmp(0.0), com.position[0, :2], atol=1e-15)
+    # single support: at the stance sole centre
+    for f in fs[2:]:
+        t_mid = f.t_start - 0.5 * WalkCommand().single_support_s  # mid-swing of f's foot
+        stance = plan.stance(t_mid)[1 - f.foot]
+        assert plan.stance(t_mid)[f.foot] is None
+        np.testing.assert_allclose(com.zmp(t_mid), stance.position[:2], atol=1e-12)
+    # mid double support: halfway between the two feet
+    t = fs[3].t_start + 0.1
+    np.testing.assert_allclose(com.zmp(t), 0.5 * (fs[2].position[:2] + fs[3].position[:2]))
+    # final: the final feet midpoint
+    np.testing.assert_allclose(
+        com.zmp(plan.duration), 0.5 * (fs[-1].position[:2] + fs[-2].position[:2]), atol=1e-12
+    )
+
+
+# ---------------------------------------------------------------- swing
+
+
+def test_swing_trajectories() -> None:
+    cmd = WalkCommand(forward_speed=0.3, lateral_speed=0.05, yaw_rate=0.3, n_steps=5)
+    plan, _ = plan_walk(cmd, FEET, start_yaw=0.2)
+    h = 0.07
+    n_swings = 0
+    for foot in (0, 1):
+        steps = [f for f in plan.footsteps if f.foot == foot]
+        for prev, nxt in zip(steps[:-1], steps[1:]):
+            n_swings += 1
+            t0, t1 = prev.t_end, nxt.t_start
+            assert plan.swing_trajectory(foot, t0 - 1e-9, h) is None  # still in contact
+            assert plan.swing_trajectory(foot, t1, h) is None  # touched down
+            p, v, a, yaw = plan.swing_trajectory(foot, t0, h)
+            np.testing.assert_allclose(p, prev.position, atol=1e-12)
+            np.testing.assert_allclose(v, 0.0, atol=1e-12)
+            np.testing.assert_allclose(a, 0.0, atol=1e-12)
+            assert yaw == pytest.approx(prev.yaw)
+            p, v, a, yaw = plan.swing_trajectory(foot, t1 - 1e-9, h)
+            np.testing.assert_allclose(p, nxt.position, atol=1e-8)
+            np.testing.assert_allclose(v, 0.0, atol=1e-6)
+            assert yaw == pytest.approx(nxt.yaw, abs=1e-8)
+            p, _, _, _ = plan.swing_trajectory(foot, 0.5 * (t0 + t1), h)
+            assert p[2] == pytest.approx(h)
+            # velocity / acceleration are the derivatives (central differences, eps = 1e-5 s)
+            eps = 1e-5
+            for t in np.linspace(t0 + 0.01, t1 - 0.01, 7):
+                pm, vm, _, _ = plan.swing_trajectory(foot, t - eps, h)
+                pp, vp, _, _ = plan.swing_trajectory(foot, t + eps, h)
+                _, v, a, _ = plan.swing_trajectory(foot, t, h)
+                np.testing.assert_allclose((pp - pm) / (2 * eps), v, atol=1e-6)
+                np.testing.assert_allclose((vp - vm) / (2 * eps), a, atol=1e-4)
+    assert n_swings == cmd.n_steps
+
+
+# ---------------------------------------------------------------- validation
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"n_steps": -1}, "walk.n_steps"),
+        ({"n_steps": 2.0}, "walk.n_steps"),
+        ({"n_steps": True}, "walk.n_steps"),
+        ({"single_support_s": 0.0}, "walk.single_support_s"),
+        ({"double_support_s": 0.0}, "walk.double_support_s"),
+        ({"double_support_s": math.nan}, "walk.double_support_s"),
+        ({"initial_stand_s": -0.1}, "walk.initial_stand_s"),
+        ({"final_stand_s": -1.0}, "walk.final_stand_s"),
+        ({"forward_speed": 1.5}, "walk.forward_speed"),
+        ({"forward_speed": "fast"}, "walk.forward_speed"),
+        ({"lateral_speed": -0.6}, "walk.lateral_speed"),
+        ({"yaw_rate": 1.2}, "walk.yaw_rate"),
+        ({"first_foot": "both"}, "walk.first_foot"),
+    ],
+)
+def test_bad_walk_command(kwargs: dict, field: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        WalkCommand(**kwargs)
+    assert err.value.field == field
+    assert repr(next(iter(kwargs.values())))[:4] in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"foot_spacing": 0.0}, "feet.foot_spacing"),
+        ({"foot_spacing": 0.05}, "feet.foot_spacing"),  # soles would overlap
+        ({"sole_half_extents": (0.1, -0.05)}, "feet.sole_half_extents"),
+        ({"sole_half_extents": (0.1,)}, "feet.sole_half_extents"),
+        ({"com_height": -0.8}, "feet.com_height"),
+        ({"com_offset": (0.5, 0.0)}, "feet.com_offset"),
+    ],
+)
+def test_bad_feet_geometry(kwargs: dict, field: str) -> None:
+    base = {"foot_spacing": 0.2, "sole_half_extents": (0.1, 0.05), "com_height": 0.87}
+    with pytest.raises(ConfigError) as err:
+        FeetGeometry(**{**base, **kwargs})
+    assert err.value.field == field
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"dt": 0.0}, "plan.dt"),
+        ({"dt": 0.3}, "plan.dt"),
+        ({"start_xy": (0.0, math.inf)}, "plan.start_xy"),
+        ({"start_xy": (0.0, 1.0, 2.0)}, "plan.start_xy"),
+        ({"start_yaw": math.nan}, "plan.start_yaw"),
+    ],
+)
+def test_bad_plan_arguments(kwargs: dict, field: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        plan_walk(WalkCommand(n_steps=2), FEET, **kwargs)
+    assert err.value.field == field
+
+
+def test_bad_foot_index() -> None:
+    plan, _ = plan_walk(WalkCommand(n_steps=2), FEET)
+    with pytest.raises(ConfigError) as err:
+        plan.swing_trajectory(2, 1.2)
+    assert err.value.field == "foot"
+
+
+# ---------------------------------------------------------------- speed
+
+
+def test_plan_walk_is_fast() -> None:
+    plan_walk(WalkCommand(), FEET)  # warm the gain cache for a fair comparison
+    t0 = time.perf_counter()
+    plan_walk(WalkCommand(n_steps=10), FEET, dt=0.005 + 1e-12)  # new dt: gains recomputed
+    elapsed = time.perf_counter() - t0
+    print(f"\nplan_walk(10 steps, cold gains): {elapsed * 1e3:.1f} ms")
+    assert elapsed < 0.5

@@ -1,0 +1,252 @@
+"""Robot parameters read through Pinocchio, cross-checked against the URDF text."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from acmpc.exceptions import ConfigError
+from acmpc.robot import (
+    RobotParams,
+    centroidal_state,
+    load_pinocchio_model,
+    load_robot,
+    resolve_robot_path,
+    robot_names,
+    robot_preset,
+    robots_dir,
+)
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+
+
+@pytest.fixture(scope="module")
+def talos() -> RobotParams:
+    return load_robot(robot_preset("talos"))
+
+
+@pytest.fixture(scope="module")
+def g1() -> RobotParams:
+    return load_robot(robot_preset("g1"))
+
+
+def _urdf_root(params: RobotParams) -> ET.Element:
+    return ET.parse(resolve_robot_path(params.spec.urdf)).getroot()
+
+
+def _urdf_mass(root: ET.Element) -> float:
+    return sum(float(m.get("value")) for m in root.findall("./link/inertial/mass"))
+
+
+def _sole_body_link(root: ET.Element, sole_link: str) -> ET.Element:
+    """The link carrying the sole's collision geometry: the sole link itself, or the
+    link it is rigidly fixed to."""
+    links = {link.get("name"): link for link in root.findall("link")}
+    name = sole_link
+    while links[name].find("collision") is None:
+        joint = next(j for j in root.findall("joint") if j.find("child").get("link") == name)
+        assert joint.get("type") == "fixed", f"no collision geometry rigidly attached to {sole_link}"
+        name = joint.find("parent").get("link")
+    return links[name]
+
+
+def _world_points(model, data, frame: str, local: np.ndarray) -> np.ndarray:
+    M = data.oMf[model.getFrameId(frame)]
+    return np.array([M.act(r) for r in local])
+
+
+# --------------------------------------------------------------------- presets
+
+
+def test_preset_names_and_unknown():
+    assert set(robot_names()) == {"talos", "g1"}
+    with pytest.raises(ConfigError) as err:
+        robot_preset("atlas")
+    assert err.value.field == "robot.name"
+    assert "talos" in str(err.value) and "g1" in str(err.value) and "atlas" in str(err.value)
+
+
+def test_spec_is_immutable():
+    spec = robot_preset("talos")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.name = "x"  # type: ignore[misc]
+    for field in dataclasses.fields(spec):
+        assert not isinstance(getattr(spec, field.name), (list, dict, np.ndarray)), field.name
+
+
+def test_robots_dir_found():
+    assert (robots_dir() / robot_preset("talos").urdf).is_file()
+    assert Path(resolve_robot_path(robot_preset("g1").urdf)).is_absolute()
+
+
+def test_import_does_not_pull_pybullet():
+    code = "import sys, acmpc.robot; assert 'pybullet' not in sys.modules, 'pybullet imported'"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(SRC), env.get("PYTHONPATH", "")) if p)
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
+
+
+def test_pinocchio_model_has_free_flyer():
+    model = load_pinocchio_model(robot_preset("talos"))
+    assert model.joints[1].shortname() == "JointModelFreeFlyer"
+    assert model.nq == 7 + 32 and model.nv == 6 + 32
+
+
+# ---------------------------------------------------------------------- Talos
+
+
+def test_talos_mass(talos: RobotParams):
+    root = _urdf_root(talos)
+    assert talos.mass == pytest.approx(90.27, abs=0.01)
+    assert talos.mass == pytest.approx(_urdf_mass(root), abs=1e-9)
+
+
+def test_talos_sole_extents_from_urdf_box(talos: RobotParams):
+    root = _urdf_root(talos)
+    for sole in (talos.left, talos.right):
+        link = _sole_body_link(root, sole.frame)
+        size = [float(s) for s in link.find("collision/geometry/box").get("size").split()]
+        assert sole.half_extents == pytest.approx((size[0] / 2, size[1] / 2), abs=1e-12)
+        assert sole.half_extents == pytest.approx((0.105, 0.065), abs=1e-12)
+
+
+def test_corner_ordering(talos: RobotParams, g1: RobotParams):
+    for params in (talos, g1):
+        off = np.asarray(params.spec.sole_offset)
+        for sole in (params.left, params.right):
+            ax, ay = sole.half_extents
+            expected = off + np.array([[ax, ay, 0], [ax, -ay, 0], [-ax, -ay, 0], [-ax, ay, 0]])
+            np.testing.assert_allclose(sole.corners, expected, atol=1e-12)
+            assert sole.corners.shape == (4, 3)
+
+
+def test_talos_reference_configuration(talos: RobotParams):
+    model = load_pinocchio_model(talos.spec)
+    data = model.createData()
+    q = talos.q_ref
+    assert q.shape == (model.nq,)
+    assert np.linalg.norm(q[3:7]) == pytest.approx(1.0, abs=1e-12)
+    pin.framesForwardKinematics(model, data, q)
+    for sole in (talos.left, talos.right):
+        M = data.oMf[model.getFrameId(sole.frame)]
+        assert abs(M.translation[2]) < 1e-9, f"{sole.frame} at z = {M.translation[2]}"
+        np.testing.assert_allclose(M.rotation[:, 2], [0, 0, 1], atol=1e-9)  # flat
+        np.testing.assert_allclose(_world_points(model, data, sole.frame, sole.corners)[:, 2], 0, atol=1e-9)
+    # the left foot is on +y
+    yl = data.oMf[model.getFrameId(talos.left.frame)].translation[1]
+    yr = data.oMf[model.getFrameId(talos.right.frame)].translation[1]
+    assert yl > yr
+    assert talos.foot_spacing == pytest.approx(yl - yr, abs=1e-12)
+    # the rest of half_sitting is untouched (only the ankle-roll overrides)
+    pin.loadReferenceConfigurations(model, resolve_robot_path(talos.spec.srdf), False)
+    half = np.array(model.referenceConfigurations["half_sitting"])
+    changed = {model.names[j] for j in range(2, model.njoints) if q[model.idx_qs[j]] != half[model.idx_qs[j]]}
+    assert changed <= {name for name, _ in talos.spec.joint_overrides}
+
+
+def test_talos_plausible_figures(talos: RobotParams):
+    assert 0.8 < talos.com_height < 1.0
+    assert 0.12 < talos.foot_spacing < 0.25
+    assert np.all(np.abs(talos.com_offset) < 0.03)
+    assert talos.com_offset.shape == (2,) and talos.hands_offset.shape == (3,)
+    assert talos.hands_offset[0] > 0.0  # hands in front of the CoM
+
+
+def test_inertia_independent_route(talos: RobotParams, g1: RobotParams):
+    """data.Ig against the sum of body inertias (oMi * model.inertias) moved to the CoM."""
+    for params in (talos, g1):
+        model = load_pinocchio_model(params.spec)
+        data = model.createData()
+        pin.forwardKinematics(model, data, params.q_ref)
+        total = pin.Inertia.Zero()
+        for j in range(1, model.njoints):
+            total += data.oMi[j].act(model.inertias[j])
+        c = total.lever  # combined CoM, world
+        # pin.Inertia addition applies the parallel-axis theorem: total.inertia is about c, world axes
+        np.testing.assert_allclose(params.inertia, total.inertia, atol=1e-9)
+        assert total.mass == pytest.approx(params.mass, abs=1e-9)
+        np.testing.assert_allclose(params.inertia, params.inertia.T, atol=1e-12)
+        assert np.all(np.linalg.eigvalsh(params.inertia) > 0)
+        x = centroidal_state(model, data, params.q_ref, np.zeros(model.nv))
+        np.testing.assert_allclose(x[0:3], c, atol=1e-12)
+        np.testing.assert_allclose(x[2], params.com_height, atol=1e-12)  # sole plane at z = 0
+        np.testing.assert_allclose(x[3:9], 0, atol=1e-12)
+
+
+def test_arrays_read_only(talos: RobotParams):
+    for arr in (talos.q_ref, talos.inertia, talos.com_offset, talos.hands_offset, talos.left.corners):
+        with pytest.raises(ValueError):
+            arr[0] = 1.0
+
+
+# ------------------------------------------------------------------------- G1
+
+
+def test_g1_loads(g1: RobotParams):
+    root = _urdf_root(g1)
+    assert g1.mass == pytest.approx(33.34, abs=0.01)
+    assert g1.mass == pytest.approx(_urdf_mass(root), abs=1e-9)
+    assert 0.55 < g1.com_height < 0.8
+    assert 0.15 < g1.foot_spacing < 0.3
+    assert np.all(np.abs(g1.com_offset) < 0.03)
+
+
+def test_g1_sole_from_spheres(g1: RobotParams):
+    """Corners span the bounding rectangle of the contact spheres' lowest points."""
+    root = _urdf_root(g1)
+    model = load_pinocchio_model(g1.spec)
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, g1.q_ref)
+    for sole in (g1.left, g1.right):
+        link = _sole_body_link(root, sole.frame)
+        bottoms = []
+        for col in link.findall("collision"):
+            xyz = np.array([float(s) for s in col.find("origin").get("xyz").split()])
+            r = float(col.find("geometry/sphere").get("radius"))
+            bottoms.append(xyz - [0, 0, r])
+        bottoms = np.array(bottoms)
+        assert len(bottoms) == 4
+        np.testing.assert_allclose(sole.corners.min(axis=0), bottoms.min(axis=0), atol=1e-12)
+        np.testing.assert_allclose(sole.corners.max(axis=0), bottoms.max(axis=0), atol=1e-12)
+        assert sole.half_extents == pytest.approx((0.085, 0.03), abs=1e-12)
+        # feet flat on the ground at q_ref: sphere bottoms and corners at z = 0
+        np.testing.assert_allclose(_world_points(model, data, sole.frame, bottoms)[:, 2], 0, atol=1e-9)
+        np.testing.assert_allclose(_world_points(model, data, sole.frame, sole.corners)[:, 2], 0, atol=1e-9)
+
+
+# ----------------------------------------------------------------- bad specs
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"left_sole_frame": "no_such_frame"}, "robot.left_sole_frame"),
+        ({"hand_frames": ("no_such_frame", "right_rubber_hand")}, "robot.hand_frames"),
+        ({"joint_overrides": (("no_such_joint", 0.1),)}, "robot.joint_overrides"),
+        ({"joint_overrides": (("left_knee_joint", 10.0),)}, "robot.joint_overrides"),
+        ({"urdf": "nowhere/robot.urdf"}, "robot.urdf"),
+        ({"sole_offset": (0.0, 0.0, -0.035)}, "robot.sole_offset"),
+        ({"reference_configuration": "half_sitting"}, "robot.reference_configuration"),
+        ({"sole_half_extents": (0.1, -0.03)}, "robot.sole_half_extents"),
+    ],
+)
+def test_bad_spec_raises_config_error(change: dict, field: str):
+    spec = dataclasses.replace(robot_preset("g1"), **change)
+    with pytest.raises(ConfigError) as err:
+        load_robot(spec)
+    assert err.value.field == field
+
+
+def test_explicit_half_extents_used():
+    spec = dataclasses.replace(robot_preset("talos"), sole_half_extents=(0.1, 0.06))
+    params = load_robot(spec)
+    assert params.left.half_extents == (0.1, 0.06)
+    np.testing.assert_allclose(params.left.corners[0], [0.1, 0.06, 0.0])
