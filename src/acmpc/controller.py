@@ -349,18 +349,24 @@ class AdaptiveMpcController:
         return Linearization(com=com, forces=forces, delta=delta, h_ang=h_ang, h_lin=h_lin, u_s=u_s)
 
     def _fallback_forces(self, t: float, u_t: np.ndarray, active: np.ndarray) -> np.ndarray:
-        """Shifted previous plan at time t; with none, u_t spread over active corners, clipped to the pyramids."""
+        """Forces when the QP gave nothing usable (world, (8, 3) [N]).
+
+        The previous plan shifted to time t while it still covers t and carries
+        the weight on the corners active now; otherwise u_t spread evenly over
+        the active corners.  Either way clipped into the friction pyramids.
+        """
         s = self.settings
         forces = np.zeros((N_CORNERS, 3))
-        if self._prev is not None:
+        if self._prev is not None and t - self._prev_t < s.horizon * s.dt:
             k = int(min(math.floor((t - self._prev_t) / s.dt + 1e-9), s.horizon - 1))
             forces = self._prev.forces[k] * active[:, None]
-        if not np.any(forces[:, 2] > 0) and np.any(active):
+        if forces[:, 2].sum() < 0.5 * max(u_t[2], 0.0) and np.any(active):
+            forces = np.zeros((N_CORNERS, 3))
             forces[active] = u_t / active.sum()
-        fz = np.clip(forces[:, 2], 0.0, s.f_max)
+        fz = np.clip(forces[:, 2], s.f_min, s.f_max)
         forces[:, 2] = fz
         tang = np.linalg.norm(forces[:, 0:2], axis=1)
-        limit = s.mu_bar * fz  # inside the pyramid for any yaw: |f_t| <= mu_bar f_z
+        limit = s.mu_bar * fz  # the disc |f_t| <= mu_bar f_z lies inside the pyramid for any yaw
         scale = np.where(tang > limit, limit / np.maximum(tang, 1e-12), 1.0)
         forces[:, 0:2] *= scale[:, None]
         return forces * active[:, None]

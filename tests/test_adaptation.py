@@ -1,0 +1,82 @@
+"""The adaptive law's algebra (FORMULATION section 2) against the exact model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from acmpc.adaptation import AdaptiveGains, ThetaEstimator, default_beta, lyapunov_rate, tracking_errors, tracking_force
+from acmpc.exceptions import ConfigError
+from acmpc.model import ContactForces, centroidal_rate
+
+MASS = 90.27
+
+
+def _derivatives(seed: int):
+    rng = np.random.default_rng(seed)
+    gains = AdaptiveGains(k1=tuple(rng.uniform(1, 6, 3)), k2=tuple(rng.uniform(1, 6, 3)))
+    k1, k2, beta = gains.k1_vec, gains.k2_vec, gains.beta_vec
+    x = np.concatenate([rng.normal(size=3), rng.normal(size=3) * 10, rng.normal(size=3)])
+    c_d, v_d, a_d = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+    theta, theta_hat, u_s = rng.normal(size=3) * 50, rng.normal(size=3) * 50, rng.normal(size=3) * 20
+    z1, z2 = tracking_errors(x[0:3], x[3:6], MASS, c_d, v_d, k1)
+    u_t = tracking_force(z1, z2, a_d, theta_hat, MASS, k1, k2)
+    # the net contact force u_t + u_s applied at one point, theta at another
+    contacts = ContactForces(points=np.zeros((1, 3)), forces=(u_t + u_s)[None, :], active=np.ones(1, bool))
+    dx = centroidal_rate(x, MASS, contacts)
+    dx[3:6] += theta
+    z1_dot = dx[0:3] - v_d  # reference acceleration a_d is constant over the instant
+    z2_dot = k1 * z1_dot + dx[3:6] / MASS - a_d
+    return gains, z1, z2, z1_dot, z2_dot, theta, theta_hat, u_s
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_error_dynamics(seed: int) -> None:
+    gains, z1, z2, z1_dot, z2_dot, theta, theta_hat, u_s = _derivatives(seed)
+    np.testing.assert_allclose(z1_dot, -gains.k1_vec * z1 + z2, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(z2_dot, -gains.k2_vec * z2 + (theta - theta_hat + u_s) / MASS, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_lyapunov_rate_is_the_derivative_of_V(seed: int) -> None:
+    gains, z1, z2, z1_dot, z2_dot, theta, theta_hat, u_s = _derivatives(seed)
+    beta, gamma = gains.beta_vec, gains.gamma_vec(MASS)
+    theta_hat_dot = gamma * z2
+    theta_tilde = theta - theta_hat
+    # V = |z1|^2/2 + beta |z2|^2/2 + beta/(2m) theta_tilde' Gamma^-1 theta_tilde
+    v_dot = z1 @ z1_dot + np.sum(beta * z2 * z2_dot) - np.sum(beta * theta_tilde * theta_hat_dot / gamma) / MASS
+    got = lyapunov_rate(z1, z2, u_s, MASS, gains.k1_vec, gains.k2_vec, beta)
+    assert got == pytest.approx(v_dot, rel=1e-10, abs=1e-9)
+
+
+def test_v_dot_negative_definite_with_default_beta() -> None:
+    rng = np.random.default_rng(0)
+    for k1, k2 in [(0.1, 0.5), (4.0, 4.0), (1.0, 10.0)]:
+        g = AdaptiveGains(k1=(k1,) * 3, k2=(k2,) * 3)
+        for _ in range(200):
+            z1, z2 = rng.normal(size=3), rng.normal(size=3)
+            assert lyapunov_rate(z1, z2, np.zeros(3), MASS, g.k1_vec, g.k2_vec, g.beta_vec) < 0
+
+
+def test_published_gains_with_beta_one_are_rejected() -> None:
+    """k1 = 0.1, k2 = 0.5 (ergoCub) with the seed's beta = 1: 4 beta k1 k2 = 0.2 <= 1."""
+    with pytest.raises(ConfigError, match="beta"):
+        AdaptiveGains(k1=(0.1,) * 3, k2=(0.5,) * 3, beta=(1.0,) * 3)
+    np.testing.assert_allclose(default_beta(np.array([0.1]), np.array([0.5])), [10.0])
+
+
+@pytest.mark.parametrize("field,value", [("k1", (0.0, 1.0, 1.0)), ("k2", (-1.0, 1.0, 1.0)), ("gamma_over_mass", (1.0, 0.0, 1.0))])
+def test_non_positive_gains_rejected(field: str, value) -> None:
+    with pytest.raises(ConfigError, match=field):
+        AdaptiveGains(**{field: value})
+
+
+def test_estimator_converges_and_stays_in_its_box() -> None:
+    gains = AdaptiveGains(theta_min=(-10.0, -10.0, -100.0), theta_max=(10.0, 10.0, 0.0))
+    est = ThetaEstimator.from_gains(gains, MASS)
+    for _ in range(1000):
+        est.update(np.array([1.0, -1.0, -1.0]), 0.02)
+    np.testing.assert_allclose(est.theta_hat, [10.0, -10.0, -100.0])
+    off = ThetaEstimator.from_gains(AdaptiveGains(enabled=False), MASS)
+    off.update(np.ones(3), 1.0)
+    np.testing.assert_array_equal(off.theta_hat, np.zeros(3))

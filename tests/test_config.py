@@ -1,0 +1,83 @@
+"""Configs: every shipped scenario loads; bad input names the field; the CLI exits 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from acmpc.config import apply_overrides, load_scenario, parse_override, scenario_from_dict
+from acmpc.exceptions import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = sorted((ROOT / "configs").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_shipped_configs_load(path: Path) -> None:
+    sc = load_scenario(path)
+    assert sc.sim == "centroidal"
+
+
+def test_overrides_reach_the_dataclasses() -> None:
+    sc = load_scenario(CONFIGS[0], ["payload.mass=12.5", "solver.name=osqp", "mpc.horizon=12", "adaptation.k1=[3, 3, 5]"])
+    assert sc.payload.mass == 12.5
+    assert sc.solver.name == "osqp"
+    assert sc.mpc.horizon == 12
+    assert sc.adaptation.k1 == (3.0, 3.0, 5.0)
+    assert parse_override("walk.first_foot=left") == (["walk", "first_foot"], "left")
+
+
+@pytest.mark.parametrize(
+    "data,field",
+    [
+        ({"payload": {"mass": -1.0}}, "payload.mass"),
+        ({"payload": {"masss": 1.0}}, "payload.masss"),
+        ({"mpc": {"horizon": 0}}, "mpc.horizon"),
+        ({"mpc": {"horizon": 1.5}}, "mpc.horizon"),
+        ({"mpc": {"lyapunov": "sometimes"}}, "mpc.lyapunov"),
+        ({"adaptation": {"k1": [0.1, 0.1, 0.1], "k2": [0.5, 0.5, 0.5], "beta": [1, 1, 1]}}, "adaptation.beta"),
+        ({"adaptation": {"k2": -1.0}}, "adaptation.k2"),
+        ({"walk": {"n_steps": "ten"}}, "walk.n_steps"),
+        ({"sim": "gazebo"}, "sim"),
+        ({"controller": {"adaptive": "yes"}}, "controller.adaptive"),
+        ({"payload": {"offset": [1, 2]}}, "payload.offset"),
+    ],
+)
+def test_bad_values_name_the_field(data: dict, field: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        scenario_from_dict(data)
+    assert info.value.field == field, str(info.value)
+
+
+def test_override_syntax_error() -> None:
+    with pytest.raises(ConfigError):
+        apply_overrides({}, ["no_equals_sign"])
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "acmpc.cli", *args], capture_output=True, text=True, cwd=ROOT, timeout=120)
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--set", "payload.mass=-3"], "payload.mass"),
+        (["--set", "mpc.horizonn=10"], "mpc.horizonn"),
+        (["--solver", "nosuchsolver"], "nosuchsolver"),
+    ],
+)
+def test_cli_bad_config_exits_2_with_one_line(args: list[str], needle: str, tmp_path: Path) -> None:
+    r = _cli("run", str(ROOT / "configs" / "stand.toml"), "--out", str(tmp_path), *args)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln]
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+def test_cli_broken_toml_exits_2(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[payload\nmass = 3\n")
+    r = _cli("run", str(bad), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "not valid TOML" in r.stderr
