@@ -12,7 +12,7 @@ MASS = 90.27
 
 
 def random_tick(rng: np.random.Generator, N: int, S: int) -> TickInput:
-    active = rng.random((N, 8)) < 0.7
+    active = np.repeat(rng.random((N, 2)) < 0.7, 4, axis=1)  # a foot's 4 corners share their status
     points = rng.normal(scale=0.3, size=(N, 8, 3))
     points[..., 2] = 0.0
     yaw = rng.uniform(-1.0, 1.0, size=(N, 8))
@@ -152,3 +152,27 @@ def test_pattern_is_fixed_across_ticks() -> None:
         assert np.allclose(prob.P.toarray(), prob.P.toarray().T)
         assert np.linalg.eigvalsh(prob.P.toarray()).min() > 0
     assert len(patterns) == 1
+
+
+def test_reduced_problem_solves_the_full_one() -> None:
+    """Dropping inactive corners and unused slots changes nothing but the size."""
+    from acmpc.qp import QPSettings, make_backend
+
+    rng = np.random.default_rng(11)
+    N, S = 6, 2
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS)
+    tick = random_tick(rng, N, S)
+    tick.contacts.points[..., 2] = 0.0
+    tick.contacts.slot_used[1] = False
+    tick.contacts.slot[tick.contacts.slot == 1] = -1
+    lin = lin_at(qp, random_point(qp, tick, rng), tick)
+    backend = make_backend("clarabel", QPSettings(eps_abs=1e-9))
+    full = backend.solve(qp.build_full(tick, lin))
+    reduced = qp.build(tick, lin)
+    assert reduced.problem.P.shape[0] < qp.layout.n
+    red = make_backend("clarabel", QPSettings(eps_abs=1e-9)).solve(reduced.problem)
+    assert full.status.value == "solved" and red.status.value == "solved"
+    z_red = reduced.expand(red.x)
+    inactive = ~reduced.keep
+    assert np.max(np.abs(full.x[inactive])) < 1e-6  # decoupled corners sit at zero in the full problem
+    np.testing.assert_allclose(z_red[reduced.keep], full.x[reduced.keep], atol=1e-5 * max(1.0, np.abs(full.x).max()))

@@ -103,6 +103,7 @@ class AdaptiveMpcController:
         self.qp = MpcQP(settings, gains, mass)
         self.estimator = ThetaEstimator.from_gains(gains, mass)
         self.footholds = Footholds()
+        self._corner_cache: dict[tuple[int, bool], tuple[np.ndarray, float]] = {}
         self.payload_offset = None if payload_offset is None else np.asarray(payload_offset, float)
         self.step_adjustments: dict[int, np.ndarray] = {}  # footstep index -> latest delta (2,) [m]
         self._prev: QPSolutionView | None = None
@@ -133,18 +134,14 @@ class AdaptiveMpcController:
                 cols = slice(4 * foot, 4 * foot + 4)
                 adjustable = step.t_start > t + 1e-9 and step.index not in self.footholds.landed
                 if adjustable:
-                    centre, fyaw = np.asarray(step.position, float), float(step.yaw)
                     if step.index not in slot_of and len(slot_of) < S:
                         sidx = len(slot_of)
                         slot_of[step.index] = sidx
-                        slot_yaw[sidx] = fyaw
+                        slot_yaw[sidx] = float(step.yaw)
                         slot_footstep[sidx] = step.index
                     slot[k, cols] = slot_of.get(step.index, -1)
-                else:
-                    centre, fyaw = self.footholds.place(step)
                 active[k, cols] = True
-                points[k, cols] = centre + self.corners.of(foot) @ rot_z(fyaw).T
-                yaw[k, cols] = fyaw
+                points[k, cols], yaw[k, cols] = self._corner_points(step, planned=adjustable)
         return HorizonContacts(
             active=active,
             points=points,
@@ -155,6 +152,17 @@ class AdaptiveMpcController:
             slot_footstep=slot_footstep,
         )
 
+    def _corner_points(self, step: Footstep, planned: bool) -> tuple[np.ndarray, float]:
+        """World corners (4, 3) [m] and yaw [rad] of a footstep, planned or as landed (cached)."""
+        landed = not planned and step.index in self.footholds.landed
+        key = (step.index, landed)
+        hit = self._corner_cache.get(key)
+        if hit is None:
+            centre, fyaw = self.footholds.place(step) if landed else (np.asarray(step.position, float), float(step.yaw))
+            hit = (centre + self.corners.of(step.foot) @ rot_z(fyaw).T, fyaw)
+            self._corner_cache[key] = hit
+        return hit
+
     def current_contacts(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(active (8,), corner points (8, 3)) at time t from the plan and the footholds."""
         active = np.zeros(N_CORNERS, bool)
@@ -162,9 +170,8 @@ class AdaptiveMpcController:
         for foot, step in enumerate(self.plan.stance(t + 1e-9)):
             if step is None:
                 continue
-            centre, fyaw = self.footholds.place(step)
             active[4 * foot : 4 * foot + 4] = True
-            points[4 * foot : 4 * foot + 4] = centre + self.corners.of(foot) @ rot_z(fyaw).T
+            points[4 * foot : 4 * foot + 4] = self._corner_points(step, planned=False)[0]
         return active, points
 
     def commit_touchdowns(self, t: float) -> None:
@@ -173,7 +180,12 @@ class AdaptiveMpcController:
             if step.t_start <= t + 1e-9 and step.index not in self.footholds.landed:
                 delta = self.step_adjustments.get(step.index, np.zeros(2))
                 centre = np.asarray(step.position, float) + rot_z(step.yaw)[:, :2] @ delta
-                self.footholds.landed[step.index] = (centre, float(step.yaw))
+                self.land(step, centre, float(step.yaw))
+
+    def land(self, step: Footstep, centre: np.ndarray, yaw: float) -> None:
+        """Record where ``step`` touched down (centre [m] world, yaw [rad])."""
+        self.footholds.landed[step.index] = (np.asarray(centre, float).copy(), float(yaw))
+        self._corner_cache.pop((step.index, True), None)
 
     # ----------------------------------------------------------- tick
     def payload_arm(self, t: float, com: np.ndarray, payload_point: np.ndarray | None) -> np.ndarray:
@@ -187,7 +199,9 @@ class AdaptiveMpcController:
             arm0 = rot_z(float(heading[0])) @ self.payload_offset
         else:
             return np.zeros((N, 3))
-        return np.array([rot_z(float(h - heading[0])) @ arm0 for h in heading])
+        dpsi = heading - heading[0]
+        c, s = np.cos(dpsi), np.sin(dpsi)
+        return np.column_stack([c * arm0[0] - s * arm0[1], s * arm0[0] + c * arm0[1], np.full(N, arm0[2])])
 
     def step(self, t: float, x: np.ndarray, payload_point: np.ndarray | None = None) -> TickOutput:
         """One MPC tick at time t [s] on the measured state x = (c, h_l, h_w) (world)."""

@@ -29,7 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import qpsolvers
-import scipy.sparse as sp
 
 from .adaptation import AdaptiveGains
 from .exceptions import ConfigError
@@ -364,6 +363,9 @@ class MpcQP:
         self.beta = gains.beta_vec
         self._build_patterns()
         self._hessian_pattern()
+        diag = np.eye(3, dtype=bool)
+        self._skew_diag_mask = np.broadcast_to(diag, (N, N_CORNERS, 3, 3)).copy()  # structural zeros of S(a)
+        self._all_eq_rows = np.ones(L.n_eq, bool)
         self._q_const = np.zeros(L.n)
         self._q_const[L.off_sv : L.off_sv + L.n_lyap] = settings.w_slack_lyapunov
         self._q_const[L.off_se : L.off_se + L.n_eta_slack] = settings.w_slack_eta
@@ -485,8 +487,8 @@ class MpcQP:
         P.set("sym", np.broadcast_to(-2.0 * wsym / 4.0, (N, 2, len(pairs), 3)))
         self._Ppat = P
 
-    def _hessian(self, active: np.ndarray) -> tuple["sp.csc_matrix", np.ndarray]:
-        """P for this tick's schedule, and the rate weight of knot 0 per corner (for q)."""
+    def _hessian(self, active: np.ndarray) -> np.ndarray:
+        """Write P's values for this tick's schedule; return the rate weight of knot 0 per corner (for q)."""
         wr = self.settings.w_force_rate
         N = self.layout.N
         act = active.astype(float)
@@ -503,7 +505,7 @@ class MpcQP:
             off = np.broadcast_to((-2.0 * w[1:])[:, :, None], (N - 1, N_CORNERS, 3))
             P.set("rate_lo", off)
             P.set("rate_hi", off)
-        return P.matrix(), w[0]
+        return w[0]
 
     # ------------------------------------------------------------------ build
     def build(self, tick: TickInput, lin: Linearization) -> "ReducedQP":
@@ -511,25 +513,43 @@ class MpcQP:
 
         Solvers factor what they are given, explicit zeros included: the
         reduced problem is 2-3x faster to solve than the fixed-layout one.
+        The reduced matrices are assembled straight from the value blocks.
         """
-        full = self.build_full(tick, lin)
+        q, h, b, lb, ub = self._fill(tick, lin)
         L = self.layout
+        con = tick.contacts
         keep = np.ones(L.n, bool)
-        keep[self._fidx] = tick.contacts.active[:, :, None]
-        keep[L.d(np.arange(L.S)[:, None], np.arange(2))] = tick.contacts.slot_used[:, None]
-        n_pyr = 4 * N_CORNERS * L.N
+        keep[self._fidx] = con.active[:, :, None]
+        keep[L.d(np.arange(L.S)[:, None], np.arange(2))] = con.slot_used[:, None]
         rows = np.ones(L.n_in, bool)
-        rows[:n_pyr] = np.repeat(tick.contacts.active.ravel(), 4)
-        P = full.P[keep][:, keep]
-        A = full.A[:, keep]
-        G = full.G[rows][:, keep]
-        for M in (P, A, G):
-            M.eliminate_zeros()
-        problem = qpsolvers.Problem(P.tocsc(), full.q[keep], G.tocsc(), full.h[rows], A.tocsc(), full.b, full.lb[keep], full.ub[keep])
+        rows[: 4 * N_CORNERS * L.N] = np.repeat(con.active.ravel(), 4)
+        on_slot = np.zeros((L.N, L.S), bool)
+        kk, jj = np.nonzero(con.slot >= 0)
+        on_slot[kk, con.slot[kk, jj]] = True
+        drop = {
+            "hw_f": self._skew_diag_mask,
+            "hw_c": self._skew_diag_mask[0, 0][None].repeat(L.N - 1, 0),
+            "hw_d": np.broadcast_to(~on_slot[:, :, None, None], (L.N, L.S, 3, 2)),
+        }
+        problem = qpsolvers.Problem(
+            self._Ppat.submatrix(keep, keep),
+            q[keep],
+            self._G.submatrix(rows, keep),
+            h[rows],
+            self._A.submatrix(self._all_eq_rows, keep, drop),
+            b,
+            lb[keep],
+            ub[keep],
+        )
         return ReducedQP(problem=problem, keep=keep)
 
     def build_full(self, tick: TickInput, lin: Linearization) -> qpsolvers.Problem:
         """The QP on the fixed layout: ``min 1/2 z'Pz + q'z  s.t.  Gz <= h, Az = b, lb <= z <= ub``."""
+        q, h, b, lb, ub = self._fill(tick, lin)
+        return qpsolvers.Problem(self._Ppat.matrix(), q, self._G.matrix(), h, self._A.matrix(), b, lb, ub)
+
+    def _fill(self, tick: TickInput, lin: Linearization) -> tuple[np.ndarray, ...]:
+        """Write this tick's values into the patterns of P, A, G; return (q, h, b, lb, ub)."""
         s = self.settings
         L = self.layout
         N, S = L.N, L.S
@@ -570,7 +590,6 @@ class MpcQP:
                 hw_d[:, sidx] = (contrib * mask).sum(axis=1)
         A.set("hw_d", dt * hw_d)
         A.set("us_f", np.broadcast_to(-act[:, :, None], (N, N_CORNERS, 3)))
-        Aeq = A.matrix()
 
         b = np.zeros(L.n_eq)
         dyn = b[: 9 * N].reshape(N, 9)
@@ -638,14 +657,13 @@ class MpcQP:
                 G.set("eta_next", nxt)
                 G.set("eta_prev", -prev)
                 h[L.off_eta_row + first_rows : L.off_eta_row + first_rows + N - 1] = np.where(outside, 0.0, s.alpha_bar)
-        Gin = G.matrix()
 
         # linear cost
         q = self._q_const.copy()
         kk = np.arange(1, N + 1)
         a3 = np.arange(3)
         q[L.x(kk[:, None], a3)] = -2.0 * np.asarray(s.w_z1, float) * tick.com_ref[1 : N + 1]
-        P, w_rate0 = self._hessian(con.active)
+        w_rate0 = self._hessian(con.active)
         q[L.f(0, np.arange(N_CORNERS)[:, None], a3)] += -2.0 * w_rate0[:, None] * tick.f_prev
 
         # bounds
@@ -665,7 +683,7 @@ class MpcQP:
         dl[:] = np.asarray(s.step_lower, float)
         du[:] = np.asarray(s.step_upper, float)
         lb[L.off_sv :] = 0.0
-        return qpsolvers.Problem(P, q, Gin, h, Aeq, b, lb, ub)
+        return q, h, b, lb, ub
 
     def _lyapunov_linear(self, tick: TickInput, lin: Linearization):
         """Gradient rows and right-hand side of the linearised Lyapunov decrease at k = 1..N-1."""

@@ -38,14 +38,10 @@ class SparsePattern:
 
     def finalize(self) -> None:
         """Compute the CSC structure; call once after every block is added."""
-        rows = np.concatenate(self._rows) if self._rows else np.zeros(0, np.int64)
-        cols = np.concatenate(self._cols) if self._cols else np.zeros(0, np.int64)
-        keys = cols * self.shape[0] + rows
-        unique, self._slot = np.unique(keys, return_inverse=True)
-        self._indices = (unique % self.shape[0]).astype(np.int32)
-        counts = np.bincount((unique // self.shape[0]).astype(np.int64), minlength=self.shape[1])
-        self._indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-        self._nnz = unique.size
+        self._all_rows = np.concatenate(self._rows) if self._rows else np.zeros(0, np.int64)
+        self._all_cols = np.concatenate(self._cols) if self._cols else np.zeros(0, np.int64)
+        self._full = _csc_structure(self._all_rows, self._all_cols, self.shape)
+        self._sub_cache: dict[bytes, _Structure] = {}
         self.values = np.zeros(self._size)
 
     def block(self, name: str) -> np.ndarray:
@@ -59,5 +55,53 @@ class SparsePattern:
 
     def matrix(self) -> sp.csc_matrix:
         """The current values as a CSC matrix with the fixed pattern (duplicates summed)."""
-        data = np.bincount(self._slot, weights=self.values, minlength=self._nnz)
-        return sp.csc_matrix((data, self._indices.copy(), self._indptr.copy()), shape=self.shape)
+        return self._full.assemble(self.values)
+
+    def submatrix(self, rows: np.ndarray, cols: np.ndarray, drop: dict[str, np.ndarray] | None = None) -> sp.csc_matrix:
+        """The current values restricted to boolean ``rows`` x ``cols``, renumbered.
+
+        ``drop`` maps block names to boolean masks (broadcast to the block's
+        value shape) of entries known to be zero at this tick; they leave the
+        pattern.  Sub-patterns are cached by their masks, so a schedule that
+        repeats costs one ``bincount`` per matrix.
+        """
+        drop = drop or {}
+        key = rows.tobytes() + cols.tobytes() + b"".join(k.encode() + np.asarray(v).tobytes() for k, v in sorted(drop.items()))
+        st = self._sub_cache.get(key)
+        if st is None:
+            ok = rows[self._all_rows] & cols[self._all_cols]
+            for name, mask in drop.items():
+                sl = self._slices[name]
+                ok[sl] &= ~np.asarray(mask, bool).ravel()  # mask has the block's value shape
+            sel = np.flatnonzero(ok)
+            new_row = np.cumsum(rows) - 1
+            new_col = np.cumsum(cols) - 1
+            shape = (int(rows.sum()), int(cols.sum()))
+            st = _csc_structure(new_row[self._all_rows[sel]], new_col[self._all_cols[sel]], shape, sel)
+            if len(self._sub_cache) > 4096:
+                self._sub_cache.clear()
+            self._sub_cache[key] = st
+        return st.assemble(self.values)
+
+
+class _Structure:
+    """CSC structure of a set of triplets: where each triplet's value is summed."""
+
+    def __init__(self, slot, indices, indptr, nnz, shape, sel):
+        self.slot, self.indices, self.indptr, self.nnz, self.shape, self.sel = slot, indices, indptr, nnz, shape, sel
+
+    def assemble(self, values: np.ndarray) -> sp.csc_matrix:
+        v = values if self.sel is None else values[self.sel]
+        data = np.bincount(self.slot, weights=v, minlength=self.nnz)
+        m = sp.csc_matrix(self.shape)
+        m.data, m.indices, m.indptr = data, self.indices.copy(), self.indptr.copy()
+        return m
+
+
+def _csc_structure(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], sel: np.ndarray | None = None) -> _Structure:
+    keys = cols.astype(np.int64) * shape[0] + rows
+    unique, slot = np.unique(keys, return_inverse=True)
+    indices = (unique % max(shape[0], 1)).astype(np.int32)
+    counts = np.bincount((unique // max(shape[0], 1)).astype(np.int64), minlength=shape[1])
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    return _Structure(slot, indices, indptr, unique.size, shape, sel)

@@ -1,0 +1,139 @@
+"""Closed loop on the exact centroidal dynamics: the issue's acceptance figures, fallbacks, logs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acmpc.centroidal_sim import build_setup, run_centroidal
+from acmpc.config import load_scenario
+from acmpc.qp import QPResult, QPStatus
+
+ROOT = Path(__file__).resolve().parents[1]
+G = 9.81
+CONTRACT = [
+    "sim", "robot", "solver", "adaptive", "stability_constraints", "duration_s", "wall_time_s",
+    "real_time_factor", "fell", "distance_m", "theta_true", "theta_hat_final", "theta_rel_err",
+    "com_err_rms_m", "com_err_max_m", "com_height_err_final_m", "friction_violation_max_N",
+    "lyapunov_slack_ticks", "eta_slack_ticks", "qp_failures", "mpc_ticks", "mpc_tick_ms",
+]
+
+
+def run(config: str, *overrides: str, out: Path | None = None) -> dict:
+    sc = load_scenario(ROOT / "configs" / config, ["output.plots=false", "output.progress=false", *overrides])
+    return run_centroidal(build_setup(sc), out)
+
+
+def assert_acceptance(s: dict) -> None:
+    """The bounds of issue 2 for a payload walk."""
+    m = s["mass_kg"]
+    assert not s["fell"]
+    assert s["theta_rel_err"] is not None and s["theta_rel_err"] <= 0.05, s["theta_rel_err"]
+    assert s["com_height_err_final_m"] <= 0.005, s["com_height_err_final_m"]
+    assert s["com_err_rms_m"] <= 0.02, s["com_err_rms_m"]
+    assert s["friction_violation_max_N"] <= 1e-6 * m * G, s["friction_violation_max_N"]
+    assert s["qp_failures"] == 0
+    assert s["distance_m"] >= 1.0
+
+
+def test_stand_with_payload_converges(tmp_path: Path) -> None:
+    s = run("stand.toml", "payload.mass=15", "duration_s=3.0", out=tmp_path)
+    assert set(CONTRACT) <= set(s), set(CONTRACT) - set(s)
+    assert not s["fell"] and s["qp_failures"] == 0
+    assert s["theta_rel_err"] <= 0.05
+    assert s["com_height_err_final_m"] <= 0.005
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk["mpc_ticks"] == s["mpc_ticks"] == 150
+    log = np.load(tmp_path / "log.npz")
+    for key in ("t", "com", "com_ref", "forces", "theta_hat", "lyapunov_rate", "eta_margin", "lyapunov_slack", "solve_ms"):
+        assert len(log[key]) == 150, key
+    # the Lyapunov constraint holds at every tick where its slack is unused
+    unused = log["lyapunov_slack"] <= 1e-6
+    assert np.all(log["lyapunov_rate"][unused] <= 1e-6 * max(1.0, np.abs(log["lyapunov_rate"]).max()))
+
+
+class FailingBackend:
+    """A backend whose every solve fails (the controller must fall back, never raise)."""
+
+    name = "always-fails"
+
+    def solve(self, problem, initvals=None) -> QPResult:
+        return QPResult(status=QPStatus.FAILED, x=None, y=None, z=None, solve_time_s=0.0, setup_time_s=0.0,
+                        iterations=None, primal_residual=float("inf"), message="injected failure")
+
+    def reset(self) -> None:
+        pass
+
+
+def test_failed_solves_fall_back_and_are_counted() -> None:
+    sc = load_scenario(ROOT / "configs" / "stand.toml", ["duration_s=1.0", "output.plots=false"])
+    setup = build_setup(sc)
+    setup.controller.backend = FailingBackend()
+    s = run_centroidal(setup)
+    assert s["qp_failures"] == s["mpc_ticks"] == 50
+    assert not s["fell"]  # the adaptive law spread over the corners still stands
+
+
+def test_interrupted_run_writes_partial_log(tmp_path: Path) -> None:
+    sc = load_scenario(ROOT / "configs" / "stand.toml", ["duration_s=2.0", "output.plots=false"])
+    setup = build_setup(sc)
+    real_step = setup.controller.step
+    calls = {"n": 0}
+
+    def step(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 20:
+            raise KeyboardInterrupt
+        return real_step(*args, **kwargs)
+
+    setup.controller.step = step
+    with pytest.raises(KeyboardInterrupt):
+        run_centroidal(setup, tmp_path)
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["partial"] is True and s["mpc_ticks"] == 19 and "KeyboardInterrupt" in s["error"]
+    assert len(np.load(tmp_path / "log.npz")["t"]) == 19
+
+
+def test_cli_writes_summary_log_and_plots(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "acmpc.cli", "run", str(ROOT / "configs" / "stand.toml"), "--set", "duration_s=1.0", "--out", str(tmp_path)],
+        capture_output=True, text=True, cwd=ROOT, timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    for name in ("summary.json", "log.npz", "com.png", "theta.png", "normal_forces.png", "margins.png", "solve_times.png"):
+        assert (tmp_path / name).exists(), name
+
+
+@pytest.mark.slow
+def test_walk_payload_acceptance() -> None:
+    assert_acceptance(run("walk_payload.toml"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ("payload.mass=0", "payload.force=[0, 50, 0]"),  # lateral 50 N
+        ("payload.mass=0", "payload.force=[0, 0, 50]"),  # upward 50 N
+        ("payload.offset=[0.4, -0.15, 0.2]",),  # the payload at another point
+        ("payload.mass=10", "payload.offset=[0.3, 0.0, 0.1]", "walk.yaw_rate=0.2"),  # turning
+    ],
+    ids=["lateral50N", "upward50N", "other-point", "turning"],
+)
+def test_other_disturbances_acceptance(overrides: tuple[str, ...]) -> None:
+    assert_acceptance(run("walk_payload.toml", *overrides))
+
+
+@pytest.mark.slow
+def test_adaptation_removes_the_nominal_sag() -> None:
+    nominal = run("walk_payload_nominal.toml")
+    adaptive = run("walk_payload.toml")
+    assert not nominal["fell"]
+    # the nominal MPC sags by theta / (m k1 k2) ~ 0.1 m; the adaptive one stays within 5 mm
+    assert nominal["com_height_err_final_m"] > 0.05
+    assert adaptive["com_height_err_final_m"] < 0.1 * nominal["com_height_err_final_m"]
