@@ -113,6 +113,8 @@ class RunLog:
             friction_violation_max_N=float(np.max(a["friction_violation"])) if n else 0.0,
             lyapunov_slack_ticks=int(np.sum(a["lyapunov_slack"] > SLACK_TOL)) if n else 0,
             eta_slack_ticks=int(np.sum(a["eta_slack"] > SLACK_TOL)) if n else 0,
+            lyapunov_slack_max=float(np.max(a["lyapunov_slack"])) if n else 0.0,
+            eta_slack_max=float(np.max(a["eta_slack"])) if n else 0.0,
             lyapunov_rate_max=float(np.max(a["lyapunov_rate"])) if n else None,
             qp_failures=int(np.sum(a["fallback"])) if n else 0,
             mpc_ticks=int(n),
