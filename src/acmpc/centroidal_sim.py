@@ -66,12 +66,19 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         settings=mpc,
         gains=sc.effective_gains(),
         backend=backend,
-        payload_offset=np.asarray(sc.payload.offset, float),
+        payload_offset=payload_offset(sc, robot),
     )
     duration = sc.duration_s if sc.duration_s > 0 else plan.duration
     c0, _, _ = reference.sample(0.0)
     x0 = np.concatenate([c0, np.zeros(6)])
     return Setup(scenario=sc, robot=robot, controller=controller, duration_s=float(duration), x0=x0)
+
+
+def payload_offset(sc: Scenario, robot: RobotParams) -> np.ndarray:
+    """Where theta acts relative to the CoM, heading frame [m]: the hands for a box, else `payload.offset`."""
+    if sc.payload.kind == "box":
+        return np.asarray(robot.hands_offset, float)
+    return np.asarray(sc.payload.offset, float)
 
 
 def true_disturbance(sc: Scenario, t: float) -> np.ndarray:
@@ -103,7 +110,8 @@ def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = F
             stability_constraints=bool(sc.controller.stability_constraints),
             mass_kg=m,
             payload_mass_kg=sc.payload.mass,
-            payload_offset_m=list(sc.payload.offset),
+            payload_offset_m=ctrl.payload_offset.tolist(),
+            payload_kind=sc.payload.kind,
             disturbance_force_N=list(sc.payload.force),
             mpc_rate_hz=s.rate_hz,
             horizon=s.horizon,
@@ -132,7 +140,7 @@ def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = F
             ctrl.commit_touchdowns(t)
             theta = true_disturbance(sc, t)
             heading = float(ctrl.reference.heading(t))
-            offset_w = rot_z(heading) @ np.asarray(sc.payload.offset, float)
+            offset_w = rot_z(heading) @ ctrl.payload_offset
             if i % ticks_every == 0:
                 out = ctrl.step(t, x, payload_point=x[0:3] + offset_w)
                 forces = out.forces

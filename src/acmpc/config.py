@@ -18,8 +18,10 @@ from .adaptation import AdaptiveGains
 from .exceptions import ConfigError
 from .mpc import MpcSettings
 from .planning import WalkCommand
+from .wbc import WbcSettings
 
 SIM_KINDS = ("centroidal", "pybullet")
+PAYLOAD_KINDS = ("point", "box")
 
 
 @dataclass(frozen=True)
@@ -52,8 +54,13 @@ class PayloadConfig:
     offset: tuple[float, float, float] = (0.35, 0.0, 0.0)
     force: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start_s: float = 0.0
+    kind: str = "point"  # PyBullet: "point" (a force at CoM + offset on `link`) or "box" (a rigid box held between the hands)
+    link: str = "base_link"  # PyBullet, kind = "point": the link the force is applied to
+    box_size: tuple[float, float, float] = (0.2, 0.3, 0.2)  # [m] PyBullet box payload
 
     def __post_init__(self) -> None:
+        if self.kind not in PAYLOAD_KINDS:
+            raise ConfigError("kind", f"got {self.kind!r}, allowed: {', '.join(PAYLOAD_KINDS)}")
         if not _is_number(self.mass) or self.mass < 0:
             raise ConfigError("mass", f"must be a number >= 0 [kg], got {self.mass!r}")
         if not _is_number(self.start_s) or self.start_s < 0:
@@ -86,6 +93,26 @@ class SolverConfig:
 class OutputConfig:
     plots: bool = True
     progress: bool = True
+    video: bool = True  # PyBullet: a GIF rendered headless with the TinyRenderer
+    video_period_s: float = 0.05  # [s] simulated time between frames
+    video_size: tuple[float, float] = (320.0, 240.0)  # [px]
+
+
+@dataclass(frozen=True)
+class PybulletConfig:
+    """PyBullet closed loop: ground friction, GUI, WBC rate [Hz] (torques held between WBC ticks)."""
+
+    friction: float = 1.0
+    gui: bool = False
+    wbc_rate_hz: float = 1000.0
+    push_force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [N] world, on `push_link`
+    push_start_s: float = 0.0
+    push_duration_s: float = 0.0
+    push_link: str = "torso_2_link"
+
+    def __post_init__(self) -> None:
+        _positive("friction", self.friction)
+        _positive("wbc_rate_hz", self.wbc_rate_hz)
 
 
 @dataclass(frozen=True)
@@ -103,6 +130,8 @@ class Scenario:
     mpc: MpcSettings = field(default_factory=MpcSettings)
     solver: SolverConfig = field(default_factory=SolverConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    pybullet: PybulletConfig = field(default_factory=PybulletConfig)
+    wbc: WbcSettings = field(default_factory=WbcSettings)
 
     def __post_init__(self) -> None:
         if self.sim not in SIM_KINDS:

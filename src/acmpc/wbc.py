@@ -1,0 +1,260 @@
+"""Whole-body inverse dynamics: the MPC's corner forces and the plan's motion into joint torques.
+
+Pinocchio + qpsolvers (through `acmpc.qp`), not placo: the QP tracks the
+MPC's *corner* forces with the same corner parametrisation and friction
+pyramids as the MPC, which placo's contact models do not expose.
+
+Decision variables ``x = (v_dot, f)``: the generalised acceleration (nv) and
+3-D world forces at the 4 corners of each stance sole.  Torques are
+eliminated, ``tau = M_a v_dot + h_a - J_a' f`` (actuated rows), so::
+
+    min  w_f |f - f_mpc|^2 + sum_tasks w_i |J_i v_dot + Jdot_i v - a_i*|^2 + reg
+    s.t. M_b v_dot + h_b = J_b' f              (floating-base rows: Newton-Euler)
+         J_foot v_dot + Jdot_foot v = -Kd v_foot   (each stance sole: no slip)
+         friction pyramids, f_z >= f_min per corner
+         tau_min <= M_a v_dot + h_a - J_a' f <= tau_max
+
+Tasks: CoM (PD to the reference), swing soles (PD on position and
+orientation), torso orientation (upright, planned heading), posture (PD to
+the reference configuration).  All vectors world frame (Pinocchio
+LOCAL_WORLD_ALIGNED); corner offsets in the sole frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+import qpsolvers
+
+from .qp import QPBackend, QPSettings, QPStatus, make_backend
+
+
+@dataclass(frozen=True)
+class WbcSettings:
+    """Weights (dimensionless, on [N] or [m/s^2]/[rad/s^2] errors) and PD gains [1/s^2], [1/s]."""
+
+    w_force: float = 1.0e-2
+    w_com: float = 10.0
+    w_swing: float = 1.0e3
+    w_torso: float = 10.0
+    w_posture: float = 1.0e-1
+    w_reg: float = 1.0e-5
+    kp_com: float = 50.0
+    kd_com: float = 14.0
+    kp_swing: float = 600.0
+    kd_swing: float = 50.0
+    kp_torso: float = 200.0
+    kd_torso: float = 28.0
+    kp_posture: float = 50.0
+    kd_posture: float = 14.0
+    kd_stance: float = 20.0
+    mu: float = 0.7
+    f_min: float = 0.0
+    torque_margin: float = 0.98  # fraction of the URDF effort limit the QP may use
+    solver: str = "quadprog"
+
+
+@dataclass
+class SwingTarget:
+    """Desired sole pose and its derivatives for a swinging foot (world)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    yaw: float
+    yaw_rate: float = 0.0
+
+
+@dataclass
+class WbcCommand:
+    """What the WBC tracks at one instant (world frame)."""
+
+    stance: tuple[bool, bool]  # (left, right) soles in contact
+    forces: np.ndarray  # (8, 3) [N] desired corner forces (left 0-3, right 4-7)
+    com: np.ndarray  # (3,) [m]
+    com_vel: np.ndarray
+    com_acc: np.ndarray
+    heading: float  # [rad] torso yaw
+    swing: tuple[SwingTarget | None, SwingTarget | None]
+    external: tuple[tuple[str, np.ndarray, np.ndarray], ...] = ()
+    """Estimated external forces: (frame, world offset of the point from the frame [m], force [N] world)."""
+
+
+@dataclass
+class WbcOutput:
+    tau: np.ndarray  # (nv - 6,) [N m] actuated joints, Pinocchio order
+    forces: np.ndarray  # (8, 3) corner forces the QP settled on (zero in swing)
+    v_dot: np.ndarray
+    status: str
+    solve_ms: float
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class WholeBodyController:
+    """Inverse-dynamics QP for a free-flyer humanoid with two rectangular soles."""
+
+    def __init__(
+        self,
+        model: "pin.Model",
+        sole_frames: tuple[str, str],
+        corners: tuple[np.ndarray, np.ndarray],
+        torso_frame: str,
+        q_posture: np.ndarray,
+        settings: WbcSettings = WbcSettings(),
+        backend: QPBackend | None = None,
+    ):
+        self.model = model
+        self.data = model.createData()
+        self.settings = settings
+        self.sole_ids = tuple(model.getFrameId(f) for f in sole_frames)
+        self.torso_id = model.getFrameId(torso_frame)
+        self.corners = tuple(np.asarray(c, float) for c in corners)  # (4, 3) sole-frame offsets
+        self.q_posture = np.asarray(q_posture, float).copy()
+        self.nv = model.nv
+        self.tau_max = settings.torque_margin * np.asarray(model.effortLimit[6:], float)
+        self.backend = backend or make_backend(settings.solver, QPSettings(eps_abs=1e-8, dense=True))
+        self.mu_bar = settings.mu / np.sqrt(2.0)
+        self._a0 = np.zeros(self.nv)
+        self.last_tau = np.zeros(self.nv - 6)
+
+    def _kinematics(self, q: np.ndarray, v: np.ndarray) -> None:
+        m, d = self.model, self.data
+        pin.computeAllTerms(m, d, q, v)
+        pin.forwardKinematics(m, d, q, v, self._a0)
+        pin.updateFramePlacements(m, d)
+        pin.centerOfMass(m, d, q, v, self._a0)
+
+    def _frame(self, fid: int, v: np.ndarray):
+        """(J 6xnv, drift acceleration 6, velocity 6, placement) of a frame, LOCAL_WORLD_ALIGNED."""
+        m, d = self.model, self.data
+        J = pin.getFrameJacobian(m, d, fid, pin.LOCAL_WORLD_ALIGNED)
+        acc = pin.getFrameClassicalAcceleration(m, d, fid, pin.LOCAL_WORLD_ALIGNED)
+        return J, np.concatenate([acc.linear, acc.angular]), J @ v, d.oMf[fid]
+
+    def compute(self, q: np.ndarray, v: np.ndarray, cmd: WbcCommand) -> WbcOutput:
+        """Joint torques for the command at state (q, v) (Pinocchio convention)."""
+        s = self.settings
+        nv = self.nv
+        self._kinematics(q, v)
+        d = self.data
+        M = d.M.copy()
+        M = np.triu(M) + np.triu(M, 1).T
+        h = d.nle.copy()
+        stance_feet = [i for i in (0, 1) if cmd.stance[i]]
+        nf = 12 * len(stance_feet)
+        n = nv + nf
+        # contact Jacobians of the corners (world-aligned linear), stacked (nf x nv)
+        Jc = np.zeros((nf, nv))
+        eq_rows: list[np.ndarray] = []
+        eq_rhs: list[np.ndarray] = []
+        H = np.zeros((n, n))
+        g = np.zeros(n)
+
+        def task(J: np.ndarray, r: np.ndarray, w: float) -> None:
+            H[:nv, :nv] += w * J.T @ J
+            g[:nv] -= w * J.T @ r
+
+        f_des = np.zeros(nf)
+        for slot, foot in enumerate(stance_feet):
+            J, drift, vel, oMf = self._frame(self.sole_ids[foot], v)
+            R = oMf.rotation
+            for c in range(4):
+                r = R @ self.corners[foot][c]
+                Jp = J[:3] - pin.skew(r) @ J[3:]
+                Jc[12 * slot + 3 * c : 12 * slot + 3 * c + 3] = Jp
+            f_des[12 * slot : 12 * slot + 12] = cmd.forces[4 * foot : 4 * foot + 4].ravel()
+            row = np.zeros((6, n))
+            row[:, :nv] = J
+            eq_rows.append(row)
+            eq_rhs.append(-drift - s.kd_stance * vel)
+        # swing soles
+        for foot in (0, 1):
+            tgt = cmd.swing[foot]
+            if cmd.stance[foot] or tgt is None:
+                continue
+            J, drift, vel, oMf = self._frame(self.sole_ids[foot], v)
+            e_pos = tgt.position - oMf.translation
+            R_des = _rot_z(tgt.yaw)
+            e_rot = R_des @ pin.log3(R_des.T @ oMf.rotation) * -1.0
+            a_lin = tgt.acceleration + s.kp_swing * e_pos + s.kd_swing * (tgt.velocity - vel[:3])
+            a_ang = s.kp_swing * e_rot + s.kd_swing * (np.array([0.0, 0.0, tgt.yaw_rate]) - vel[3:])
+            task(J, np.concatenate([a_lin, a_ang]) - drift, s.w_swing)
+        # CoM
+        Jcom = d.Jcom
+        com, vcom = d.com[0], d.vcom[0]
+        a_com = cmd.com_acc + s.kp_com * (cmd.com - com) + s.kd_com * (cmd.com_vel - vcom)
+        task(Jcom, a_com - d.acom[0], s.w_com)
+        # torso orientation
+        J, drift, vel, oMf = self._frame(self.torso_id, v)
+        R_des = _rot_z(cmd.heading)
+        e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
+        task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_torso)
+        # posture (joints only)
+        Jp = np.zeros((nv - 6, nv))
+        Jp[:, 6:] = np.eye(nv - 6)
+        dq = pin.difference(self.model, q, self.q_posture)[6:]
+        task(Jp, s.kp_posture * dq - s.kd_posture * v[6:], s.w_posture)
+        # forces and regularisation
+        H[nv:, nv:] += s.w_force * np.eye(nf)
+        g[nv:] -= s.w_force * f_des
+        H += s.w_reg * np.eye(n)
+        H = 0.5 * (H + H.T)
+        # estimated external forces (the payload estimate) enter as generalised forces
+        tau_ext = np.zeros(nv)
+        for frame, offset, force in cmd.external:
+            fid = self.model.getFrameId(frame)
+            J = pin.getFrameJacobian(self.model, d, fid, pin.LOCAL_WORLD_ALIGNED)
+            tau_ext += (J[:3] - pin.skew(np.asarray(offset, float)) @ J[3:]).T @ np.asarray(force, float)
+        # floating-base dynamics rows: M_b v_dot + h_b = J_b' f + tau_ext_b
+        dyn = np.zeros((6, n))
+        dyn[:, :nv] = M[:6]
+        dyn[:, nv:] = -Jc[:, :6].T
+        A = np.vstack([dyn] + eq_rows)
+        b = np.concatenate([-h[:6] + tau_ext[:6]] + eq_rhs)
+        # inequalities: pyramids (world-aligned sole frame: yaw of the sole), torque limits
+        G_rows = []
+        h_rows = []
+        for slot, foot in enumerate(stance_feet):
+            R = self.data.oMf[self.sole_ids[foot]].rotation
+            tx, ty, nz = R[:, 0], R[:, 1], R[:, 2]
+            for c in range(4):
+                col = nv + 12 * slot + 3 * c
+                for dvec in (tx, -tx, ty, -ty):
+                    row = np.zeros(n)
+                    row[col : col + 3] = dvec - self.mu_bar * nz
+                    G_rows.append(row)
+                    h_rows.append(0.0)
+                row = np.zeros(n)
+                row[col : col + 3] = -nz
+                G_rows.append(row)
+                h_rows.append(-s.f_min)
+        Ma = M[6:]
+        ha = h[6:] - tau_ext[6:]
+        T = np.zeros((nv - 6, n))
+        T[:, :nv] = Ma
+        T[:, nv:] = -Jc[:, 6:].T
+        G = np.vstack(G_rows + [T, -T]) if G_rows else np.vstack([T, -T])
+        hvec = np.concatenate([np.array(h_rows), self.tau_max - ha, self.tau_max + ha])
+        problem = qpsolvers.Problem(H, g, G, hvec, A, b)
+        result = self.backend.solve(problem)
+        forces = np.zeros((8, 3))
+        if result.status is QPStatus.SOLVED and result.x is not None:
+            x = result.x
+            v_dot = x[:nv]
+            f = x[nv:]
+            tau = Ma @ v_dot + ha - Jc[:, 6:].T @ f
+            for slot, foot in enumerate(stance_feet):
+                forces[4 * foot : 4 * foot + 4] = f[12 * slot : 12 * slot + 12].reshape(4, 3)
+            status = "solved"
+            self.last_tau = tau
+        else:
+            v_dot = np.zeros(nv)
+            tau = self.last_tau  # hold the last torques: never take the loop down
+            status = result.status.value
+        return WbcOutput(tau=tau, forces=forces, v_dot=v_dot, status=status, solve_ms=1e3 * (result.solve_time_s + result.setup_time_s))
