@@ -1,0 +1,972 @@
+"""A PyBullet environment for a humanoid in torque control, with Pinocchio-convention state.
+
+`HumanoidEnv(spec)` loads the robot of an `acmpc.robot.RobotSpec` (Talos by
+default in the presets) on a flat plane, at 1 kHz, with the default joint
+motors disabled, and exposes:
+
+- ``state() -> (q, v)`` in Pinocchio's free-flyer convention (through
+  `acmpc.pybullet_bridge`), ``reset_state(q, v)``;
+- ``set_torques(tau)`` (Pinocchio ``v[6:]`` order, clipped to the URDF effort
+  limits) and ``step()`` (one time step; torques and external forces are
+  re-applied before every step: PyBullet clears both after each step);
+- ground contact forces per point / per foot, as world forces *on the robot*;
+- payloads: a rigid box held by both hands (`add_box_payload`), or a constant
+  external force at a point (`add_external_force`), and timed pushes (`push`);
+- headless rendering (`render_frame`) and `VideoRecorder` (animated GIF);
+- ``fallen()``.
+
+Conventions verified on PyBullet 3.2.7 (see tests/test_pybullet_bridge.py):
+
+- the base pose/velocity PyBullet reports is that of the base link's inertial
+  frame (Talos: offset (-0.08222, 0.00838, -0.07261) m, rotated by ~2 deg);
+- ``getLinkState(..., computeLinkVelocity=1)[6]`` is the velocity of the link's
+  inertial frame origin (its CoM), not of the URDF link frame;
+- friction coefficients of the two bodies multiply: the robot's links are set
+  to 1.0 so that the plane's ``lateral_friction`` is the contact's coefficient;
+- ``getContactPoints``: for an unfiltered query (internal body order A, B)
+  the force on A is ``normalForce * contactNormalOnB + lateralFriction1 *
+  lateralFrictionDir1 + lateralFriction2 * lateralFrictionDir2``; a query
+  filtered with ``bodyA`` swaps A and B and flips the normal but NOT the
+  friction directions, so this module only uses unfiltered queries;
+- ``TORQUE_CONTROL`` forces and ``applyExternalForce`` act for one step only.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import pinocchio as pin
+import pybullet as p
+import pybullet_data
+
+from acmpc.exceptions import ConfigError
+from acmpc.pybullet_bridge import (
+    StateBridge,
+    matrix_to_quat,
+    quat_conjugate,
+    quat_multiply,
+    quat_to_matrix,
+)
+from acmpc.robot import RobotParams, RobotSpec, load_pinocchio_model, load_robot, resolve_robot_path
+
+__all__ = [
+    "Contact",
+    "FootContact",
+    "BoxPayload",
+    "HumanoidEnv",
+    "TalosEnv",
+    "VideoRecorder",
+]
+
+_MOVABLE = (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC)
+
+
+# ---------------------------------------------------------------------------
+# Result types
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Contact:
+    """Ground contact points of one link (or group of rigidly attached links).
+
+    points: (k, 3) contact points on the ground [m], world; forces: (k, 3)
+    forces the ground exerts on the robot [N], world (normal + friction);
+    normal_forces: (k,) [N] (>= 0).
+    """
+
+    link: str
+    points: np.ndarray
+    forces: np.ndarray
+    normal_forces: np.ndarray
+
+    @property
+    def total(self) -> np.ndarray:
+        """Total force on the robot [N], world."""
+        return self.forces.sum(axis=0) if len(self.forces) else np.zeros(3)
+
+    def moment_about(self, point: Sequence[float]) -> np.ndarray:
+        """Moment of the contact forces about ``point`` [N m], world."""
+        if not len(self.forces):
+            return np.zeros(3)
+        return np.cross(self.points - np.asarray(point, dtype=float), self.forces).sum(axis=0)
+
+    @property
+    def cop(self) -> np.ndarray | None:
+        """Centre of pressure (normal-force-weighted mean point), None without force."""
+        fz = self.normal_forces.sum() if len(self.normal_forces) else 0.0
+        if fz <= 1e-9:
+            return None
+        return (self.points * self.normal_forces[:, None]).sum(axis=0) / fz
+
+
+@dataclass(frozen=True, eq=False)
+class FootContact(Contact):
+    """A foot's contact: `Contact` plus the sole frame and the wrench about it.
+
+    side: "left" / "right"; sole_frame: the spec's sole frame name;
+    sole_position: (3,) that frame's origin, world; torque: (3,) moment of
+    the contact forces about ``sole_position`` [N m], world axes.
+    """
+
+    side: str = ""
+    sole_frame: str = ""
+    sole_position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    torque: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass(eq=False)
+class _ExternalForce:
+    force: np.ndarray  # world [N]
+    link: int  # PyBullet link index (-1 base)
+    local_point: np.ndarray | None  # in the link's inertial frame, or None
+    com_offset: np.ndarray | None  # world offset from the robot CoM, or None
+    t_start: float
+    t_end: float
+
+
+@dataclass(eq=False)
+class BoxPayload:
+    """A box held by constraints; ``body`` its PyBullet id, ``constraints`` their ids."""
+
+    body: int
+    mass: float
+    size: tuple[float, float, float]
+    links: tuple[str, ...]
+    constraints: tuple[int, ...]
+
+
+# ---------------------------------------------------------------------------
+# The environment
+# ---------------------------------------------------------------------------
+
+
+class HumanoidEnv:
+    """A humanoid on flat ground in PyBullet, torque-controlled, Pinocchio conventions.
+
+    Parameters
+    ----------
+    spec: the robot (`acmpc.robot.robot_preset("talos")`, ...).
+    gui: ``p.GUI`` instead of ``p.DIRECT`` (needs a display).
+    dt: time step [s] (1 kHz default).
+    lateral_friction: ground friction coefficient (the robot links are 1.0;
+      PyBullet multiplies the two).
+    q0: initial Pinocchio configuration; default the spec's reference
+      configuration ``q_ref`` (soles on z = 0) lifted by ``lift``.
+    lift: [m] added to ``q0``'s base height when ``q0`` is None; None = the
+      penetration of the robot's collision geometry into the ground at
+      ``q_ref`` (Talos: the sole boxes reach 3 mm below the sole frames).
+    self_collision: enable self collision (off by default).
+    joint_damping: None keeps the URDF ``<dynamics damping>`` (Talos 0.5-1
+      N m s/rad), a number overrides every joint's damping.
+    check_mass: raise `ConfigError` if PyBullet's total mass differs from
+      Pinocchio's by more than ``mass_tol`` [kg] (links without
+      ``<inertial>`` get 1 kg in PyBullet: G1, Romeo).
+    min_base_height: `fallen` threshold on the base height [m]; None = 0.6 q0[2].
+    max_tilt: `fallen` threshold on the base tilt [rad].
+    """
+
+    def __init__(
+        self,
+        spec: RobotSpec,
+        *,
+        gui: bool = False,
+        dt: float = 1e-3,
+        lateral_friction: float = 1.0,
+        q0: np.ndarray | None = None,
+        lift: float | None = None,
+        self_collision: bool = False,
+        joint_damping: float | None = None,
+        check_mass: bool = True,
+        mass_tol: float = 1e-3,
+        min_base_height: float | None = None,
+        max_tilt: float = np.deg2rad(45.0),
+        params: RobotParams | None = None,
+    ):
+        self.spec = spec
+        self.dt = float(dt)
+        self.model = load_pinocchio_model(spec)
+        self.data = self.model.createData()
+        self.params = params if params is not None else load_robot(spec)
+        self.urdf_path = resolve_robot_path(spec.urdf)
+
+        self.client = p.connect(p.GUI if gui else p.DIRECT)
+        if self.client < 0:
+            raise RuntimeError("cannot connect to PyBullet")
+        self._connected = True
+        c = self.client
+        if gui:
+            p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=c)
+        p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
+        p.setTimeStep(self.dt, physicsClientId=c)
+
+        self.plane = p.loadURDF(str(Path(pybullet_data.getDataPath()) / "plane.urdf"), physicsClientId=c)
+        p.changeDynamics(self.plane, -1, lateralFriction=float(lateral_friction), physicsClientId=c)
+        self.lateral_friction = float(lateral_friction)
+
+        flags = p.URDF_USE_INERTIA_FROM_FILE
+        if self_collision:
+            flags |= p.URDF_USE_SELF_COLLISION | p.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS
+        self.robot = p.loadURDF(self.urdf_path, [0.0, 0.0, 1.0], flags=flags, physicsClientId=c)
+
+        # links and joints
+        self.num_links = p.getNumJoints(self.robot, physicsClientId=c)
+        self.base_link_name = p.getBodyInfo(self.robot, physicsClientId=c)[0].decode()
+        self._link_index: dict[str, int] = {self.base_link_name: -1}
+        self._link_name: dict[int, str] = {-1: self.base_link_name}
+        self._parent: dict[int, int] = {}
+        self._joint_type: dict[int, int] = {}
+        movable, names, limits = [], [], []
+        for j in range(self.num_links):
+            info = p.getJointInfo(self.robot, j, physicsClientId=c)
+            link = info[12].decode()
+            self._link_index[link] = j
+            self._link_name[j] = link
+            self._parent[j] = info[16]
+            self._joint_type[j] = info[2]
+            if info[2] in _MOVABLE:
+                movable.append(j)
+                names.append(info[1].decode())
+                limits.append(info[10])
+        self.joint_indices = np.array(movable, dtype=int)  # PyBullet order
+        self._joint_indices_list = [int(j) for j in movable]
+
+        dyn = p.getDynamicsInfo(self.robot, -1, physicsClientId=c)
+        self.base_inertial_pos = np.array(dyn[3], dtype=float)
+        self.base_inertial_orn = np.array(dyn[4], dtype=float)
+        self.bridge = StateBridge(self.model, names, self.base_inertial_pos, self.base_inertial_orn)
+        self.jmap = self.bridge.joints
+        self.joint_names = self.jmap.pin_names  # Pinocchio v[6:] order
+
+        # effort limits (URDF), Pinocchio order; 0 / missing = unlimited
+        lim_pb = np.array(limits, dtype=float)
+        lim = self.jmap.to_pinocchio(lim_pb)
+        lim_pin = np.asarray(self.model.effortLimit[6:], dtype=float)
+        if not np.allclose(lim, lim_pin, rtol=0.0, atol=1e-9):
+            raise ConfigError("robot.urdf", "PyBullet and Pinocchio read different effort limits")
+        self.effort_limit = np.where(lim > 0.0, lim, np.inf)
+
+        # masses
+        self.link_masses = np.array(
+            [p.getDynamicsInfo(self.robot, j, physicsClientId=c)[0] for j in range(-1, self.num_links)]
+        )
+        self.mass = float(self.link_masses.sum())
+        self.pinocchio_mass = float(pin.computeTotalMass(self.model))
+        if check_mass and abs(self.mass - self.pinocchio_mass) > mass_tol:
+            self.close()
+            raise ConfigError(
+                "robot.urdf",
+                f"PyBullet mass {self.mass:.4f} kg != Pinocchio mass {self.pinocchio_mass:.4f} kg "
+                f"(PyBullet gives links without <inertial> 1 kg); the PyBullet sim needs a URDF "
+                "where every link has an <inertial>",
+            )
+
+        # dynamics: no artificial body damping, friction 1 on the robot (multiplied by the plane's)
+        for j in range(-1, self.num_links):
+            kw = dict(linearDamping=0.0, angularDamping=0.0, lateralFriction=1.0)
+            if joint_damping is not None and j >= 0:
+                kw["jointDamping"] = float(joint_damping)
+            p.changeDynamics(self.robot, j, physicsClientId=c, **kw)
+        # disable the default velocity motors
+        p.setJointMotorControlArray(
+            self.robot,
+            self._joint_indices_list,
+            p.VELOCITY_CONTROL,
+            forces=[0.0] * len(self._joint_indices_list),
+            physicsClientId=c,
+        )
+
+        # feet: the link carrying each sole frame's collision geometry, plus links fixed to it
+        self.sole_frames = {"left": spec.left_sole_frame, "right": spec.right_sole_frame}
+        self._sole_fid = {s: self.model.getFrameId(f) for s, f in self.sole_frames.items()}
+        self.foot_links: dict[str, tuple[int, ...]] = {}
+        self.foot_link_names: dict[str, str] = {}
+        for side, frame in self.sole_frames.items():
+            root = self._rigid_root(self._pin_frame_link(frame))
+            group = tuple(sorted(self._rigid_group(root)))
+            self.foot_links[side] = group
+            # the link of the group that carries collision geometry (the sole box), else the root
+            carrier = next(
+                (l for l in group if p.getCollisionShapeData(self.robot, l, physicsClientId=c)), root
+            )
+            self.foot_link_names[side] = self._link_name[carrier]
+        self._foot_of_link = {l: s for s, g in self.foot_links.items() for l in g}
+
+        # state
+        self.time = 0.0
+        self.step_count = 0
+        self.tau = np.zeros(self.jmap.n)  # applied (clipped), Pinocchio order
+        self.tau_cmd = np.zeros(self.jmap.n)
+        self.clipped = np.zeros(self.jmap.n, dtype=bool)
+        self.clip_counts = np.zeros(self.jmap.n, dtype=int)
+        self._forces: dict[int, _ExternalForce] = {}
+        self._next_force_id = 0
+        self.payloads: list[BoxPayload] = []
+        self._callbacks: list[Callable[["HumanoidEnv"], None]] = []
+        self._contact_cache: tuple[int, list] | None = None
+        self._render_scene: _RenderScene | None = None
+        self.camera = dict(distance=2.8, yaw=50.0, pitch=-15.0, target_z=0.8, fov=60.0)
+
+        if q0 is None:
+            q0 = np.array(self.params.q_ref, dtype=float)
+            if lift is None:
+                self.reset_state(q0)
+                lift = self._ground_penetration()
+            q0[2] += float(lift)
+        self.lift = float(lift) if lift is not None else 0.0
+        self.q0 = np.array(q0, dtype=float)
+        self.reset_state(self.q0)
+        self.min_base_height = 0.6 * float(self.q0[2]) if min_base_height is None else float(min_base_height)
+        self.max_tilt = float(max_tilt)
+
+    # ------------------------------------------------------------------ links
+
+    def link_index(self, link: str | int) -> int:
+        """PyBullet link index of a URDF link name (the base link is -1)."""
+        if isinstance(link, (int, np.integer)):
+            if not -1 <= int(link) < self.num_links:
+                raise ConfigError("sim.link", f"link index {link} out of range")
+            return int(link)
+        try:
+            return self._link_index[link]
+        except KeyError:
+            raise ConfigError("sim.link", f"unknown link {link!r}") from None
+
+    def link_name(self, index: int) -> str:
+        return self._link_name[int(index)]
+
+    def _pin_frame_link(self, frame: str) -> int:
+        """PyBullet link of a Pinocchio frame: the link itself, or the child link of its joint."""
+        if frame in self._link_index:
+            return self._link_index[frame]
+        if not self.model.existFrame(frame):
+            raise ConfigError("robot.sole_frame", f"frame {frame!r} not in the model")
+        jname = self.model.names[self.model.frames[self.model.getFrameId(frame)].parentJoint]
+        for j in range(self.num_links):
+            if p.getJointInfo(self.robot, j, physicsClientId=self.client)[1].decode() == jname:
+                return j
+        raise ConfigError("robot.sole_frame", f"no PyBullet link for frame {frame!r}")
+
+    def _rigid_root(self, link: int) -> int:
+        while link >= 0 and self._joint_type[link] == p.JOINT_FIXED:
+            link = self._parent[link]
+        return link
+
+    def _rigid_group(self, root: int) -> set[int]:
+        group = {root}
+        changed = True
+        while changed:
+            changed = False
+            for j in range(self.num_links):
+                if j not in group and self._joint_type[j] == p.JOINT_FIXED and self._parent[j] in group:
+                    group.add(j)
+                    changed = True
+        return group
+
+    def _ground_penetration(self) -> float:
+        """How deep the robot's collision geometry reaches below the ground now [m] (>= 0)."""
+        p.performCollisionDetection(physicsClientId=self.client)
+        pts = p.getClosestPoints(self.robot, self.plane, 0.05, physicsClientId=self.client)
+        if not pts:
+            return 0.0
+        return max(0.0, -min(pt[8] for pt in pts))
+
+    # ------------------------------------------------------------------ state
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(q, v)`` in Pinocchio's free-flyer convention."""
+        c = self.client
+        pos, orn = p.getBasePositionAndOrientation(self.robot, physicsClientId=c)
+        lin, ang = p.getBaseVelocity(self.robot, physicsClientId=c)
+        js = p.getJointStates(self.robot, self._joint_indices_list, physicsClientId=c)
+        jp = [s[0] for s in js]
+        jv = [s[1] for s in js]
+        return self.bridge.pinocchio_state(pos, orn, lin, ang, jp, jv)
+
+    def reset_state(self, q: np.ndarray, v: np.ndarray | None = None) -> None:
+        """Teleport the robot to the Pinocchio state ``(q, v)`` (v None: at rest)."""
+        s = self.bridge.pybullet_state(q, v)
+        c = self.client
+        p.resetBasePositionAndOrientation(self.robot, s.base_pos.tolist(), s.base_orn.tolist(), physicsClientId=c)
+        p.resetBaseVelocity(self.robot, s.base_lin_vel.tolist(), s.base_ang_vel.tolist(), physicsClientId=c)
+        for j, a, w in zip(self._joint_indices_list, s.joint_pos, s.joint_vel):
+            p.resetJointState(self.robot, j, float(a), float(w), physicsClientId=c)
+        self._contact_cache = None
+
+    def com(self) -> np.ndarray:
+        """Robot CoM [m], world (Pinocchio, from the current state; payloads excluded)."""
+        q, _ = self.state()
+        return np.array(pin.centerOfMass(self.model, self.data, q), dtype=float)
+
+    def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """URDF base frame ``(position (3,), rotation (3, 3))``, world."""
+        q, _ = self.state()
+        return q[0:3].copy(), quat_to_matrix(q[3:7])
+
+    # ------------------------------------------------------------------ torques and stepping
+
+    def set_torques(self, tau: Sequence[float]) -> np.ndarray:
+        """Joint torques in Pinocchio ``v[6:]`` order, held until changed.
+
+        Clipped to the URDF effort limits; returns the boolean mask (Pinocchio
+        order) of the clipped joints (also in ``self.clipped``; per-joint
+        counts of clipped calls in ``self.clip_counts``).  ``self.tau`` holds
+        the applied torques, ``self.tau_cmd`` the requested ones.
+        """
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (self.jmap.n,):
+            raise ValueError(f"expected {self.jmap.n} torques, got shape {tau.shape}")
+        if not np.all(np.isfinite(tau)):
+            raise ValueError("non-finite torque")
+        self.tau_cmd = tau.copy()
+        self.tau = np.clip(tau, -self.effort_limit, self.effort_limit)
+        self.clipped = np.abs(tau) > self.effort_limit
+        self.clip_counts += self.clipped
+        return self.clipped.copy()
+
+    def clipped_joints(self) -> list[str]:
+        """Names of the joints clipped by the last `set_torques`."""
+        return [n for n, c in zip(self.joint_names, self.clipped) if c]
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` time steps (torques and external forces re-applied before each)."""
+        c = self.client
+        for _ in range(int(n)):
+            p.setJointMotorControlArray(
+                self.robot,
+                self._joint_indices_list,
+                p.TORQUE_CONTROL,
+                forces=self.jmap.to_pybullet(self.tau).tolist(),
+                physicsClientId=c,
+            )
+            self._apply_external_forces()
+            p.stepSimulation(physicsClientId=c)
+            self.step_count += 1
+            self.time = self.step_count * self.dt
+            self._contact_cache = None
+            for cb in self._callbacks:
+                cb(self)
+
+    def add_step_callback(self, fn: Callable[["HumanoidEnv"], None]) -> None:
+        """Call ``fn(env)`` after every step (e.g. a `VideoRecorder`)."""
+        self._callbacks.append(fn)
+
+    # ------------------------------------------------------------------ external forces
+
+    def add_external_force(
+        self,
+        force_world: Sequence[float],
+        link: str | int = -1,
+        *,
+        point_world: Sequence[float] | None = None,
+        com_offset_world: Sequence[float] | None = None,
+        t_start: float = 0.0,
+        duration: float = np.inf,
+    ) -> int:
+        """A constant world force on ``link``, applied every step in ``[t_start, t_start + duration)``.
+
+        Where it acts: ``point_world`` (a world point now, then fixed to the
+        link and moving with it), or ``com_offset_world`` (the robot's current
+        CoM plus this world offset, recomputed every step: e.g. (0.35, 0, 0)
+        for a load 0.35 m ahead of the CoM), or neither (the link's CoM).
+        Returns a handle for `remove_external_force`.
+        """
+        if point_world is not None and com_offset_world is not None:
+            raise ValueError("give point_world or com_offset_world, not both")
+        li = self.link_index(link)
+        local = None
+        if point_world is not None:
+            pos, R = self._link_inertial_pose(li)
+            local = R.T @ (np.asarray(point_world, dtype=float) - pos)
+        ef = _ExternalForce(
+            force=np.array(force_world, dtype=float).reshape(3),
+            link=li,
+            local_point=local,
+            com_offset=None if com_offset_world is None else np.array(com_offset_world, dtype=float).reshape(3),
+            t_start=float(t_start),
+            t_end=float(t_start) + float(duration),
+        )
+        h = self._next_force_id
+        self._next_force_id += 1
+        self._forces[h] = ef
+        return h
+
+    def push(
+        self,
+        force: Sequence[float],
+        link: str | int = -1,
+        t_start: float = 0.0,
+        duration: float = 0.1,
+        point_world: Sequence[float] | None = None,
+    ) -> int:
+        """A timed push: ``force`` [N, world] on ``link`` during ``[t_start, t_start + duration)``."""
+        return self.add_external_force(force, link, point_world=point_world, t_start=t_start, duration=duration)
+
+    def remove_external_force(self, handle: int) -> None:
+        self._forces.pop(handle, None)
+
+    def external_force_point(self, handle: int) -> np.ndarray:
+        """Where the force ``handle`` acts now [m], world."""
+        return self._force_point(self._forces[handle], None)
+
+    def _link_inertial_pose(self, li: int) -> tuple[np.ndarray, np.ndarray]:
+        c = self.client
+        if li == -1:
+            pos, orn = p.getBasePositionAndOrientation(self.robot, physicsClientId=c)
+        else:
+            ls = p.getLinkState(self.robot, li, computeForwardKinematics=1, physicsClientId=c)
+            pos, orn = ls[0], ls[1]
+        return np.array(pos, dtype=float), quat_to_matrix(orn)
+
+    def _force_point(self, ef: _ExternalForce, com: np.ndarray | None) -> np.ndarray:
+        if ef.com_offset is not None:
+            return (self.com() if com is None else com) + ef.com_offset
+        pos, R = self._link_inertial_pose(ef.link)
+        return pos if ef.local_point is None else pos + R @ ef.local_point
+
+    def _apply_external_forces(self) -> None:
+        if not self._forces:
+            return
+        t = self.time
+        com = None
+        for ef in self._forces.values():
+            if not ef.t_start - 1e-12 <= t < ef.t_end - 1e-12:
+                continue
+            if ef.com_offset is not None and com is None:
+                com = self.com()
+            point = self._force_point(ef, com)
+            p.applyExternalForce(
+                self.robot, ef.link, ef.force.tolist(), point.tolist(), p.WORLD_FRAME, physicsClientId=self.client
+            )
+
+    def external_force_total(self) -> np.ndarray:
+        """Sum of the external forces active at the current time [N], world."""
+        t = self.time
+        tot = np.zeros(3)
+        for ef in self._forces.values():
+            if ef.t_start - 1e-12 <= t < ef.t_end - 1e-12:
+                tot += ef.force
+        return tot
+
+    # ------------------------------------------------------------------ payload box
+
+    def add_box_payload(
+        self,
+        mass: float,
+        size: Sequence[float] = (0.25, 0.35, 0.25),
+        between: Sequence[str] | None = None,
+        max_force: float = 1e6,
+        rgba: Sequence[float] = (0.85, 0.55, 0.2, 1.0),
+    ) -> BoxPayload:
+        """A rigid box (``mass`` [kg], ``size`` full extents [m]) held by the links ``between``.
+
+        Created at the midpoint of the links' URDF frames (default: the spec's
+        hand frames), axes yawed with the base, moving with the hands, fixed to
+        each link by a ``JOINT_FIXED`` constraint (``max_force`` [N]).  The box
+        does not collide with the robot (it does with the ground).
+        """
+        c = self.client
+        links = tuple(self.spec.hand_frames if between is None else between)
+        idx = [self.link_index(l) for l in links]
+        if any(i < 0 for i in idx):
+            raise ConfigError("payload.between", "the box cannot be attached to the base link")
+        half = [0.5 * float(s) for s in size]
+        states = [
+            p.getLinkState(self.robot, i, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
+            for i in idx
+        ]
+        frame_pos = [np.array(s[4]) for s in states]
+        mid = np.mean(frame_pos, axis=0)
+        _, R_base = self.base_pose()
+        yaw = float(np.arctan2(R_base[1, 0], R_base[0, 0]))
+        q_box = np.array([0.0, 0.0, np.sin(0.5 * yaw), np.cos(0.5 * yaw)])
+        R_box = quat_to_matrix(q_box)
+        # velocity: mean of the attachment frames' velocities
+        vel = np.mean(
+            [np.array(s[6]) + np.cross(np.array(s[7]), fp - np.array(s[0])) for s, fp in zip(states, frame_pos)], axis=0
+        )
+        ang = np.mean([np.array(s[7]) for s in states], axis=0)
+        cs = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vs = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=list(rgba), physicsClientId=c)
+        body = p.createMultiBody(
+            baseMass=float(mass),
+            baseCollisionShapeIndex=cs,
+            baseVisualShapeIndex=vs,
+            basePosition=mid.tolist(),
+            baseOrientation=q_box.tolist(),
+            physicsClientId=c,
+        )
+        p.resetBaseVelocity(body, vel.tolist(), ang.tolist(), physicsClientId=c)
+        p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+        for j in range(-1, self.num_links):
+            p.setCollisionFilterPair(self.robot, body, j, -1, 0, physicsClientId=c)
+        cids = []
+        for i, s, fp in zip(idx, states, frame_pos):
+            com_pos, com_orn = np.array(s[0]), np.array(s[1])
+            R_com = quat_to_matrix(com_orn)
+            cid = p.createConstraint(
+                parentBodyUniqueId=self.robot,
+                parentLinkIndex=i,
+                childBodyUniqueId=body,
+                childLinkIndex=-1,
+                jointType=p.JOINT_FIXED,
+                jointAxis=[0.0, 0.0, 0.0],
+                parentFramePosition=(R_com.T @ (fp - com_pos)).tolist(),
+                childFramePosition=(R_box.T @ (fp - mid)).tolist(),
+                parentFrameOrientation=quat_multiply(quat_conjugate(com_orn), q_box).tolist(),
+                childFrameOrientation=[0.0, 0.0, 0.0, 1.0],
+                physicsClientId=c,
+            )
+            p.changeConstraint(cid, maxForce=float(max_force), physicsClientId=c)
+            cids.append(cid)
+        payload = BoxPayload(body, float(mass), tuple(float(s) for s in size), links, tuple(cids))
+        self.payloads.append(payload)
+        self._contact_cache = None
+        return payload
+
+    def remove_payload(self, payload: BoxPayload) -> None:
+        for cid in payload.constraints:
+            p.removeConstraint(cid, physicsClientId=self.client)
+        p.removeBody(payload.body, physicsClientId=self.client)
+        self.payloads.remove(payload)
+        self._contact_cache = None
+
+    def payload_pose(self, payload: BoxPayload) -> tuple[np.ndarray, np.ndarray]:
+        """Box ``(position (3,), quaternion xyzw (4,))``, world."""
+        pos, orn = p.getBasePositionAndOrientation(payload.body, physicsClientId=self.client)
+        return np.array(pos), np.array(orn)
+
+    @property
+    def payload_mass(self) -> float:
+        return float(sum(pl.mass for pl in self.payloads))
+
+    # ------------------------------------------------------------------ contacts
+
+    def _robot_ground_contacts(self) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
+        """(link, point on ground, force on robot, normal force) of every robot-ground contact point."""
+        if self._contact_cache is not None and self._contact_cache[0] == self.step_count:
+            return self._contact_cache[1]
+        out = []
+        for cp in p.getContactPoints(physicsClientId=self.client):  # unfiltered: internal A/B order
+            a, b = cp[1], cp[2]
+            if {a, b} != {self.robot, self.plane}:
+                continue
+            f_on_a = (
+                cp[9] * np.asarray(cp[7]) + cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
+            )
+            if a == self.robot:
+                link, force, ground_pt = cp[3], f_on_a, np.asarray(cp[6])
+            else:
+                link, force, ground_pt = cp[4], -f_on_a, np.asarray(cp[5])
+            out.append((int(link), ground_pt, force, float(cp[9])))
+        self._contact_cache = (self.step_count, out)
+        return out
+
+    @staticmethod
+    def _pack(name: str, rows: list) -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
+        if rows:
+            pts = np.array([r[1] for r in rows])
+            fs = np.array([r[2] for r in rows])
+            fn = np.array([r[3] for r in rows])
+        else:
+            pts, fs, fn = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+        return name, pts, fs, fn
+
+    def contact_forces(self, link: str | int) -> Contact:
+        """Ground contact points and forces (on the robot, world) of one link."""
+        li = self.link_index(link)
+        rows = [r for r in self._robot_ground_contacts() if r[0] == li]
+        return Contact(*self._pack(self.link_name(li), rows))
+
+    def foot_contacts(self) -> dict[str, FootContact]:
+        """Per foot ("left", "right"): ground contact points and forces on the robot, world.
+
+        A foot is the link carrying the sole box (Talos ``leg_left_6_link``)
+        plus the links rigidly fixed to it; ``torque`` is the moment about the
+        spec's sole frame origin.
+        """
+        q, _ = self.state()
+        pin.framesForwardKinematics(self.model, self.data, q)
+        contacts = self._robot_ground_contacts()
+        out = {}
+        for side, group in self.foot_links.items():
+            rows = [r for r in contacts if r[0] in group]
+            name, pts, fs, fn = self._pack(self.foot_link_names[side], rows)
+            sole = np.array(self.data.oMf[self._sole_fid[side]].translation)
+            torque = np.cross(pts - sole, fs).sum(axis=0) if len(fs) else np.zeros(3)
+            out[side] = FootContact(name, pts, fs, fn, side, self.sole_frames[side], sole, torque)
+        return out
+
+    def foot_forces(self) -> dict[str, np.ndarray]:
+        """Total ground force on each foot [N], world."""
+        contacts = self._robot_ground_contacts()
+        return {
+            side: sum((r[2] for r in contacts if r[0] in group), np.zeros(3))
+            for side, group in self.foot_links.items()
+        }
+
+    def total_contact_force(self) -> np.ndarray:
+        """Total ground force on the robot (all links) [N], world."""
+        return sum((r[2] for r in self._robot_ground_contacts()), np.zeros(3))
+
+    def ground_contact_links(self) -> set[str]:
+        """Names of the robot links touching the ground."""
+        return {self.link_name(r[0]) for r in self._robot_ground_contacts()}
+
+    def non_foot_ground_contacts(self) -> set[str]:
+        """Links other than the feet touching the ground (knees, hands, ... : a fall)."""
+        return {self.link_name(r[0]) for r in self._robot_ground_contacts() if r[0] not in self._foot_of_link}
+
+    # ------------------------------------------------------------------ falls
+
+    def base_tilt(self) -> float:
+        """Angle between the base z axis and the world z axis [rad]."""
+        _, R = self.base_pose()
+        return float(np.arccos(np.clip(R[2, 2], -1.0, 1.0)))
+
+    def fallen(self) -> bool:
+        """Base below ``min_base_height`` or tilted by more than ``max_tilt``."""
+        pos, R = self.base_pose()
+        tilt = float(np.arccos(np.clip(R[2, 2], -1.0, 1.0)))
+        return bool(pos[2] < self.min_base_height or tilt > self.max_tilt)
+
+    # ------------------------------------------------------------------ rendering
+
+    def render_frame(self, width: int = 320, height: int = 240, meshes: str = "collision") -> np.ndarray:
+        """An RGB image (height, width, 3) uint8: ER_TINY_RENDERER, no shadows, camera following the base.
+
+        ``meshes="collision"`` (default) renders a copy of the robot whose
+        visuals are its collision meshes (6x fewer triangles for Talos: about
+        20 ms instead of 50 ms per 320x240 frame) in a separate, never-stepped
+        PyBullet client, synchronised to the simulation at each frame, with
+        the payload boxes and a red marker at each active external force;
+        ``"visual"`` renders the simulation client itself (full meshes).
+        """
+        if meshes not in ("collision", "visual"):
+            raise ValueError(f"meshes must be 'collision' or 'visual', got {meshes!r}")
+        if meshes == "collision":
+            if self._render_scene is None:
+                self._render_scene = _RenderScene(self)
+            self._render_scene.sync()
+            client = self._render_scene.client
+        else:
+            client = self.client
+        cam = self.camera
+        pos, _ = p.getBasePositionAndOrientation(self.robot, physicsClientId=self.client)
+        target = [pos[0], pos[1], cam["target_z"]]
+        view = p.computeViewMatrixFromYawPitchRoll(
+            target, cam["distance"], cam["yaw"], cam["pitch"], 0.0, 2, physicsClientId=client
+        )
+        proj = p.computeProjectionMatrixFOV(cam["fov"], width / height, 0.05, 20.0, physicsClientId=client)
+        _, _, rgba, _, _ = p.getCameraImage(
+            width,
+            height,
+            view,
+            proj,
+            shadow=0,
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=client,
+        )
+        img = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
+        return np.ascontiguousarray(img[:, :, :3])
+
+    # ------------------------------------------------------------------ lifetime
+
+    def close(self) -> None:
+        scene = getattr(self, "_render_scene", None)
+        if scene is not None:
+            scene.close()
+            self._render_scene = None
+        if getattr(self, "_connected", False):
+            try:
+                p.disconnect(physicsClientId=self.client)
+            except p.error:
+                pass
+            self._connected = False
+
+    def __enter__(self) -> "HumanoidEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+TalosEnv = HumanoidEnv  # the Talos preset is the default robot; the class is not Talos-specific
+
+
+# ---------------------------------------------------------------------------
+# Render scene (a light copy of the world for headless images)
+# ---------------------------------------------------------------------------
+
+
+def _collision_as_visual_urdf(urdf_path: str, share_dir: str) -> str:
+    """URDF text whose visuals are the collision geometries (``package://`` made absolute)."""
+    import copy
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(urdf_path).getroot()
+    for link in root.findall("link"):
+        name = link.get("name", "")
+        if "leg" in name or "arm" in name:
+            rgba = "0.35 0.36 0.40 1"
+        elif "gripper" in name or "wrist" in name:
+            rgba = "0.85 0.55 0.20 1"
+        else:
+            rgba = "0.80 0.80 0.83 1"
+        for vis in link.findall("visual"):
+            link.remove(vis)
+        for k, col in enumerate(link.findall("collision")):
+            vis = copy.deepcopy(col)
+            vis.tag = "visual"
+            vis.attrib.pop("name", None)
+            mat = ET.SubElement(vis, "material", {"name": f"m_{name}_{k}"})
+            ET.SubElement(mat, "color", {"rgba": rgba})
+            link.append(vis)
+    return ET.tostring(root, encoding="unicode").replace("package://", share_dir.rstrip("/") + "/")
+
+
+class _RenderScene:
+    """A never-stepped PyBullet client with the robot (collision meshes as visuals),
+    a ground plane, the payload boxes and external-force markers, synchronised to
+    an `HumanoidEnv` on demand."""
+
+    def __init__(self, env: HumanoidEnv):
+        import os
+        import tempfile
+
+        from acmpc.robot import robots_dir
+
+        self.env = env
+        self.client = p.connect(p.DIRECT)
+        c = self.client
+        text = _collision_as_visual_urdf(env.urdf_path, str(robots_dir().parents[1]))
+        fd, path = tempfile.mkstemp(prefix="acmpc_render_", suffix=".urdf")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            self.robot = p.loadURDF(path, [0.0, 0.0, 1.0], flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        finally:
+            os.unlink(path)
+        if p.getNumJoints(self.robot, physicsClientId=c) != env.num_links:
+            raise RuntimeError("render copy of the robot has a different link count")
+        self.plane = p.loadURDF(str(Path(pybullet_data.getDataPath()) / "plane.urdf"), physicsClientId=c)
+        self.boxes: dict[int, int] = {}  # env payload body -> render body
+        self.markers: list[int] = []
+        self._marker_shape = p.createVisualShape(
+            p.GEOM_SPHERE, radius=0.04, rgbaColor=[0.9, 0.1, 0.1, 1.0], physicsClientId=c
+        )
+
+    def sync(self) -> None:
+        env, c, e = self.env, self.client, self.env.client
+        pos, orn = p.getBasePositionAndOrientation(env.robot, physicsClientId=e)
+        p.resetBasePositionAndOrientation(self.robot, pos, orn, physicsClientId=c)
+        js = p.getJointStates(env.robot, env._joint_indices_list, physicsClientId=e)
+        for j, s in zip(env._joint_indices_list, js):
+            p.resetJointState(self.robot, j, s[0], 0.0, physicsClientId=c)
+        # payload boxes
+        live = {pl.body for pl in env.payloads}
+        for body in list(self.boxes):
+            if body not in live:
+                p.removeBody(self.boxes.pop(body), physicsClientId=c)
+        for pl in env.payloads:
+            if pl.body not in self.boxes:
+                half = [0.5 * s for s in pl.size]
+                vs = p.createVisualShape(
+                    p.GEOM_BOX, halfExtents=half, rgbaColor=[0.85, 0.55, 0.2, 1.0], physicsClientId=c
+                )
+                self.boxes[pl.body] = p.createMultiBody(0.0, -1, vs, [0.0, 0.0, 0.0], physicsClientId=c)
+            bpos, born = p.getBasePositionAndOrientation(pl.body, physicsClientId=e)
+            p.resetBasePositionAndOrientation(self.boxes[pl.body], bpos, born, physicsClientId=c)
+        # external force markers
+        t = env.time
+        points = [
+            env._force_point(ef, None)
+            for ef in env._forces.values()
+            if ef.t_start - 1e-12 <= t < ef.t_end - 1e-12
+        ]
+        while len(self.markers) < len(points):
+            self.markers.append(p.createMultiBody(0.0, -1, self._marker_shape, [0, 0, -10], physicsClientId=c))
+        for k, m in enumerate(self.markers):
+            where = points[k].tolist() if k < len(points) else [0.0, 0.0, -10.0]
+            p.resetBasePositionAndOrientation(m, where, [0, 0, 0, 1], physicsClientId=c)
+
+    def close(self) -> None:
+        try:
+            p.disconnect(physicsClientId=self.client)
+        except p.error:
+            pass
+
+
+# ---------------------------------------------------------------------------
+# Video
+# ---------------------------------------------------------------------------
+
+
+class VideoRecorder:
+    """Collects a frame every ``period`` [s] of simulated time; writes an animated GIF.
+
+    ``VideoRecorder(env)`` registers itself as a step callback of ``env``
+    (``attach=False`` to call `capture` yourself).  ``render_ms`` lists the
+    wall time of each frame [ms].
+    """
+
+    def __init__(
+        self,
+        env: HumanoidEnv,
+        period: float = 0.05,
+        width: int = 320,
+        height: int = 240,
+        attach: bool = True,
+        max_frames: int | None = None,
+    ):
+        self.env = env
+        self.period = float(period)
+        self.width = int(width)
+        self.height = int(height)
+        self.max_frames = max_frames
+        self.frames: list[np.ndarray] = []
+        self.times: list[float] = []
+        self.render_ms: list[float] = []
+        self._next = env.time
+        if attach:
+            env.add_step_callback(self._on_step)
+
+    def _on_step(self, env: HumanoidEnv) -> None:
+        if env.time + 1e-9 >= self._next:
+            self.capture()
+            while self._next <= env.time + 1e-9:
+                self._next += self.period
+
+    def capture(self) -> np.ndarray | None:
+        if self.max_frames is not None and len(self.frames) >= self.max_frames:
+            return None
+        t0 = _time.perf_counter()
+        img = self.env.render_frame(self.width, self.height)
+        self.render_ms.append(1e3 * (_time.perf_counter() - t0))
+        self.frames.append(img)
+        self.times.append(self.env.time)
+        return img
+
+    def save(self, path: str | Path, speed: float = 1.0) -> Path:
+        """Write the frames as an animated GIF (``speed`` 1 = real time); returns the path."""
+        from PIL import Image
+
+        if not self.frames:
+            raise ValueError("no frames recorded")
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        images = [Image.fromarray(f).convert("P", palette=Image.ADAPTIVE, colors=128) for f in self.frames]
+        duration = max(20, int(round(1e3 * self.period / speed)))  # GIF delays are in 10 ms units
+        images[0].save(path, save_all=True, append_images=images[1:], duration=duration, loop=0, optimize=False)
+        return path

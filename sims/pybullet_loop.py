@@ -1,0 +1,373 @@
+"""PyBullet closed loop: the adaptive MPC on the measured centroidal state, whole-body torques at 1 kHz.
+
+One tick of the loop (1 ms of simulation):
+
+    PyBullet state -> Pinocchio (q, v) -> centroidal state x (c, h_l, h_w)
+    -> [every 1/mpc.rate_hz] MPC tick: corner forces f (8, 3), theta_hat
+    -> contact switching (plan, with early / late touchdown from the measured contacts)
+    -> whole-body QP (acmpc.wbc) -> joint torques -> PyBullet step
+
+The payload (a box held in the hands, or a constant force at a point ahead
+of the CoM) is unknown to the controller: it only sees theta_hat.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from acmpc.centroidal_sim import Setup, build_setup
+from acmpc.config import Scenario
+from acmpc.controller import rot_z
+from acmpc.model import GRAVITY
+from acmpc.robot import centroidal_state
+from acmpc.runlog import RunLog, friction_violation
+from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
+
+from .pybullet_env import HumanoidEnv, VideoRecorder
+
+TOUCHDOWN_FORCE_N = 30.0  # [N] normal force that counts as a touchdown
+EARLY_TOUCHDOWN_PHASE = 0.8  # an early contact after this fraction of the swing ends it
+LATE_TOUCHDOWN_MAX_S = 0.15  # [s] how long a late foot keeps descending before it is declared in stance
+LATE_DESCENT_SPEED = 0.1  # [m/s]
+
+
+@dataclass
+class FootSwitch:
+    """Contact state of one foot as the whole-body controller sees it."""
+
+    in_stance: bool = True
+    late_since: float | None = None
+    touchdowns: int = 0
+    early: int = 0
+    late: int = 0
+
+
+@dataclass
+class PybulletRun:
+    setup: Setup
+    env: HumanoidEnv
+    wbc: WholeBodyController
+    feet: list[FootSwitch] = field(default_factory=lambda: [FootSwitch(), FootSwitch()])
+
+
+def _yaw(R: np.ndarray) -> float:
+    return float(math.atan2(R[1, 0], R[0, 0]))
+
+
+def _min_jerk(s: float) -> tuple[float, float]:
+    s = min(max(s, 0.0), 1.0)
+    return 10 * s**3 - 15 * s**4 + 6 * s**5, 30 * s**2 - 60 * s**3 + 30 * s**4
+
+
+def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
+    """The controller of `build_setup`, a PyBullet world with the payload, and the whole-body QP."""
+    setup = build_setup(sc, solver)
+    robot = setup.robot
+    env = HumanoidEnv(robot.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=robot)
+    model = env.model
+    corners = tuple(np.asarray(s.corners, float) for s in (robot.left, robot.right))
+    torso = "torso_2_link" if model.existFrame("torso_2_link") else model.frames[2].name
+    wbc = WholeBodyController(
+        model,
+        (robot.spec.left_sole_frame, robot.spec.right_sole_frame),
+        corners,
+        torso,
+        np.asarray(robot.q_ref, float),
+        sc.wbc,
+    )
+    pl = sc.payload
+    if pl.mass > 0 or np.any(np.asarray(pl.force) != 0):
+        if pl.kind == "box":
+            env.add_box_payload(pl.mass, size=pl.box_size)
+            if np.any(np.asarray(pl.force) != 0):
+                env.add_external_force(pl.force, robot.spec.hand_frames[0], t_start=pl.start_s)
+        else:
+            weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
+            offset = rot_z(0.0) @ np.asarray(pl.offset, float)
+            env.add_external_force(weight, pl.link, com_offset_world=offset, t_start=pl.start_s)
+    if sc.pybullet.push_duration_s > 0:
+        env.push(sc.pybullet.push_force, sc.pybullet.push_link, t_start=sc.pybullet.push_start_s, duration=sc.pybullet.push_duration_s)
+    # the plan starts where the robot stands
+    return PybulletRun(setup=setup, env=env, wbc=wbc)
+
+
+def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray, heading: float) -> np.ndarray:
+    """p_theta [m] world, known from kinematics: the hands' midpoint for a box, else CoM + offset."""
+    if sc.payload.kind == "box":
+        d = run.wbc.data
+        m = run.wbc.model
+        pts = [d.oMf[m.getFrameId(f)].translation for f in run.setup.robot.spec.hand_frames]
+        return np.mean(pts, axis=0)
+    return com + rot_z(heading) @ np.asarray(sc.payload.offset, float)
+
+
+def _external_estimate(run: PybulletRun, sc: Scenario, theta_hat: np.ndarray, p_theta: np.ndarray):
+    """theta_hat as generalised-force input to the WBC: half on each hand, or at the point on the link."""
+    hands = run.setup.robot.spec.hand_frames
+    if sc.payload.kind == "box":
+        return tuple((f, np.zeros(3), 0.5 * theta_hat) for f in hands)
+    link = sc.payload.link
+    m = run.wbc.model
+    if not m.existFrame(link):
+        return ()
+    origin = run.wbc.data.oMf[m.getFrameId(link)].translation
+    return ((link, p_theta - origin, theta_hat),)
+
+
+def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | None, sole_z: float) -> SwingTarget | None:
+    plan = run.setup.controller.plan
+    ctrl = run.setup.controller
+    traj = plan.swing_trajectory(foot, t)
+    if traj is None:
+        # late touchdown: keep descending onto the planned (adjusted) footstep
+        step = plan.stance(t + 1e-9)[foot]
+        if step is None:
+            return None
+        centre, yaw = ctrl.footholds.place(step)
+        delta = ctrl.step_adjustments.get(step.index, np.zeros(2))
+        pos = np.asarray(step.position, float) + rot_z(step.yaw)[:, :2] @ delta
+        dt = t - (late_since if late_since is not None else t)
+        pos = pos.copy()
+        pos[2] = sole_z - LATE_DESCENT_SPEED * dt
+        return SwingTarget(pos, np.array([0.0, 0.0, -LATE_DESCENT_SPEED]), np.zeros(3), float(step.yaw))
+    pos, vel, acc, yaw = traj
+    nxt = plan.next_footstep(foot, t)
+    pos = np.asarray(pos, float).copy()
+    vel = np.asarray(vel, float).copy()
+    pos[2] += sole_z
+    if nxt is not None:
+        delta = ctrl.step_adjustments.get(nxt.index, np.zeros(2))
+        prev_end = max((s.t_end for s in plan.footsteps if s.foot == foot and s.t_end <= t + 1e-9), default=t)
+        T = max(nxt.t_start - prev_end, 1e-3)
+        b, bd = _min_jerk((t - prev_end) / T)
+        shift = rot_z(nxt.yaw)[:, :2] @ delta
+        pos += b * shift
+        vel += bd / T * shift
+    return SwingTarget(pos, vel, np.asarray(acc, float), float(yaw))
+
+
+def _land(run: PybulletRun, foot: int, step) -> None:
+    """Tell the controller where ``step`` actually landed (the measured sole pose)."""
+    model, data = run.wbc.model, run.env.data
+    spec = run.setup.robot.spec
+    oMf = data.oMf[model.getFrameId((spec.left_sole_frame, spec.right_sole_frame)[foot])]
+    centre = oMf.translation.copy()
+    centre[2] = 0.0
+    run.setup.controller.land(step, centre, _yaw(oMf.rotation))
+
+
+def _switch_contact(run: PybulletRun, foot: int, t: float, planned: bool, touching: bool, dt: float) -> None:
+    """Update one foot's stance flag.
+
+    Lift-off follows the plan.  Touchdown: at the planned time if the foot
+    touches; a late foot keeps descending until it touches (or for at most
+    LATE_TOUCHDOWN_MAX_S); an early contact in the last part of the swing
+    starts the stance at once.  Each touchdown records the measured foothold.
+    """
+    fs = run.feet[foot]
+    plan = run.setup.controller.plan
+    if not planned:
+        nxt = plan.next_footstep(foot, t)
+        lift = _lift_time(plan, foot, t)
+        phase = (t - lift) / max(nxt.t_start - lift, 1e-3) if nxt is not None else 0.0
+        if fs.in_stance and phase < EARLY_TOUCHDOWN_PHASE:
+            fs.in_stance = False  # lift-off on schedule (an early stance is kept)
+        elif not fs.in_stance and touching and phase >= EARLY_TOUCHDOWN_PHASE and nxt is not None:
+            fs.in_stance = True
+            fs.touchdowns += 1
+            fs.early += 1
+            _land(run, foot, nxt)
+        return
+    if fs.in_stance:
+        return
+    if fs.late_since is None:
+        fs.late_since = t
+    if touching or t - fs.late_since > LATE_TOUCHDOWN_MAX_S:
+        if t - fs.late_since > 2 * dt:
+            fs.late += 1
+        fs.in_stance = True
+        fs.touchdowns += 1
+        fs.late_since = None
+        _land(run, foot, plan.stance(t + 1e-9)[foot])
+
+
+def _lift_time(plan, foot: int, t: float) -> float:
+    """When ``foot`` last lifted off before t [s]."""
+    return max((st.t_end for st in plan.footsteps if st.foot == foot and st.t_end <= t + 1e-9), default=0.0)
+
+
+def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool = False, video: bool = True) -> dict[str, Any]:
+    """Run the PyBullet closed loop; write log.npz, summary.json, plots and video; return the summary."""
+    setup, env, wbc = run.setup, run.env, run.wbc
+    sc = setup.scenario
+    ctrl = setup.controller
+    s = ctrl.settings
+    robot = setup.robot
+    model, data = env.model, env.data
+    m = robot.mass
+    dt = env.dt
+    mpc_every = max(1, int(round(1.0 / (s.rate_hz * dt))))
+    wbc_every = max(1, int(round(1.0 / (sc.pybullet.wbc_rate_hz * dt))))
+    n_steps = int(round(setup.duration_s / dt))
+    q, v = env.state()
+    pin.framesForwardKinematics(model, data, q)
+    sole_z = float(np.mean([data.oMf[model.getFrameId(f)].translation[2] for f in (robot.spec.left_sole_frame, robot.spec.right_sole_frame)]))
+    # the plan was made around the soles' midpoint at the origin: check the robot stands there
+    c0 = np.asarray(pin.centerOfMass(model, data, q), float)
+    log = RunLog(
+        meta=dict(
+            sim="pybullet",
+            robot=robot.name,
+            solver=ctrl.backend.name,
+            adaptive=bool(sc.controller.adaptive),
+            stability_constraints=bool(sc.controller.stability_constraints),
+            mass_kg=m,
+            payload_mass_kg=sc.payload.mass,
+            payload_kind=sc.payload.kind,
+            payload_offset_m=list(sc.payload.offset),
+            disturbance_force_N=list(sc.payload.force),
+            mpc_rate_hz=s.rate_hz,
+            wbc_rate_hz=sc.pybullet.wbc_rate_hz,
+            horizon=s.horizon,
+            horizon_dt_s=s.dt,
+            plant_rate_hz=1.0 / dt,
+            lyapunov_scope=s.lyapunov,
+            eta_scope=s.eta,
+            eta_form=s.eta_form,
+            friction=sc.pybullet.friction,
+            wbc="pinocchio+qpsolvers:" + sc.wbc.solver,
+            initial_com_m=c0.tolist(),
+        )
+    )
+    recorder = None
+    if video and sc.output.video:
+        w, h = (int(x) for x in sc.output.video_size)
+        recorder = VideoRecorder(env, period=sc.output.video_period_s, width=w, height=h)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_steps, unit="ms", desc="pybullet", leave=False)
+    theta_true = np.zeros(3) if sc.payload.kind == "box" else sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float)
+    if sc.payload.kind == "box":
+        theta_true = sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float)
+    forces = np.zeros((8, 3))
+    theta_hat = np.zeros(3)
+    tau = np.zeros(model.nv - 6)
+    fell = False
+    partial = True
+    error = None
+    wbc_fail = 0
+    wbc_ms: list[float] = []
+    contact_err: list[float] = []
+    wall0 = time.perf_counter()
+    t = 0.0
+    try:
+        for i in range(n_steps):
+            t = env.time
+            q, v = env.state()
+            x = centroidal_state(model, data, q, v)  # also fills data (CoM, frames) for this state
+            pin.framesForwardKinematics(model, data, q)
+            heading = float(ctrl.reference.heading(t))
+            p_theta = _payload_point(run, sc, x[0:3], heading)
+            # contact switching: the plan, with early and late touchdowns from the measured contacts
+            plan_stance = [st is not None for st in ctrl.plan.stance(t + 1e-9)]
+            foot_f = env.foot_forces()
+            for foot, side in enumerate(("left", "right")):
+                _switch_contact(run, foot, t, plan_stance[foot], foot_f[side][2] > TOUCHDOWN_FORCE_N, dt)
+            if i % mpc_every == 0:
+                ctrl_x = x
+                out = ctrl.step(t, ctrl_x, payload_point=p_theta)
+                forces = out.forces
+                theta_hat = out.info.theta_hat
+                com_ref, _, _ = ctrl.reference.sample(t)
+                yaw = ctrl.horizon_contacts(t).yaw[0]
+                viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
+                log.record_tick(out, x, com_ref, theta_true, viol)
+                log.record(
+                    foot_force_left=foot_f["left"],
+                    foot_force_right=foot_f["right"],
+                    mpc_force_left=forces[0:4].sum(0),
+                    mpc_force_right=forces[4:8].sum(0),
+                    torque_clipped=float(env.clipped.any()),
+                )
+                if all(run.feet[f].in_stance for f in (0, 1)) == all(plan_stance) and all(plan_stance):
+                    meas = foot_f["left"] + foot_f["right"]
+                    contact_err.append(float(np.linalg.norm(meas - forces.sum(0))))
+                if bar is not None:
+                    bar.update(mpc_every)
+            if i % wbc_every == 0:
+                c_ref, v_ref, _ = ctrl.reference.sample(t)
+                stance = (run.feet[0].in_stance, run.feet[1].in_stance)
+                f_cmd = forces.copy()
+                for foot in (0, 1):
+                    if not stance[foot]:
+                        f_cmd[4 * foot : 4 * foot + 4] = 0.0
+                a_com = (forces.sum(0) + m * GRAVITY + theta_hat) / m
+                cmd = WbcCommand(
+                    stance=stance,
+                    forces=f_cmd,
+                    com=c_ref,
+                    com_vel=v_ref,
+                    com_acc=a_com,
+                    heading=heading,
+                    swing=tuple(
+                        None if stance[f] else _swing_target(run, f, t, run.feet[f].late_since, sole_z) for f in (0, 1)
+                    ),
+                    external=_external_estimate(run, sc, theta_hat, p_theta),
+                )
+                res = wbc.compute(q, v, cmd)
+                wbc_ms.append(res.solve_ms)
+                if res.status != "solved":
+                    wbc_fail += 1
+                tau = res.tau
+            env.set_torques(tau)
+            env.step()
+            if env.fallen():
+                fell = True
+                break
+        partial = False
+    except BaseException as exc:  # noqa: BLE001 - the log must be written whatever happened
+        error = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        wall = time.perf_counter() - wall0
+        render_s = 1e-3 * sum(recorder.render_ms) if recorder is not None else 0.0
+        summary = log.summary(fell=fell, wall_time_s=wall, duration_s=env.time, partial=partial, error=error)
+        summary.update(
+            real_time_factor_without_video=env.time / max(wall - render_s, 1e-9),
+            video_render_s=render_s,
+            wbc_failures=wbc_fail,
+            wbc_solve_ms={"median": float(np.median(wbc_ms)) if wbc_ms else None, "p99": float(np.percentile(wbc_ms, 99)) if wbc_ms else None},
+            torque_clip_counts={n: int(c) for n, c in zip(env.joint_names, env.clip_counts) if c},
+            touchdowns=[f.touchdowns for f in run.feet],
+            early_touchdowns=[f.early for f in run.feet],
+            late_touchdowns=[f.late for f in run.feet],
+            stance_force_err_N={"median": float(np.median(contact_err)) if contact_err else None, "max": float(np.max(contact_err)) if contact_err else None},
+        )
+        if out_dir is not None:
+            log.save(out_dir, summary)
+            if recorder is not None and recorder.frames:
+                try:
+                    summary["video"] = str(recorder.save(out_dir / "video.gif"))
+                except Exception as exc:  # noqa: BLE001
+                    summary["video_error"] = str(exc)
+            if sc.output.plots and log.rows:
+                try:
+                    from acmpc.plots import write_plots
+
+                    write_plots(out_dir, log.arrays())
+                except Exception as exc:  # noqa: BLE001
+                    summary["plot_error"] = str(exc)
+            log.save(out_dir, summary)
+        env.close()
+    return summary
