@@ -46,7 +46,6 @@ import pybullet_data
 from acmpc.exceptions import ConfigError
 from acmpc.pybullet_bridge import (
     StateBridge,
-    matrix_to_quat,
     quat_conjugate,
     quat_multiply,
     quat_to_matrix,
@@ -127,6 +126,13 @@ class _ExternalForce:
     com_offset: np.ndarray | None  # world offset from the robot CoM, or None
     t_start: float
     t_end: float
+    ramp_s: float = 0.0  # [s] the force grows linearly from 0 over this time after t_start (a load picked up)
+
+    def scale(self, t: float) -> float:
+        """Fraction of the force applied at time t [s]."""
+        if self.ramp_s <= 0.0:
+            return 1.0
+        return min(max((t - self.t_start) / self.ramp_s, 0.0), 1.0)
 
 
 @dataclass(eq=False)
@@ -198,130 +204,139 @@ class HumanoidEnv:
         if self.client < 0:
             raise RuntimeError("cannot connect to PyBullet")
         self._connected = True
-        c = self.client
-        if gui:
-            p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=c)
-        p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
-        p.setTimeStep(self.dt, physicsClientId=c)
+        try:
+            c = self.client
+            if gui:
+                p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=c)
+            p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
+            p.setTimeStep(self.dt, physicsClientId=c)
 
-        self.plane = p.loadURDF(str(Path(pybullet_data.getDataPath()) / "plane.urdf"), physicsClientId=c)
-        p.changeDynamics(self.plane, -1, lateralFriction=float(lateral_friction), physicsClientId=c)
-        self.lateral_friction = float(lateral_friction)
+            self.plane = p.loadURDF(str(Path(pybullet_data.getDataPath()) / "plane.urdf"), physicsClientId=c)
+            p.changeDynamics(self.plane, -1, lateralFriction=float(lateral_friction), physicsClientId=c)
+            self.lateral_friction = float(lateral_friction)
 
-        flags = p.URDF_USE_INERTIA_FROM_FILE
-        if self_collision:
-            flags |= p.URDF_USE_SELF_COLLISION | p.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS
-        self.robot = p.loadURDF(self.urdf_path, [0.0, 0.0, 1.0], flags=flags, physicsClientId=c)
+            flags = p.URDF_USE_INERTIA_FROM_FILE
+            if self_collision:
+                flags |= p.URDF_USE_SELF_COLLISION | p.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS
+            self.robot = p.loadURDF(self.urdf_path, [0.0, 0.0, 1.0], flags=flags, physicsClientId=c)
 
-        # links and joints
-        self.num_links = p.getNumJoints(self.robot, physicsClientId=c)
-        self.base_link_name = p.getBodyInfo(self.robot, physicsClientId=c)[0].decode()
-        self._link_index: dict[str, int] = {self.base_link_name: -1}
-        self._link_name: dict[int, str] = {-1: self.base_link_name}
-        self._parent: dict[int, int] = {}
-        self._joint_type: dict[int, int] = {}
-        movable, names, limits = [], [], []
-        for j in range(self.num_links):
-            info = p.getJointInfo(self.robot, j, physicsClientId=c)
-            link = info[12].decode()
-            self._link_index[link] = j
-            self._link_name[j] = link
-            self._parent[j] = info[16]
-            self._joint_type[j] = info[2]
-            if info[2] in _MOVABLE:
-                movable.append(j)
-                names.append(info[1].decode())
-                limits.append(info[10])
-        self.joint_indices = np.array(movable, dtype=int)  # PyBullet order
-        self._joint_indices_list = [int(j) for j in movable]
+            # links and joints
+            self.num_links = p.getNumJoints(self.robot, physicsClientId=c)
+            self.base_link_name = p.getBodyInfo(self.robot, physicsClientId=c)[0].decode()
+            self._link_index: dict[str, int] = {self.base_link_name: -1}
+            self._link_name: dict[int, str] = {-1: self.base_link_name}
+            self._parent: dict[int, int] = {}
+            self._joint_type: dict[int, int] = {}
+            movable, names, limits = [], [], []
+            for j in range(self.num_links):
+                info = p.getJointInfo(self.robot, j, physicsClientId=c)
+                link = info[12].decode()
+                self._link_index[link] = j
+                self._link_name[j] = link
+                self._parent[j] = info[16]
+                self._joint_type[j] = info[2]
+                if info[2] in _MOVABLE:
+                    movable.append(j)
+                    names.append(info[1].decode())
+                    limits.append(info[10])
+            self.joint_indices = np.array(movable, dtype=int)  # PyBullet order
+            self._joint_indices_list = [int(j) for j in movable]
 
-        dyn = p.getDynamicsInfo(self.robot, -1, physicsClientId=c)
-        self.base_inertial_pos = np.array(dyn[3], dtype=float)
-        self.base_inertial_orn = np.array(dyn[4], dtype=float)
-        self.bridge = StateBridge(self.model, names, self.base_inertial_pos, self.base_inertial_orn)
-        self.jmap = self.bridge.joints
-        self.joint_names = self.jmap.pin_names  # Pinocchio v[6:] order
+            dyn = p.getDynamicsInfo(self.robot, -1, physicsClientId=c)
+            self.base_inertial_pos = np.array(dyn[3], dtype=float)
+            self.base_inertial_orn = np.array(dyn[4], dtype=float)
+            self.bridge = StateBridge(self.model, names, self.base_inertial_pos, self.base_inertial_orn)
+            self.jmap = self.bridge.joints
+            self.joint_names = self.jmap.pin_names  # Pinocchio v[6:] order
 
-        # effort limits (URDF), Pinocchio order; 0 / missing = unlimited
-        lim_pb = np.array(limits, dtype=float)
-        lim = self.jmap.to_pinocchio(lim_pb)
-        lim_pin = np.asarray(self.model.effortLimit[6:], dtype=float)
-        if not np.allclose(lim, lim_pin, rtol=0.0, atol=1e-9):
-            raise ConfigError("robot.urdf", "PyBullet and Pinocchio read different effort limits")
-        self.effort_limit = np.where(lim > 0.0, lim, np.inf)
+            # effort limits (URDF), Pinocchio order; 0 / missing = unlimited
+            lim_pb = np.array(limits, dtype=float)
+            lim = self.jmap.to_pinocchio(lim_pb)
+            lim_pin = np.asarray(self.model.effortLimit[6:], dtype=float)
+            if not np.allclose(lim, lim_pin, rtol=0.0, atol=1e-9):
+                raise ConfigError("robot.urdf", "PyBullet and Pinocchio read different effort limits")
+            self.effort_limit = np.where(lim > 0.0, lim, np.inf)
 
-        # masses
-        self.link_masses = np.array(
-            [p.getDynamicsInfo(self.robot, j, physicsClientId=c)[0] for j in range(-1, self.num_links)]
-        )
-        self.mass = float(self.link_masses.sum())
-        self.pinocchio_mass = float(pin.computeTotalMass(self.model))
-        if check_mass and abs(self.mass - self.pinocchio_mass) > mass_tol:
+            # masses
+            self.link_masses = np.array(
+                [p.getDynamicsInfo(self.robot, j, physicsClientId=c)[0] for j in range(-1, self.num_links)]
+            )
+            self.mass = float(self.link_masses.sum())
+            self.pinocchio_mass = float(pin.computeTotalMass(self.model))
+            if check_mass and abs(self.mass - self.pinocchio_mass) > mass_tol:
+                raise ConfigError(
+                    "robot.urdf",
+                    f"PyBullet mass {self.mass:.4f} kg != Pinocchio mass {self.pinocchio_mass:.4f} kg "
+                    f"(PyBullet gives links without <inertial> 1 kg); the PyBullet sim needs a URDF "
+                    "where every link has an <inertial>",
+                )
+
+            # dynamics: no artificial body damping (PyBullet's default is 0.04), friction 1 on the
+            # robot (PyBullet multiplies it by the plane's).  Separate calls: a changeDynamics call
+            # that sets linear/angularDamping silently ignores lateralFriction (PyBullet 3.2.7).
+            p.changeDynamics(self.robot, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+            for j in range(-1, self.num_links):
+                p.changeDynamics(self.robot, j, lateralFriction=1.0, physicsClientId=c)
+                if joint_damping is not None and j >= 0:
+                    p.changeDynamics(self.robot, j, jointDamping=float(joint_damping), physicsClientId=c)
+            bad = [j for j in range(-1, self.num_links)
+                   if p.getDynamicsInfo(self.robot, j, physicsClientId=c)[1] != 1.0]
+            if bad:
+                raise RuntimeError(f"could not set the friction of links {bad}")
+            # disable the default velocity motors
+            p.setJointMotorControlArray(
+                self.robot,
+                self._joint_indices_list,
+                p.VELOCITY_CONTROL,
+                forces=[0.0] * len(self._joint_indices_list),
+                physicsClientId=c,
+            )
+
+            # feet: the link carrying each sole frame's collision geometry, plus links fixed to it
+            self.sole_frames = {"left": spec.left_sole_frame, "right": spec.right_sole_frame}
+            self._sole_fid = {s: self.model.getFrameId(f) for s, f in self.sole_frames.items()}
+            self.foot_links: dict[str, tuple[int, ...]] = {}
+            self.foot_link_names: dict[str, str] = {}
+            for side, frame in self.sole_frames.items():
+                root = self._rigid_root(self._pin_frame_link(frame))
+                group = tuple(sorted(self._rigid_group(root)))
+                self.foot_links[side] = group
+                # the link of the group that carries collision geometry (the sole box), else the root
+                carrier = next(
+                    (l for l in group if p.getCollisionShapeData(self.robot, l, physicsClientId=c)), root
+                )
+                self.foot_link_names[side] = self._link_name[carrier]
+            self._foot_of_link = {l: s for s, g in self.foot_links.items() for l in g}
+
+            # state
+            self.time = 0.0
+            self.step_count = 0
+            self.tau = np.zeros(self.jmap.n)  # applied (clipped), Pinocchio order
+            self.tau_cmd = np.zeros(self.jmap.n)
+            self.clipped = np.zeros(self.jmap.n, dtype=bool)
+            self.clip_counts = np.zeros(self.jmap.n, dtype=int)
+            self._forces: dict[int, _ExternalForce] = {}
+            self._next_force_id = 0
+            self.payloads: list[BoxPayload] = []
+            self._callbacks: list[Callable[["HumanoidEnv"], None]] = []
+            self._contact_cache: tuple[int, list] | None = None
+            self._render_scene: _RenderScene | None = None
+            self.camera = dict(distance=3.0, yaw=35.0, pitch=-15.0, target_z=0.8, fov=60.0)
+
+            if q0 is None:
+                q0 = np.array(self.params.q_ref, dtype=float)
+                if lift is None:
+                    self.reset_state(q0)
+                    lift = self._ground_penetration()
+                q0[2] += float(lift)
+            self.lift = float(lift) if lift is not None else 0.0
+            self.q0 = np.array(q0, dtype=float)
+            self.reset_state(self.q0)
+            self.min_base_height = 0.6 * float(self.q0[2]) if min_base_height is None else float(min_base_height)
+            self.max_tilt = float(max_tilt)
+        except BaseException:
             self.close()
-            raise ConfigError(
-                "robot.urdf",
-                f"PyBullet mass {self.mass:.4f} kg != Pinocchio mass {self.pinocchio_mass:.4f} kg "
-                f"(PyBullet gives links without <inertial> 1 kg); the PyBullet sim needs a URDF "
-                "where every link has an <inertial>",
-            )
-
-        # dynamics: no artificial body damping, friction 1 on the robot (multiplied by the plane's)
-        for j in range(-1, self.num_links):
-            kw = dict(linearDamping=0.0, angularDamping=0.0, lateralFriction=1.0)
-            if joint_damping is not None and j >= 0:
-                kw["jointDamping"] = float(joint_damping)
-            p.changeDynamics(self.robot, j, physicsClientId=c, **kw)
-        # disable the default velocity motors
-        p.setJointMotorControlArray(
-            self.robot,
-            self._joint_indices_list,
-            p.VELOCITY_CONTROL,
-            forces=[0.0] * len(self._joint_indices_list),
-            physicsClientId=c,
-        )
-
-        # feet: the link carrying each sole frame's collision geometry, plus links fixed to it
-        self.sole_frames = {"left": spec.left_sole_frame, "right": spec.right_sole_frame}
-        self._sole_fid = {s: self.model.getFrameId(f) for s, f in self.sole_frames.items()}
-        self.foot_links: dict[str, tuple[int, ...]] = {}
-        self.foot_link_names: dict[str, str] = {}
-        for side, frame in self.sole_frames.items():
-            root = self._rigid_root(self._pin_frame_link(frame))
-            group = tuple(sorted(self._rigid_group(root)))
-            self.foot_links[side] = group
-            # the link of the group that carries collision geometry (the sole box), else the root
-            carrier = next(
-                (l for l in group if p.getCollisionShapeData(self.robot, l, physicsClientId=c)), root
-            )
-            self.foot_link_names[side] = self._link_name[carrier]
-        self._foot_of_link = {l: s for s, g in self.foot_links.items() for l in g}
-
-        # state
-        self.time = 0.0
-        self.step_count = 0
-        self.tau = np.zeros(self.jmap.n)  # applied (clipped), Pinocchio order
-        self.tau_cmd = np.zeros(self.jmap.n)
-        self.clipped = np.zeros(self.jmap.n, dtype=bool)
-        self.clip_counts = np.zeros(self.jmap.n, dtype=int)
-        self._forces: dict[int, _ExternalForce] = {}
-        self._next_force_id = 0
-        self.payloads: list[BoxPayload] = []
-        self._callbacks: list[Callable[["HumanoidEnv"], None]] = []
-        self._contact_cache: tuple[int, list] | None = None
-        self._render_scene: _RenderScene | None = None
-        self.camera = dict(distance=2.8, yaw=50.0, pitch=-15.0, target_z=0.8, fov=60.0)
-
-        if q0 is None:
-            q0 = np.array(self.params.q_ref, dtype=float)
-            if lift is None:
-                self.reset_state(q0)
-                lift = self._ground_penetration()
-            q0[2] += float(lift)
-        self.lift = float(lift) if lift is not None else 0.0
-        self.q0 = np.array(q0, dtype=float)
-        self.reset_state(self.q0)
-        self.min_base_height = 0.6 * float(self.q0[2]) if min_base_height is None else float(min_base_height)
-        self.max_tilt = float(max_tilt)
+            raise
 
     # ------------------------------------------------------------------ links
 
@@ -455,6 +470,9 @@ class HumanoidEnv:
         """Call ``fn(env)`` after every step (e.g. a `VideoRecorder`)."""
         self._callbacks.append(fn)
 
+    def remove_step_callback(self, fn: Callable[["HumanoidEnv"], None]) -> None:
+        self._callbacks.remove(fn)
+
     # ------------------------------------------------------------------ external forces
 
     def add_external_force(
@@ -466,6 +484,7 @@ class HumanoidEnv:
         com_offset_world: Sequence[float] | None = None,
         t_start: float = 0.0,
         duration: float = np.inf,
+        ramp_s: float = 0.0,
     ) -> int:
         """A constant world force on ``link``, applied every step in ``[t_start, t_start + duration)``.
 
@@ -489,6 +508,7 @@ class HumanoidEnv:
             com_offset=None if com_offset_world is None else np.array(com_offset_world, dtype=float).reshape(3),
             t_start=float(t_start),
             t_end=float(t_start) + float(duration),
+            ramp_s=float(ramp_s),
         )
         h = self._next_force_id
         self._next_force_id += 1
@@ -540,7 +560,7 @@ class HumanoidEnv:
                 com = self.com()
             point = self._force_point(ef, com)
             p.applyExternalForce(
-                self.robot, ef.link, ef.force.tolist(), point.tolist(), p.WORLD_FRAME, physicsClientId=self.client
+                self.robot, ef.link, (ef.scale(t) * ef.force).tolist(), point.tolist(), p.WORLD_FRAME, physicsClientId=self.client
             )
 
     def external_force_total(self) -> np.ndarray:
@@ -549,7 +569,7 @@ class HumanoidEnv:
         tot = np.zeros(3)
         for ef in self._forces.values():
             if ef.t_start - 1e-12 <= t < ef.t_end - 1e-12:
-                tot += ef.force
+                tot += ef.scale(t) * ef.force
         return tot
 
     # ------------------------------------------------------------------ payload box
@@ -601,7 +621,7 @@ class HumanoidEnv:
             physicsClientId=c,
         )
         p.resetBaseVelocity(body, vel.tolist(), ang.tolist(), physicsClientId=c)
-        p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+        p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)  # alone (see above)
         for j in range(-1, self.num_links):
             p.setCollisionFilterPair(self.robot, body, j, -1, 0, physicsClientId=c)
         cids = []
@@ -700,6 +720,10 @@ class HumanoidEnv:
             torque = np.cross(pts - sole, fs).sum(axis=0) if len(fs) else np.zeros(3)
             out[side] = FootContact(name, pts, fs, fn, side, self.sole_frames[side], sole, torque)
         return out
+
+    def foot_wrenches(self) -> dict[str, np.ndarray]:
+        """Per foot: (6,) world-axes wrench (force, moment about the sole frame origin) on the robot."""
+        return {s: np.concatenate([c.total, c.torque]) for s, c in self.foot_contacts().items()}
 
     def foot_forces(self) -> dict[str, np.ndarray]:
         """Total ground force on each foot [N], world."""
@@ -802,7 +826,13 @@ class HumanoidEnv:
             pass
 
 
-TalosEnv = HumanoidEnv  # the Talos preset is the default robot; the class is not Talos-specific
+class TalosEnv(HumanoidEnv):
+    """`HumanoidEnv` with the Talos preset (``robot_preset("talos")``)."""
+
+    def __init__(self, **kwargs):
+        from acmpc.robot import robot_preset
+
+        super().__init__(robot_preset("talos"), **kwargs)
 
 
 # ---------------------------------------------------------------------------
@@ -916,8 +946,9 @@ class _RenderScene:
 class VideoRecorder:
     """Collects a frame every ``period`` [s] of simulated time; writes an animated GIF.
 
-    ``VideoRecorder(env)`` registers itself as a step callback of ``env``
-    (``attach=False`` to call `capture` yourself).  ``render_ms`` lists the
+    ``VideoRecorder(env)`` captures a frame now and registers itself as a
+    step callback of ``env`` (frames at t0, t0 + period, ...; ``attach=False``
+    to call `capture` yourself).  ``render_ms`` lists the
     wall time of each frame [ms].
     """
 
@@ -939,8 +970,18 @@ class VideoRecorder:
         self.times: list[float] = []
         self.render_ms: list[float] = []
         self._next = env.time
+        self._attached = False
         if attach:
+            self.capture()
+            self._next += self.period
             env.add_step_callback(self._on_step)
+            self._attached = True
+
+    def detach(self) -> None:
+        """Stop recording on steps (frames kept)."""
+        if self._attached:
+            self.env.remove_step_callback(self._on_step)
+            self._attached = False
 
     def _on_step(self, env: HumanoidEnv) -> None:
         if env.time + 1e-9 >= self._next:

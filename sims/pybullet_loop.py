@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from acmpc.centroidal_sim import Setup, build_setup
+from acmpc.centroidal_sim import Setup, build_setup, true_disturbance
 from acmpc.config import Scenario
 from acmpc.controller import rot_z
 from acmpc.model import GRAVITY
@@ -36,6 +36,7 @@ TOUCHDOWN_FORCE_N = 30.0  # [N] normal force that counts as a touchdown
 EARLY_TOUCHDOWN_PHASE = 0.8  # an early contact after this fraction of the swing ends it
 LATE_TOUCHDOWN_MAX_S = 0.15  # [s] how long a late foot keeps descending before it is declared in stance
 LATE_DESCENT_SPEED = 0.1  # [m/s]
+SETTLE_S = 0.2  # [s] the robot starts 3 mm above the ground: contact-force errors count from here
 
 
 @dataclass
@@ -91,7 +92,7 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         else:
             weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
             offset = rot_z(0.0) @ np.asarray(pl.offset, float)
-            env.add_external_force(weight, pl.link, com_offset_world=offset, t_start=pl.start_s)
+            env.add_external_force(weight, pl.link, com_offset_world=offset, t_start=pl.start_s, ramp_s=pl.ramp_s)
     if sc.pybullet.push_duration_s > 0:
         env.push(sc.pybullet.push_force, sc.pybullet.push_link, t_start=sc.pybullet.push_start_s, duration=sc.pybullet.push_duration_s)
     # the plan starts where the robot stands
@@ -255,10 +256,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
         from tqdm import tqdm
 
         bar = tqdm(total=n_steps, unit="ms", desc="pybullet", leave=False)
-    theta_true = np.zeros(3) if sc.payload.kind == "box" else sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float)
-    if sc.payload.kind == "box":
-        theta_true = sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float)
     forces = np.zeros((8, 3))
+    wbc_forces = np.zeros((8, 3))
     theta_hat = np.zeros(3)
     tau = np.zeros(model.nv - 6)
     fell = False
@@ -272,6 +271,9 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     try:
         for i in range(n_steps):
             t = env.time
+            if i % wbc_every:  # between whole-body ticks the torques are held
+                env.step()
+                continue
             q, v = env.state()
             x = centroidal_state(model, data, q, v)  # also fills data (CoM, frames) for this state
             pin.framesForwardKinematics(model, data, q)
@@ -290,44 +292,50 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                 com_ref, _, _ = ctrl.reference.sample(t)
                 yaw = ctrl.horizon_contacts(t).yaw[0]
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
-                log.record_tick(out, x, com_ref, theta_true, viol)
+                log.record_tick(out, x, com_ref, true_disturbance(sc, t), viol)
                 log.record(
                     foot_force_left=foot_f["left"],
                     foot_force_right=foot_f["right"],
                     mpc_force_left=forces[0:4].sum(0),
                     mpc_force_right=forces[4:8].sum(0),
                     torque_clipped=float(env.clipped.any()),
+                    torque_ratio_max=float(np.max(np.abs(tau) / wbc.tau_max)),
+                    torque_ratio_argmax=float(np.argmax(np.abs(tau) / wbc.tau_max)),
+                    wbc_force_left=wbc_forces[0:4].sum(0),
+                    wbc_force_right=wbc_forces[4:8].sum(0),
                 )
-                if all(run.feet[f].in_stance for f in (0, 1)) == all(plan_stance) and all(plan_stance):
+                if t >= SETTLE_S and all(run.feet[f].in_stance for f in (0, 1)) and all(plan_stance):
                     meas = foot_f["left"] + foot_f["right"]
                     contact_err.append(float(np.linalg.norm(meas - forces.sum(0))))
                 if bar is not None:
                     bar.update(mpc_every)
-            if i % wbc_every == 0:
-                c_ref, v_ref, _ = ctrl.reference.sample(t)
-                stance = (run.feet[0].in_stance, run.feet[1].in_stance)
-                f_cmd = forces.copy()
-                for foot in (0, 1):
-                    if not stance[foot]:
-                        f_cmd[4 * foot : 4 * foot + 4] = 0.0
-                a_com = (forces.sum(0) + m * GRAVITY + theta_hat) / m
-                cmd = WbcCommand(
-                    stance=stance,
-                    forces=f_cmd,
-                    com=c_ref,
-                    com_vel=v_ref,
-                    com_acc=a_com,
-                    heading=heading,
-                    swing=tuple(
-                        None if stance[f] else _swing_target(run, f, t, run.feet[f].late_since, sole_z) for f in (0, 1)
-                    ),
-                    external=_external_estimate(run, sc, theta_hat, p_theta),
-                )
-                res = wbc.compute(q, v, cmd)
-                wbc_ms.append(res.solve_ms)
-                if res.status != "solved":
-                    wbc_fail += 1
-                tau = res.tau
+            # the whole-body tick
+            c_ref, v_ref, _ = ctrl.reference.sample(t)
+            c_ref = c_ref + ctrl.com_shift
+            stance = (run.feet[0].in_stance, run.feet[1].in_stance)
+            f_cmd = forces.copy()
+            for foot in (0, 1):
+                if not stance[foot]:
+                    f_cmd[4 * foot : 4 * foot + 4] = 0.0
+            a_com = (forces.sum(0) + m * GRAVITY + theta_hat) / m
+            cmd = WbcCommand(
+                stance=stance,
+                forces=f_cmd,
+                com=c_ref,
+                com_vel=v_ref,
+                com_acc=a_com,
+                heading=heading,
+                swing=tuple(
+                    None if stance[f] else _swing_target(run, f, t, run.feet[f].late_since, sole_z) for f in (0, 1)
+                ),
+                external=_external_estimate(run, sc, theta_hat, p_theta),
+            )
+            res = wbc.compute(q, v, cmd)
+            wbc_ms.append(res.solve_ms)
+            if res.status != "solved":
+                wbc_fail += 1
+            tau = res.tau
+            wbc_forces = res.forces
             env.set_torques(tau)
             env.step()
             if env.fallen():

@@ -67,6 +67,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         gains=sc.effective_gains(),
         backend=backend,
         payload_offset=payload_offset(sc, robot),
+        shift_com=sc.controller.com_shift,
     )
     duration = sc.duration_s if sc.duration_s > 0 else plan.duration
     c0, _, _ = reference.sample(0.0)
@@ -85,7 +86,8 @@ def true_disturbance(sc: Scenario, t: float) -> np.ndarray:
     """theta [N] (world) acting at time t: payload weight plus the explicit force."""
     if t < sc.payload.start_s:
         return np.zeros(3)
-    return sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float)
+    ramp = 1.0 if sc.payload.ramp_s <= 0 else min((t - sc.payload.start_s) / sc.payload.ramp_s, 1.0)
+    return ramp * (sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float))
 
 
 def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = False) -> dict[str, Any]:

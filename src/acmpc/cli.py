@@ -25,6 +25,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--solver", default=None, help="QP backend name (overrides solver.name)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    run.add_argument("--no-video", action="store_true", help="PyBullet: no video")
+    run.add_argument("--gui", action="store_true", help="PyBullet: open the GUI (needs a display)")
     sub.add_parser("solvers", help="list the QP backends installed here")
     return p
 
@@ -50,19 +52,28 @@ def _run(args: argparse.Namespace) -> int:
         overrides.append("output.plots=false")
     if args.no_progress:
         overrides.append("output.progress=false")
+    if args.gui:
+        overrides.append("pybullet.gui=true")
+    if args.no_video:
+        overrides.append("output.video=false")
     try:
         sc = load_scenario(args.config, overrides)
         if sc.sim == "pybullet":
-            raise ConfigError("sim", "the PyBullet closed loop is not in this version; allowed here: centroidal")
-        from .centroidal_sim import build_setup, run_centroidal
+            from sims.pybullet_loop import build_pybullet, run_pybullet  # imports pybullet
 
-        setup = build_setup(sc)
+            built = build_pybullet(sc)
+            runner = lambda out, progress: run_pybullet(built, out, progress=progress, video=sc.output.video)  # noqa: E731
+        else:
+            from .centroidal_sim import build_setup, run_centroidal
+
+            setup = build_setup(sc)
+            runner = lambda out, progress: run_centroidal(setup, out, progress=progress)  # noqa: E731
     except (ConfigError, SolverUnavailableError) as exc:
         print(f"acmpc: error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path("out") / Path(args.config).stem
     try:
-        summary = run_centroidal(setup, out, progress=sc.output.progress and sys.stderr.isatty())
+        summary = runner(out, sc.output.progress and sys.stderr.isatty())
     except KeyboardInterrupt:
         print(f"acmpc: interrupted; partial log in {out}", file=sys.stderr)
         return 130
@@ -72,9 +83,11 @@ def _run(args: argparse.Namespace) -> int:
     keys = [
         "fell", "distance_m", "theta_rel_err", "com_err_rms_m", "com_height_err_final_m",
         "friction_violation_max_N", "qp_failures", "lyapunov_slack_ticks", "eta_slack_ticks",
-        "mpc_tick_ms", "real_time_factor",
+        "mpc_tick_ms", "real_time_factor", "real_time_factor_without_video", "wbc_failures", "stance_force_err_N",
     ]
     print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
+    if summary.get("video"):
+        print(f"video: {summary['video']}")
     print(f"summary, log and plots in {out}/")
     return 0
 

@@ -54,6 +54,7 @@ class PayloadConfig:
     offset: tuple[float, float, float] = (0.35, 0.0, 0.0)
     force: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start_s: float = 0.0
+    ramp_s: float = 0.0  # [s] the disturbance grows linearly from 0 over this time (a load being picked up)
     kind: str = "point"  # PyBullet: "point" (a force at CoM + offset on `link`) or "box" (a rigid box held between the hands)
     link: str = "base_link"  # PyBullet, kind = "point": the link the force is applied to
     box_size: tuple[float, float, float] = (0.2, 0.3, 0.2)  # [m] PyBullet box payload
@@ -63,6 +64,8 @@ class PayloadConfig:
             raise ConfigError("kind", f"got {self.kind!r}, allowed: {', '.join(PAYLOAD_KINDS)}")
         if not _is_number(self.mass) or self.mass < 0:
             raise ConfigError("mass", f"must be a number >= 0 [kg], got {self.mass!r}")
+        if not _is_number(self.ramp_s) or self.ramp_s < 0:
+            raise ConfigError("ramp_s", f"must be a number >= 0 [s], got {self.ramp_s!r}")
         if not _is_number(self.start_s) or self.start_s < 0:
             raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
 
@@ -70,10 +73,13 @@ class PayloadConfig:
 @dataclass(frozen=True)
 class ControllerConfig:
     """``adaptive``: estimate theta (off: theta_hat = 0, the nominal MPC);
-    ``stability_constraints``: the Lyapunov and angular-momentum constraints."""
+    ``stability_constraints``: the Lyapunov and angular-momentum constraints;
+    ``com_shift``: shift the CoM reference by the estimated payload's moment
+    (see `acmpc.controller.payload_com_shift`)."""
 
     adaptive: bool = True
     stability_constraints: bool = True
+    com_shift: bool = True  # move the CoM reference so the estimated payload's moment is balanced
 
 
 @dataclass(frozen=True)
@@ -104,7 +110,7 @@ class PybulletConfig:
 
     friction: float = 1.0
     gui: bool = False
-    wbc_rate_hz: float = 1000.0
+    wbc_rate_hz: float = 500.0
     push_force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [N] world, on `push_link`
     push_start_s: float = 0.0
     push_duration_s: float = 0.0

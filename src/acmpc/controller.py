@@ -69,6 +69,7 @@ class TickInfo:
     eta_margin: float  # max(|eta0|, alpha_bar) - |eta_pred(1)| (>= 0 satisfied)
     eta_form: str
     sqp_iterations: int
+    com_ref: np.ndarray  # [m] the CoM reference this tick tracked (plan + payload shift)
 
 
 @dataclass
@@ -77,6 +78,19 @@ class TickOutput:
     active: np.ndarray  # (8,) bool
     points: np.ndarray  # (8, 3) [m] world corner positions at this tick
     info: TickInfo
+
+
+def payload_com_shift(theta_hat: np.ndarray, arm: np.ndarray, mass: float) -> np.ndarray:
+    """Horizontal CoM reference shift [m] that keeps the CoP of the plan under the estimated payload.
+
+    The estimate's moment about the CoM, tau = arm x theta_hat, is balanced
+    by the contacts when the CoM moves by (-tau_y, tau_x) / F_z, with F_z =
+    m g - theta_hat_z the expected normal force (a load ahead of the CoM moves
+    the CoM back).  Zero when theta_hat is zero (the nominal controller).
+    """
+    tau = np.cross(arm, theta_hat)
+    fz = max(mass * 9.81 - float(theta_hat[2]), 0.2 * mass * 9.81)
+    return np.array([-tau[1] / fz, tau[0] / fz, 0.0])
 
 
 class AdaptiveMpcController:
@@ -92,6 +106,7 @@ class AdaptiveMpcController:
         gains: AdaptiveGains,
         backend: QPBackend,
         payload_offset: np.ndarray | None = None,
+        shift_com: bool = True,
     ):
         self.mass = float(mass)
         self.corners = corners
@@ -113,6 +128,8 @@ class AdaptiveMpcController:
         self._f_applied = np.zeros((N_CORNERS, 3))
         self.period = 1.0 / settings.rate_hz
         self.failures = 0
+        self.shift_com = shift_com
+        self.com_shift = np.zeros(3)  # [m] world, added to the CoM reference
 
     # ----------------------------------------------------------- contacts
     def horizon_contacts(self, t: float) -> HorizonContacts:
@@ -213,8 +230,12 @@ class AdaptiveMpcController:
         k1, k2, beta = gains.k1_vec, gains.k2_vec, gains.beta_vec
         times = t + dt * np.arange(N + 1)
         com_ref, vel_ref, acc_ref = self.reference.sample(times)
+        arm = self.payload_arm(t, x[0:3], payload_point)
+        com_ref = com_ref + self.com_shift  # shift chosen last tick (theta_hat changes slowly)
         z1, z2 = tracking_errors(x[0:3], x[3:6], m, com_ref[0], vel_ref[0], k1)
         theta_hat = self.estimator.update(z2, self.period).copy()
+        if self.shift_com:
+            self.com_shift = payload_com_shift(theta_hat, arm[0], m)
         u_t = tracking_force(z1, z2, acc_ref[0], theta_hat, m, k1, k2)
         contacts = self.horizon_contacts(t)
         tick = TickInput(
@@ -223,7 +244,7 @@ class AdaptiveMpcController:
             vel_ref=vel_ref,
             acc_ref=acc_ref,
             theta_hat=theta_hat,
-            payload_arm=self.payload_arm(t, x[0:3], payload_point),
+            payload_arm=arm,
             contacts=contacts,
             f_prev=self._f_applied,
         )
@@ -290,6 +311,7 @@ class AdaptiveMpcController:
             eta_margin=eta_margin,
             eta_form=eta_form,
             sqp_iterations=iterations,
+            com_ref=com_ref[0].copy(),
         )
         _, points = self.current_contacts(t)
         return TickOutput(forces=forces, active=active0.copy(), points=points, info=info)

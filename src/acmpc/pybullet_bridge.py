@@ -49,7 +49,11 @@ __all__ = [
 
 def quat_to_matrix(quat_xyzw: Sequence[float]) -> np.ndarray:
     """Rotation matrix of a quaternion ``(x, y, z, w)`` (normalised first)."""
-    x, y, z, w = np.asarray(quat_xyzw, dtype=float) / np.linalg.norm(quat_xyzw)
+    x, y, z, w = quat_xyzw
+    n2 = x * x + y * y + z * z + w * w
+    if abs(n2 - 1.0) > 1e-15:
+        n = np.sqrt(n2)
+        x, y, z, w = x / n, y / n, z / n, w / n
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -84,6 +88,11 @@ def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
 def quat_conjugate(a: Sequence[float]) -> np.ndarray:
     """Inverse of a unit quaternion ``(x, y, z, w)``."""
     return np.array([-a[0], -a[1], -a[2], a[3]], dtype=float)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3-D cross product (np.cross is ~10x slower on single vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _canonical(quat: np.ndarray) -> np.ndarray:
@@ -123,7 +132,7 @@ def base_from_inertial(
     r_world = R_B @ r  # inertial origin minus base origin, world
     p_B = p_I - r_world
     w = np.asarray(ang_vel_world, dtype=float)
-    v_B = np.asarray(lin_vel_world, dtype=float) - np.cross(w, r_world)
+    v_B = np.asarray(lin_vel_world, dtype=float) - _cross(w, r_world)
     q_base = np.empty(7)
     q_base[0:3] = p_B
     q_base[3:7] = matrix_to_quat(R_B)
@@ -153,7 +162,7 @@ def inertial_from_base(
     p_I = q_base[0:3] + r_world
     quat_I = _canonical(quat_multiply(quat_B, np.asarray(local_inertial_orn, dtype=float)))
     w = R_B @ v_base[3:6]
-    v_I = R_B @ v_base[0:3] + np.cross(w, r_world)
+    v_I = R_B @ v_base[0:3] + _cross(w, r_world)
     return p_I, quat_I, v_I, w
 
 

@@ -39,14 +39,16 @@ class RunLog:
         for key, v in values.items():
             self.rows.setdefault(key, []).append(np.asarray(v, dtype=float) if not isinstance(v, str) else v)
 
-    def record_tick(self, out: TickOutput, x: np.ndarray, com_ref: np.ndarray, theta_true: np.ndarray, friction_viol: float) -> None:
+    def record_tick(self, out: TickOutput, x: np.ndarray, com_plan: np.ndarray, theta_true: np.ndarray, friction_viol: float) -> None:
+        """One MPC tick; ``com_plan`` is the planner's CoM reference (the tracked one, with the payload shift, is in ``out``)."""
         i = out.info
         self.record(
             t=i.t,
             com=x[0:3],
             h_lin=x[3:6],
             h_ang=x[6:9],
-            com_ref=com_ref,
+            com_ref=i.com_ref,
+            com_plan=com_plan,
             forces=out.forces,
             active=out.active.astype(float),
             theta_hat=i.theta_hat,

@@ -24,9 +24,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import time
+
 import numpy as np
 import pinocchio as pin
 import qpsolvers
+
+try:  # the dense inverse-dynamics QP is small: quadprog's Goldfarb-Idnani is the fastest here
+    import quadprog as _quadprog
+except ImportError:  # pragma: no cover - then the backend layer's solver is used
+    _quadprog = None
 
 from .qp import QPBackend, QPSettings, QPStatus, make_backend
 
@@ -35,7 +42,7 @@ from .qp import QPBackend, QPSettings, QPStatus, make_backend
 class WbcSettings:
     """Weights (dimensionless, on [N] or [m/s^2]/[rad/s^2] errors) and PD gains [1/s^2], [1/s]."""
 
-    w_force: float = 1.0e-2
+    w_force: float = 1.0
     w_com: float = 10.0
     w_swing: float = 1.0e3
     w_torso: float = 10.0
@@ -118,7 +125,8 @@ class WholeBodyController:
         self.q_posture = np.asarray(q_posture, float).copy()
         self.nv = model.nv
         self.tau_max = settings.torque_margin * np.asarray(model.effortLimit[6:], float)
-        self.backend = backend or make_backend(settings.solver, QPSettings(eps_abs=1e-8, dense=True))
+        fallback = "proxqp" if settings.solver == "quadprog" else settings.solver
+        self.backend = backend or make_backend(fallback, QPSettings(eps_abs=1e-8, dense=True))
         self.mu_bar = settings.mu / np.sqrt(2.0)
         self._a0 = np.zeros(self.nv)
         self.last_tau = np.zeros(self.nv - 6)
@@ -218,43 +226,55 @@ class WholeBodyController:
         A = np.vstack([dyn] + eq_rows)
         b = np.concatenate([-h[:6] + tau_ext[:6]] + eq_rhs)
         # inequalities: pyramids (world-aligned sole frame: yaw of the sole), torque limits
-        G_rows = []
-        h_rows = []
+        pyramid = []
         for slot, foot in enumerate(stance_feet):
             R = self.data.oMf[self.sole_ids[foot]].rotation
             tx, ty, nz = R[:, 0], R[:, 1], R[:, 2]
-            for c in range(4):
-                col = nv + 12 * slot + 3 * c
-                for dvec in (tx, -tx, ty, -ty):
-                    row = np.zeros(n)
-                    row[col : col + 3] = dvec - self.mu_bar * nz
-                    G_rows.append(row)
-                    h_rows.append(0.0)
-                row = np.zeros(n)
-                row[col : col + 3] = -nz
-                G_rows.append(row)
-                h_rows.append(-s.f_min)
+            D = np.vstack([tx - self.mu_bar * nz, -tx - self.mu_bar * nz, ty - self.mu_bar * nz, -ty - self.mu_bar * nz, -nz])
+            pyramid.append(np.kron(np.eye(4), D))  # (20, 12): 4 corners x (4 pyramid faces + f_n >= f_min)
+        h_pyr = np.tile(np.array([0.0, 0.0, 0.0, 0.0, -s.f_min]), 4 * len(stance_feet))
         Ma = M[6:]
         ha = h[6:] - tau_ext[6:]
         T = np.zeros((nv - 6, n))
         T[:, :nv] = Ma
         T[:, nv:] = -Jc[:, 6:].T
-        G = np.vstack(G_rows + [T, -T]) if G_rows else np.vstack([T, -T])
-        hvec = np.concatenate([np.array(h_rows), self.tau_max - ha, self.tau_max + ha])
-        problem = qpsolvers.Problem(H, g, G, hvec, A, b)
-        result = self.backend.solve(problem)
+        n_pyr = 20 * len(stance_feet)
+        G = np.zeros((n_pyr + 2 * (nv - 6), n))
+        if pyramid:
+            import scipy.linalg
+
+            G[:n_pyr, nv:] = scipy.linalg.block_diag(*pyramid)
+        G[n_pyr : n_pyr + nv - 6] = T
+        G[n_pyr + nv - 6 :] = -T
+        hvec = np.concatenate([h_pyr, self.tau_max - ha, self.tau_max + ha])
+        x, status, solve_ms = self._solve(H, g, G, hvec, A, b)
         forces = np.zeros((8, 3))
-        if result.status is QPStatus.SOLVED and result.x is not None:
-            x = result.x
+        if x is not None:
             v_dot = x[:nv]
             f = x[nv:]
             tau = Ma @ v_dot + ha - Jc[:, 6:].T @ f
             for slot, foot in enumerate(stance_feet):
                 forces[4 * foot : 4 * foot + 4] = f[12 * slot : 12 * slot + 12].reshape(4, 3)
-            status = "solved"
             self.last_tau = tau
         else:
             v_dot = np.zeros(nv)
             tau = self.last_tau  # hold the last torques: never take the loop down
-            status = result.status.value
-        return WbcOutput(tau=tau, forces=forces, v_dot=v_dot, status=status, solve_ms=1e3 * (result.solve_time_s + result.setup_time_s))
+        return WbcOutput(tau=tau, forces=forces, v_dot=v_dot, status=status, solve_ms=solve_ms)
+
+    def _solve(self, H, g, G, h, A, b) -> tuple[np.ndarray | None, str, float]:
+        """The dense QP: quadprog called directly (the small dense case it is fastest at), else the backend layer."""
+        t0 = time.perf_counter()
+        if self.settings.solver == "quadprog" and _quadprog is not None:
+            try:
+                C = np.vstack([A, -G]).T
+                bb = np.concatenate([b, -h])
+                x = _quadprog.solve_qp(H, -g, C, bb, A.shape[0])[0]
+                if np.all(np.isfinite(x)):
+                    return x, "solved", 1e3 * (time.perf_counter() - t0)
+            except ValueError:  # quadprog: "constraints are inconsistent" or "matrix G is not positive definite"
+                pass
+        result = self.backend.solve(qpsolvers.Problem(H, g, G, h, A, b))
+        ms = 1e3 * (time.perf_counter() - t0)
+        if result.status is QPStatus.SOLVED and result.x is not None:
+            return result.x, "solved", ms
+        return None, result.status.value, ms
