@@ -329,6 +329,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                     None if stance[f] else _swing_target(run, f, t, run.feet[f].late_since, sole_z) for f in (0, 1)
                 ),
                 external=_external_estimate(run, sc, theta_hat, p_theta),
+                payload_moment=np.cross(p_theta - x[0:3], theta_hat),
             )
             res = wbc.compute(q, v, cmd)
             wbc_ms.append(res.solve_ms)

@@ -22,7 +22,7 @@ LOCAL_WORLD_ALIGNED); corner offsets in the sole frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import time
 
@@ -60,6 +60,8 @@ class WbcSettings:
     mu: float = 0.7
     f_min: float = 0.0
     torque_margin: float = 0.98  # fraction of the URDF effort limit the QP may use
+    torso_lean_per_Nm: float = 0.0025  # [rad/(N m)] backward torso lean per N m of estimated payload pitch moment
+    torso_lean_max: float = 0.3  # [rad]
     solver: str = "quadprog"
 
 
@@ -87,6 +89,8 @@ class WbcCommand:
     swing: tuple[SwingTarget | None, SwingTarget | None]
     external: tuple[tuple[str, np.ndarray, np.ndarray], ...] = ()
     """Estimated external forces: (frame, world offset of the point from the frame [m], force [N] world)."""
+    payload_moment: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """[N m] the estimated payload's moment about the CoM (world): the torso leans back against it."""
 
 
 @dataclass
@@ -101,6 +105,11 @@ class WbcOutput:
 def _rot_z(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 class WholeBodyController:
@@ -200,7 +209,11 @@ class WholeBodyController:
         task(Jcom, a_com - d.acom[0], s.w_com)
         # torso orientation
         J, drift, vel, oMf = self._frame(self.torso_id, v)
-        R_des = _rot_z(cmd.heading)
+        # lean back against a forward payload moment (about the heading's lateral axis)
+        c, sn = np.cos(cmd.heading), np.sin(cmd.heading)
+        pitch_moment = float(-sn * cmd.payload_moment[0] + c * cmd.payload_moment[1])
+        lean = float(np.clip(s.torso_lean_per_Nm * pitch_moment, 0.0, s.torso_lean_max))
+        R_des = _rot_z(cmd.heading) @ _rot_y(-lean)
         e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
         task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_torso)
         # posture (joints only)
