@@ -1,5 +1,5 @@
 # Two commands do all the set-up on a fresh machine:
-#   make demo   creates .venv if missing, installs, runs the payload walk
+#   make demo   creates .venv if missing, installs, runs the PyBullet payload walk (video, plots, summary)
 #   make test   creates .venv if missing, installs with the test extra, runs pytest
 PYTHON ?= python3
 VENV := .venv
@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: demo test bench clean
+.PHONY: demo demo-centroidal test bench sweep clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,8 +16,15 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(VENV)/.installed
+	$(VENV)/bin/acmpc run configs/pybullet/walk_payload.toml --out out/pybullet_walk_payload
+	@echo "video: out/pybullet_walk_payload/video.gif  plots: out/pybullet_walk_payload/*.png  summary: out/pybullet_walk_payload/summary.json"
+
+demo-centroidal: $(VENV)/.installed
 	$(VENV)/bin/acmpc run configs/walk_payload.toml --out out/walk_payload
 	@echo "plots: out/walk_payload/*.png  summary: out/walk_payload/summary.json"
+
+sweep: $(VENV)/.installed
+	$(PY) sims/payload_sweep.py --out out/sweep
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q

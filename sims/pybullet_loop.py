@@ -199,6 +199,16 @@ def _switch_contact(run: PybulletRun, foot: int, t: float, planned: bool, touchi
         _land(run, foot, plan.stance(t + 1e-9)[foot])
 
 
+def _saturation(log: RunLog, names: list[str], ratio: float = 0.97) -> dict[str, int]:
+    """MPC ticks at which the most loaded joint used >= ``ratio`` of its torque limit, per joint."""
+    r = np.asarray(log.rows.get("torque_ratio_max", []), float)
+    j = np.asarray(log.rows.get("torque_ratio_argmax", []), float).astype(int)
+    out: dict[str, int] = {}
+    for k in j[r >= ratio]:
+        out[names[k]] = out.get(names[k], 0) + 1
+    return out
+
+
 def _lift_time(plan, foot: int, t: float) -> float:
     """When ``foot`` last lifted off before t [s]."""
     return max((st.t_end for st in plan.footsteps if st.foot == foot and st.t_end <= t + 1e-9), default=0.0)
@@ -358,6 +368,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             wbc_failures=wbc_fail,
             wbc_solve_ms={"median": float(np.median(wbc_ms)) if wbc_ms else None, "p99": float(np.percentile(wbc_ms, 99)) if wbc_ms else None},
             torque_clip_counts={n: int(c) for n, c in zip(env.joint_names, env.clip_counts) if c},
+            torque_saturated_ticks=_saturation(log, env.joint_names),
             touchdowns=[f.touchdowns for f in run.feet],
             early_touchdowns=[f.early for f in run.feet],
             late_touchdowns=[f.late for f in run.feet],

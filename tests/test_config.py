@@ -13,12 +13,23 @@ from acmpc.exceptions import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "configs").glob("*.toml"))
+PYBULLET_CONFIGS = sorted((ROOT / "configs" / "pybullet").glob("*.toml"))
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_shipped_configs_load(path: Path) -> None:
     sc = load_scenario(path)
     assert sc.sim == "centroidal"
+
+
+@pytest.mark.parametrize("path", PYBULLET_CONFIGS, ids=lambda p: p.name)
+def test_shipped_pybullet_configs_load(path: Path) -> None:
+    assert load_scenario(path).sim == "pybullet"
+
+
+def test_the_six_pybullet_scenarios_exist() -> None:
+    names = {p.stem for p in PYBULLET_CONFIGS}
+    assert {"stand", "walk", "walk_payload", "walk_payload_nominal", "walk_front_load", "walk_push"} <= names
 
 
 def test_overrides_reach_the_dataclasses() -> None:

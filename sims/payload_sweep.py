@@ -1,0 +1,93 @@
+"""Payload sweep in PyBullet: the largest payload each controller carries over 10 steps.
+
+For each payload kind (a box in the hands, a front load on the pelvis 0.35 m
+ahead of the CoM) and each controller (adaptive stable MPC, nominal MPC),
+masses 0, 5, 10, ... kg are walked until the first fall.  Runs go to worker
+processes (default 2: this machine has 2 cores).
+
+    python sims/payload_sweep.py [--masses 0,5,...] [--workers 2] [--out out/sweep]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+ROOT = Path(__file__).resolve().parents[1]
+KINDS = {
+    "box": ROOT / "configs" / "pybullet" / "walk_payload.toml",
+    "front": ROOT / "configs" / "pybullet" / "walk_front_load.toml",
+}
+CONTROLLERS = {
+    "adaptive": ["controller.adaptive=true", "controller.stability_constraints=true"],
+    "nominal": ["controller.adaptive=false", "controller.stability_constraints=false"],
+}
+
+
+def one_run(kind: str, controller: str, mass: float) -> dict:
+    from acmpc.config import load_scenario
+    from sims.pybullet_loop import build_pybullet, run_pybullet
+
+    sc = load_scenario(KINDS[kind], [*CONTROLLERS[controller], f"payload.mass={mass}", "output.plots=false", "output.progress=false", "output.video=false"])
+    s = run_pybullet(build_pybullet(sc), None, video=False)
+    return dict(
+        kind=kind, controller=controller, mass_kg=mass, fell=s["fell"], duration_s=s["duration_s"], distance_m=s["distance_m"],
+        com_height_err_final_m=s["com_height_err_final_m"], theta_rel_err=s["theta_rel_err"], qp_failures=s["qp_failures"],
+        saturated=s["torque_saturated_ticks"], real_time_factor=s["real_time_factor"],
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--masses", default="0,5,10,15,20,25,30,35,40,45,50")
+    ap.add_argument("--kinds", default="box,front")
+    ap.add_argument("--controllers", default="adaptive,nominal")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default=str(ROOT / "out" / "sweep"))
+    args = ap.parse_args(argv)
+    masses = [float(m) for m in args.masses.split(",")]
+    lines = [(k, c) for k in args.kinds.split(",") for c in args.controllers.split(",")]
+    rows: list[dict] = []
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+
+        def run_line(key: tuple[str, str]) -> list[dict]:
+            """One (kind, controller) line: masses in order, stopping at the first fall."""
+            out = []
+            for m in masses:
+                r = pool.submit(one_run, key[0], key[1], m).result()
+                out.append(r)
+                print(f"{r['kind']:5s} {r['controller']:8s} {m:5.1f} kg fell={r['fell']} t={r['duration_s']:.2f}s "
+                      f"h_err={r['com_height_err_final_m']:.4f} theta_err={r['theta_rel_err']} sat={r['saturated']}", flush=True)
+                if r["fell"]:
+                    break
+            return out
+
+        with ThreadPoolExecutor(max_workers=len(lines)) as threads:
+            for out in threads.map(run_line, lines):
+                rows.extend(out)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "sweep.json").write_text(json.dumps(rows, indent=2) + "\n")
+    with open(out_dir / "sweep.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        for r in rows:
+            w.writerow({**r, "saturated": json.dumps(r["saturated"])})
+    print("\n| payload | controller | largest carried [kg] | first fall [kg] |")
+    print("|---|---|---|---|")
+    for k, c in lines:
+        line = [r for r in rows if r["kind"] == k and r["controller"] == c]
+        ok = [r["mass_kg"] for r in line if not r["fell"]]
+        fall = [r["mass_kg"] for r in line if r["fell"]]
+        print(f"| {k} | {c} | {max(ok) if ok else '-'} | {fall[0] if fall else 'none up to ' + str(masses[-1])} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
