@@ -199,6 +199,13 @@ def _switch_contact(run: PybulletRun, foot: int, t: float, planned: bool, touchi
         _land(run, foot, plan.stance(t + 1e-9)[foot])
 
 
+def _fallen(env: HumanoidEnv, q: np.ndarray) -> bool:
+    """`HumanoidEnv.fallen` from an already-read configuration: base too low or tilted past max_tilt."""
+    x, y, z, w = q[3:7]
+    r22 = 1.0 - 2.0 * (x * x + y * y)  # R[2, 2] of the base orientation
+    return bool(q[2] < env.min_base_height or np.arccos(np.clip(r22, -1.0, 1.0)) > env.max_tilt)
+
+
 def _saturation(log: RunLog, names: list[str], ratio: float = 0.97) -> dict[str, int]:
     """MPC ticks at which the most loaded joint used >= ``ratio`` of its torque limit, per joint."""
     r = np.asarray(log.rows.get("torque_ratio_max", []), float)
@@ -267,6 +274,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
 
         bar = tqdm(total=n_steps, unit="ms", desc="pybullet", leave=False)
     forces = np.zeros((8, 3))
+    heading = 0.0
     wbc_forces = np.zeros((8, 3))
     theta_hat = np.zeros(3)
     tau = np.zeros(model.nv - 6)
@@ -287,7 +295,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             q, v = env.state()
             x = centroidal_state(model, data, q, v)  # also fills data (CoM, frames) for this state
             pin.framesForwardKinematics(model, data, q)
-            heading = float(ctrl.reference.heading(t))
+            if i % mpc_every == 0:
+                heading = float(ctrl.reference.heading(t))  # planned yaw, refreshed at the MPC rate
             p_theta = _payload_point(run, sc, x[0:3], heading)
             # contact switching: the plan, with early and late touchdowns from the measured contacts
             plan_stance = [st is not None for st in ctrl.plan.stance(t + 1e-9)]
@@ -349,7 +358,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             wbc_forces = res.forces
             env.set_torques(tau)
             env.step()
-            if env.fallen():
+            if _fallen(env, q):
                 fell = True
                 break
         partial = False

@@ -27,6 +27,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     run.add_argument("--no-video", action="store_true", help="PyBullet: no video")
     run.add_argument("--gui", action="store_true", help="PyBullet: open the GUI (needs a display)")
+    run.add_argument("--record-qps", default=None, metavar="DIR", help="save every tick's QP (mpc_qpbenchmark .npz format) to DIR")
     sub.add_parser("solvers", help="list the QP backends installed here")
     return p
 
@@ -62,12 +63,18 @@ def _run(args: argparse.Namespace) -> int:
             from sims.pybullet_loop import build_pybullet, run_pybullet  # imports pybullet
 
             built = build_pybullet(sc)
+            controller = built.setup.controller
             runner = lambda out, progress: run_pybullet(built, out, progress=progress, video=sc.output.video)  # noqa: E731
         else:
             from .centroidal_sim import build_setup, run_centroidal
 
             setup = build_setup(sc)
+            controller = setup.controller
             runner = lambda out, progress: run_centroidal(setup, out, progress=progress)  # noqa: E731
+        if args.record_qps:
+            from .record import QPRecorder
+
+            controller.recorder = QPRecorder(Path(args.record_qps))
     except (ConfigError, SolverUnavailableError) as exc:
         print(f"acmpc: error: {exc}", file=sys.stderr)
         return 2

@@ -129,6 +129,7 @@ class AdaptiveMpcController:
         self.period = 1.0 / settings.rate_hz
         self.failures = 0
         self.shift_com = shift_com
+        self.recorder = None  # optional callable(t, tick, lin, problem, x, status, solve_ms), e.g. acmpc.record.QPRecorder
         self.com_shift = np.zeros(3)  # [m] world, added to the CoM reference
 
     # ----------------------------------------------------------- contacts
@@ -265,6 +266,8 @@ class AdaptiveMpcController:
             result = self.backend.solve(reduced.problem, x_init)
             solve_ms += 1e3 * (result.solve_time_s + result.setup_time_s)
             iterations += 1
+            if self.recorder is not None and iterations == 1:
+                self.recorder(t, tick, lin, reduced.problem, result.x, result.status.value, solve_ms)
             if result.status is not QPStatus.SOLVED or result.x is None:
                 status = result.status.value if hasattr(result.status, "value") else str(result.status)
                 break  # keep the last good SQP iterate, if any
