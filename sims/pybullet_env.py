@@ -320,6 +320,7 @@ class HumanoidEnv:
             self.payloads: list[BoxPayload] = []
             self._callbacks: list[Callable[["HumanoidEnv"], None]] = []
             self._contact_cache: tuple[int, list] | None = None
+            self._com_estimate: np.ndarray | None = None
             self._render_scene: _RenderScene | None = None
             self.camera = dict(distance=3.0, yaw=35.0, pitch=-15.0, target_z=0.8, fov=60.0)
 
@@ -416,6 +417,14 @@ class HumanoidEnv:
         """Robot CoM [m], world (Pinocchio, from the current state; payloads excluded)."""
         q, _ = self.state()
         return np.array(pin.centerOfMass(self.model, self.data, q), dtype=float)
+
+    def set_com_estimate(self, com: np.ndarray | None) -> None:
+        """A CoM [m] (world) to use for ``com_offset_world`` forces until the next call.
+
+        A controller that already computed the CoM passes it here, which saves
+        a state read per step; None goes back to computing it every step.
+        """
+        self._com_estimate = None if com is None else np.array(com, dtype=float)
 
     def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """URDF base frame ``(position (3,), rotation (3, 3))``, world."""
@@ -557,7 +566,7 @@ class HumanoidEnv:
             if not ef.t_start - 1e-12 <= t < ef.t_end - 1e-12:
                 continue
             if ef.com_offset is not None and com is None:
-                com = self.com()
+                com = self._com_estimate if self._com_estimate is not None else self.com()
             point = self._force_point(ef, com)
             p.applyExternalForce(
                 self.robot, ef.link, (ef.scale(t) * ef.force).tolist(), point.tolist(), p.WORLD_FRAME, physicsClientId=self.client

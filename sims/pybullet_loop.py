@@ -294,6 +294,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                 continue
             q, v = env.state()
             x = centroidal_state(model, data, q, v)  # also fills data (CoM, frames) for this state
+            env.set_com_estimate(x[0:3])  # point loads ahead of the CoM use it until the next whole-body tick
             pin.framesForwardKinematics(model, data, q)
             if i % mpc_every == 0:
                 heading = float(ctrl.reference.heading(t))  # planned yaw, refreshed at the MPC rate

@@ -243,8 +243,7 @@ class WholeBodyController:
         for slot, foot in enumerate(stance_feet):
             R = self.data.oMf[self.sole_ids[foot]].rotation
             tx, ty, nz = R[:, 0], R[:, 1], R[:, 2]
-            D = np.vstack([tx - self.mu_bar * nz, -tx - self.mu_bar * nz, ty - self.mu_bar * nz, -ty - self.mu_bar * nz, -nz])
-            pyramid.append(np.kron(np.eye(4), D))  # (20, 12): 4 corners x (4 pyramid faces + f_n >= f_min)
+            pyramid.append(np.vstack([tx - self.mu_bar * nz, -tx - self.mu_bar * nz, ty - self.mu_bar * nz, -ty - self.mu_bar * nz, -nz]))
         h_pyr = np.tile(np.array([0.0, 0.0, 0.0, 0.0, -s.f_min]), 4 * len(stance_feet))
         Ma = M[6:]
         ha = h[6:] - tau_ext[6:]
@@ -253,10 +252,11 @@ class WholeBodyController:
         T[:, nv:] = -Jc[:, 6:].T
         n_pyr = 20 * len(stance_feet)
         G = np.zeros((n_pyr + 2 * (nv - 6), n))
-        if pyramid:
-            import scipy.linalg
-
-            G[:n_pyr, nv:] = scipy.linalg.block_diag(*pyramid)
+        for slot, D in enumerate(pyramid):  # per corner: 4 pyramid faces + f_n >= f_min, (5, 3) blocks
+            for c in range(4):
+                r0 = 20 * slot + 5 * c
+                c0 = nv + 12 * slot + 3 * c
+                G[r0 : r0 + 5, c0 : c0 + 3] = D
         G[n_pyr : n_pyr + nv - 6] = T
         G[n_pyr + nv - 6 :] = -T
         hvec = np.concatenate([h_pyr, self.tau_max - ha, self.tau_max + ha])
