@@ -249,7 +249,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             mass_kg=m,
             payload_mass_kg=sc.payload.mass,
             payload_kind=sc.payload.kind,
-            payload_offset_m=list(sc.payload.offset),
+            payload_offset_m=list(sc.payload.offset) if sc.payload.kind == "point" else None,
             disturbance_force_N=list(sc.payload.force),
             mpc_rate_hz=s.rate_hz,
             wbc_rate_hz=sc.pybullet.wbc_rate_hz,
@@ -260,7 +260,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             eta_scope=s.eta,
             eta_form=s.eta_form,
             friction=sc.pybullet.friction,
-            wbc="pinocchio+qpsolvers:" + sc.wbc.solver,
+            wbc="pinocchio+" + sc.wbc.solver,
             initial_com_m=c0.tolist(),
         )
     )
