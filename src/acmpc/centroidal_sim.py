@@ -55,7 +55,12 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
     plan, reference = plan_walk(sc.walk, feet)
     backend = make_backend(
         solver or sc.solver.name,
-        QPSettings(eps_abs=sc.solver.eps_abs, warm_start=sc.solver.warm_start, dense=sc.solver.dense),
+        QPSettings(
+            eps_abs=sc.solver.eps_abs,
+            warm_start=sc.solver.warm_start,
+            dense=sc.solver.dense,
+            time_limit_s=1e-3 * sc.mpc.time_budget_ms if sc.mpc.time_budget_ms > 0 else None,
+        ),
     )
     mpc = sc.effective_mpc()
     controller = AdaptiveMpcController(

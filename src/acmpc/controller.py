@@ -231,6 +231,8 @@ class AdaptiveMpcController:
         k1, k2, beta = gains.k1_vec, gains.k2_vec, gains.beta_vec
         times = t + dt * np.arange(N + 1)
         com_ref, vel_ref, acc_ref = self.reference.sample(times)
+        if not np.all(np.isfinite(x)) or (payload_point is not None and not np.all(np.isfinite(payload_point))):
+            return self._invalid_state(t, t_tick, com_ref[0])
         arm = self.payload_arm(t, x[0:3], payload_point)
         com_ref = com_ref + self.com_shift  # shift chosen last tick (theta_hat changes slowly)
         z1, z2 = tracking_errors(x[0:3], x[3:6], m, com_ref[0], vel_ref[0], k1)
@@ -275,6 +277,9 @@ class AdaptiveMpcController:
             view = self.qp.unpack(z_good, tick.x0)
             lin = self._linearization_from(view, tick)
             initvals = z_good
+        if view is not None and s.time_budget_ms > 0 and build_ms + solve_ms > s.time_budget_ms:
+            status = "over_budget"  # a real-time loop would not have had this solution in time
+            view = None
         active0 = contacts.active[0]
         fallback = view is None
         if fallback:
@@ -318,6 +323,22 @@ class AdaptiveMpcController:
         )
         _, points = self.current_contacts(t)
         return TickOutput(forces=forces, active=active0.copy(), points=points, info=info)
+
+    def _invalid_state(self, t: float, t_tick: float, com_ref: np.ndarray) -> TickOutput:
+        """A non-finite measurement: no estimate update, no QP; the shifted previous plan is applied."""
+        self.failures += 1
+        active, points = self.current_contacts(t)
+        held = self._f_applied.sum(axis=0)  # stands in for u_t: keep pushing what was pushed
+        forces = self._fallback_forces(t, held, active)
+        self._f_applied = forces.copy()
+        nan3 = np.full(3, np.nan)
+        info = TickInfo(
+            t=t, status="invalid_state", fallback=True, solve_ms=0.0, build_ms=0.0,
+            tick_ms=1e3 * (time.perf_counter() - t_tick), theta_hat=self.estimator.theta_hat.copy(),
+            u_t=nan3, u_s=nan3, z1=nan3, z2=nan3, lyapunov_rate=float("nan"), lyapunov_slack=0.0,
+            eta_slack=0.0, eta_margin=float("nan"), eta_form="off", sqp_iterations=0, com_ref=np.asarray(com_ref, float).copy(),
+        )
+        return TickOutput(forces=forces, active=active, points=points, info=info)
 
     # ----------------------------------------------------------- linearisation
     def _linearization_from(self, view: QPSolutionView, tick: TickInput) -> Linearization:

@@ -109,6 +109,7 @@ class MpcSettings:
     predict_with_theta_hat: bool = True
     sqp_iterations: int = 1
     step_slots: int = 3
+    time_budget_ms: float = 0.0  # [ms] a tick whose build + solve takes longer falls back (0: no budget)
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 2:
@@ -119,6 +120,8 @@ class MpcSettings:
                 raise ConfigError(name, f"must be a number > 0, got {v!r}")
         if not 0.0 <= self.f_min < self.f_max:
             raise ConfigError("f_min", f"must satisfy 0 <= f_min < f_max, got {self.f_min!r}")
+        if not isinstance(self.time_budget_ms, (int, float)) or self.time_budget_ms < 0:
+            raise ConfigError("time_budget_ms", f"must be a number >= 0 [ms] (0: no budget), got {self.time_budget_ms!r}")
         if self.alpha_bar < 0:
             raise ConfigError("alpha_bar", f"must be >= 0, got {self.alpha_bar!r}")
         if self.w_force_rate < 0:

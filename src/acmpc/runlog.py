@@ -119,6 +119,9 @@ class RunLog:
             eta_slack_max=float(np.max(a["eta_slack"])) if n else 0.0,
             lyapunov_rate_max=float(np.max(a["lyapunov_rate"])) if n else None,
             qp_failures=int(np.sum(a["fallback"])) if n else 0,
+            fallback_by_status=(
+                {str(k): int(np.sum((a["status"] == k) & (a["fallback"] > 0))) for k in sorted(set(a["status"][a["fallback"] > 0]))} if n else {}
+            ),
             mpc_ticks=int(n),
             mpc_tick_ms={
                 "median": float(np.median(tick_ms)),

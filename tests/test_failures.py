@@ -1,0 +1,90 @@
+"""Failure modes never take the controller down: each falls back, is counted, and the run goes on."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acmpc.centroidal_sim import build_setup, run_centroidal
+from acmpc.config import load_scenario
+from acmpc.qp import QPResult, QPStatus
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def stand(*overrides: str):
+    return build_setup(load_scenario(ROOT / "configs" / "stand.toml", ["output.plots=false", *overrides]))
+
+
+class StatusBackend:
+    """Reports a fixed failure status on every solve."""
+
+    def __init__(self, status: QPStatus):
+        self.status = status
+        self.name = f"fake-{status.value}"
+
+    def solve(self, problem, initvals=None) -> QPResult:
+        return QPResult(status=self.status, x=None, y=None, z=None, solve_time_s=0.0, setup_time_s=0.0,
+                        iterations=None, primal_residual=float("inf"), message="injected")
+
+    def reset(self) -> None:
+        pass
+
+
+def test_infeasible_reports_fall_back() -> None:
+    setup = stand("duration_s=1.0")
+    setup.controller.backend = StatusBackend(QPStatus.INFEASIBLE)
+    s = run_centroidal(setup)
+    assert s["qp_failures"] == s["mpc_ticks"] == 50 and not s["fell"]
+    assert s["fallback_by_status"] == {"infeasible": 50}
+
+
+def test_backend_exception_is_a_failure_not_a_crash(monkeypatch) -> None:
+    setup = stand("duration_s=1.0", "solver.name=piqp")
+    backend = setup.controller.backend
+    calls = {"n": 0}
+    real = backend._run  # the persistent piqp path: raise inside the backend on every 3rd solve
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:
+            raise RuntimeError("solver blew up")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(backend, "_run", flaky)
+    s = run_centroidal(setup)
+    assert not s["fell"]
+    assert 10 <= s["qp_failures"] <= 20, s["qp_failures"]  # one in three, fallen back to the shifted plan
+    assert set(s["fallback_by_status"]) == {"failed"}
+
+
+def test_nan_state_falls_back_and_recovers() -> None:
+    setup = stand("duration_s=1.0")
+    ctrl = setup.controller
+    x = setup.x0.copy()
+    good = ctrl.step(0.0, x)
+    bad = x.copy()
+    bad[4] = np.nan
+    out = ctrl.step(0.02, bad)
+    assert out.info.status == "invalid_state" and out.info.fallback
+    assert np.all(np.isfinite(out.forces))
+    np.testing.assert_allclose(out.forces.sum(0), good.forces.sum(0), rtol=0.2)  # the shifted previous plan
+    again = ctrl.step(0.04, x)
+    assert again.info.status == "solved" and ctrl.failures == 1
+
+
+def test_over_budget_solves_fall_back() -> None:
+    setup = stand("duration_s=1.0", "mpc.time_budget_ms=0.001")
+    s = run_centroidal(setup)
+    assert s["qp_failures"] == s["mpc_ticks"] and not s["fell"]
+    assert s["fallback_by_status"] == {"over_budget": 50}
+
+
+@pytest.mark.parametrize("value", ["-1.0", "\"fast\""])
+def test_bad_time_budget_is_a_config_error(value: str) -> None:
+    from acmpc.exceptions import ConfigError
+
+    with pytest.raises(ConfigError, match="mpc.time_budget_ms"):
+        load_scenario(ROOT / "configs" / "stand.toml", [f"mpc.time_budget_ms={value}"])
