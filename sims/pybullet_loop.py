@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from acmpc.centroidal_sim import Setup, build_setup, true_disturbance
+from acmpc.centroidal_sim import Setup, build_setup, run_meta, true_disturbance
 from acmpc.config import Scenario
 from acmpc.controller import rot_z
 from acmpc.model import GRAVITY
@@ -240,25 +240,11 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     # the plan was made around the soles' midpoint at the origin: check the robot stands there
     c0 = np.asarray(pin.centerOfMass(model, data, q), float)
     log = RunLog(
-        meta=dict(
-            sim="pybullet",
-            robot=robot.name,
-            solver=ctrl.backend.name,
-            adaptive=bool(sc.controller.adaptive),
-            stability_constraints=bool(sc.controller.stability_constraints),
-            mass_kg=m,
-            payload_mass_kg=sc.payload.mass,
-            payload_kind=sc.payload.kind,
-            payload_offset_m=list(sc.payload.offset) if sc.payload.kind == "point" else None,
-            disturbance_force_N=list(sc.payload.force),
-            mpc_rate_hz=s.rate_hz,
-            wbc_rate_hz=sc.pybullet.wbc_rate_hz,
-            horizon=s.horizon,
-            horizon_dt_s=s.dt,
+        meta=run_meta(
+            setup,
+            "pybullet",
             plant_rate_hz=1.0 / dt,
-            lyapunov_scope=s.lyapunov,
-            eta_scope=s.eta,
-            eta_form=s.eta_form,
+            wbc_rate_hz=sc.pybullet.wbc_rate_hz,
             friction=sc.pybullet.friction,
             wbc="pinocchio+" + sc.wbc.solver,
             initial_com_m=c0.tolist(),
@@ -385,19 +371,11 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             stance_force_err_N={"median": float(np.median(contact_err)) if contact_err else None, "max": float(np.max(contact_err)) if contact_err else None},
         )
         if out_dir is not None:
-            log.save(out_dir, summary)
             if recorder is not None and recorder.frames:
                 try:
                     summary["video"] = str(recorder.save(out_dir / "video.gif"))
-                except Exception as exc:  # noqa: BLE001
+                except Exception as exc:  # noqa: BLE001 - the video must not lose the run
                     summary["video_error"] = str(exc)
-            if sc.output.plots and log.rows:
-                try:
-                    from acmpc.plots import write_plots
-
-                    write_plots(out_dir, log.arrays())
-                except Exception as exc:  # noqa: BLE001
-                    summary["plot_error"] = str(exc)
-            log.save(out_dir, summary)
+            log.save_with_plots(out_dir, summary, sc.output.plots)
         env.close()
     return summary

@@ -95,6 +95,32 @@ def true_disturbance(sc: Scenario, t: float) -> np.ndarray:
     return ramp * (sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float))
 
 
+def run_meta(setup: Setup, sim: str, **extra: Any) -> dict[str, Any]:
+    """The summary fields that describe a run (both simulators)."""
+    sc, ctrl = setup.scenario, setup.controller
+    s = ctrl.settings
+    meta = dict(
+        sim=sim,
+        robot=setup.robot.name,
+        solver=ctrl.backend.name,
+        adaptive=bool(sc.controller.adaptive),
+        stability_constraints=bool(sc.controller.stability_constraints),
+        mass_kg=setup.robot.mass,
+        payload_mass_kg=sc.payload.mass,
+        payload_kind=sc.payload.kind,
+        payload_offset_m=ctrl.payload_offset.tolist() if ctrl.payload_offset is not None else None,
+        disturbance_force_N=list(sc.payload.force),
+        mpc_rate_hz=s.rate_hz,
+        horizon=s.horizon,
+        horizon_dt_s=s.dt,
+        lyapunov_scope=s.lyapunov,
+        eta_scope=s.eta,
+        eta_form=s.eta_form,
+    )
+    meta.update(extra)
+    return meta
+
+
 def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = False) -> dict[str, Any]:
     """Run the closed loop; write log.npz, summary.json (and plots) to out_dir; return the summary.
 
@@ -108,27 +134,7 @@ def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = F
     dt_plant = 1.0 / sc.plant.rate_hz
     ticks_every = max(1, int(round(sc.plant.rate_hz / s.rate_hz)))
     n_steps = int(round(setup.duration_s * sc.plant.rate_hz))
-    log = RunLog(
-        meta=dict(
-            sim="centroidal",
-            robot=setup.robot.name,
-            solver=ctrl.backend.name,
-            adaptive=bool(sc.controller.adaptive),
-            stability_constraints=bool(sc.controller.stability_constraints),
-            mass_kg=m,
-            payload_mass_kg=sc.payload.mass,
-            payload_offset_m=ctrl.payload_offset.tolist(),
-            payload_kind=sc.payload.kind,
-            disturbance_force_N=list(sc.payload.force),
-            mpc_rate_hz=s.rate_hz,
-            horizon=s.horizon,
-            horizon_dt_s=s.dt,
-            plant_rate_hz=sc.plant.rate_hz,
-            lyapunov_scope=s.lyapunov,
-            eta_scope=s.eta,
-            eta_form=s.eta_form,
-        )
-    )
+    log = RunLog(meta=run_meta(setup, "centroidal", plant_rate_hz=sc.plant.rate_hz))
     x = setup.x0.copy()
     fell = False
     partial = True
@@ -174,14 +180,6 @@ def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = F
         simulated = (t + dt_plant) if n_steps else 0.0
         summary = log.summary(fell=fell, wall_time_s=wall, duration_s=simulated, partial=partial, error=error)
         if out_dir is not None:
-            log.save(out_dir, summary)
-            if sc.output.plots and log.rows:
-                try:
-                    from .plots import write_plots
-
-                    write_plots(out_dir, log.arrays())
-                except Exception as exc:  # plots are a convenience: never lose the run over them
-                    summary["plot_error"] = str(exc)
-                    log.save(out_dir, summary)
+            log.save_with_plots(out_dir, summary, sc.output.plots)
     return summary
 

@@ -141,6 +141,18 @@ class RunLog:
         np.savez_compressed(out_dir / "log.npz", **self.arrays())
         (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
 
+    def save_with_plots(self, out_dir: Path, summary: dict[str, Any], plots: bool) -> None:
+        """`save`, then the PNG plots; a plotting error is noted in the summary, never loses the run."""
+        self.save(out_dir, summary)
+        if plots and self.rows:
+            try:
+                from .plots import write_plots
+
+                write_plots(out_dir, self.arrays())
+            except Exception as exc:  # noqa: BLE001 - plots are a convenience
+                summary["plot_error"] = str(exc)
+                self.save(out_dir, summary)
+
 
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, dict):
