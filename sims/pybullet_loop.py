@@ -237,8 +237,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     q, v = env.state()
     pin.framesForwardKinematics(model, data, q)
     sole_z = float(np.mean([data.oMf[model.getFrameId(f)].translation[2] for f in (robot.spec.left_sole_frame, robot.spec.right_sole_frame)]))
-    # the plan was made around the soles' midpoint at the origin: check the robot stands there
-    c0 = np.asarray(pin.centerOfMass(model, data, q), float)
+    c0 = np.asarray(pin.centerOfMass(model, data, q), float)  # logged: the plan assumes the soles' midpoint at the origin
     log = RunLog(
         meta=run_meta(
             setup,
@@ -291,8 +290,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             for foot, side in enumerate(("left", "right")):
                 _switch_contact(run, foot, t, plan_stance[foot], foot_f[side][2] > TOUCHDOWN_FORCE_N, dt)
             if i % mpc_every == 0:
-                ctrl_x = x
-                out = ctrl.step(t, ctrl_x, payload_point=p_theta)
+                out = ctrl.step(t, x, payload_point=p_theta)
                 forces = out.forces
                 theta_hat = out.info.theta_hat
                 com_ref, _, _ = ctrl.reference.sample(t)
