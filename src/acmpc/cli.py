@@ -29,11 +29,17 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--gui", action="store_true", help="PyBullet: open the GUI (needs a display)")
     run.add_argument("--record-qps", default=None, metavar="DIR", help="save every tick's QP (mpc_qpbenchmark .npz format) to DIR")
     sub.add_parser("solvers", help="list the QP backends installed here")
+    sub.add_parser("bench", help="QP backend comparison (solvers/bench.py; `acmpc bench --help`)", add_help=False)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small QPs: one BLAS thread is faster and steadier
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:  # its own arguments, passed through
+        from solvers.bench import main as bench_main
+
+        return int(bench_main(argv[1:]) or 0)
     args = _parser().parse_args(argv)
     if args.command == "solvers":
         from .qp import available_backends
