@@ -30,6 +30,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--record-qps", default=None, metavar="DIR", help="save every tick's QP (mpc_qpbenchmark .npz format) to DIR")
     sub.add_parser("solvers", help="list the QP backends installed here")
     sub.add_parser("bench", help="QP backend comparison (solvers/bench.py; `acmpc bench --help`)", add_help=False)
+    from .campaign import add_arguments as _campaign_arguments  # numpy only: the trials import their simulator
+
+    _campaign_arguments(sub.add_parser("campaign", help="randomized trials per payload cell and controller (Table I form)"))
     return p
 
 
@@ -46,6 +49,10 @@ def main(argv: list[str] | None = None) -> int:
 
         print("\n".join(available_backends()))
         return 0
+    if args.command == "campaign":
+        from .campaign import main as campaign_main
+
+        return campaign_main(args)
     return _run(args)
 
 

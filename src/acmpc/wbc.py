@@ -60,6 +60,7 @@ class WbcSettings:
     mu: float = 0.7
     f_min: float = 0.0
     torque_margin: float = 0.98  # fraction of the URDF effort limit the QP may use
+    torque_rows_above: float = 0.5  # torque-limit rows enter the QP for joints above this fraction of their limit (all if violated)
     torso_lean_per_Nm: float = 0.0025  # [rad/(N m)] backward torso lean per N m of estimated payload pitch moment
     torso_lean_max: float = 0.3  # [rad]
     solver: str = "quadprog"
@@ -251,16 +252,24 @@ class WholeBodyController:
         T[:, :nv] = Ma
         T[:, nv:] = -Jc[:, 6:].T
         n_pyr = 20 * len(stance_feet)
-        G = np.zeros((n_pyr + 2 * (nv - 6), n))
+        G_pyr = np.zeros((n_pyr, n))
         for slot, D in enumerate(pyramid):  # per corner: 4 pyramid faces + f_n >= f_min, (5, 3) blocks
             for c in range(4):
                 r0 = 20 * slot + 5 * c
                 c0 = nv + 12 * slot + 3 * c
-                G[r0 : r0 + 5, c0 : c0 + 3] = D
-        G[n_pyr : n_pyr + nv - 6] = T
-        G[n_pyr + nv - 6 :] = -T
-        hvec = np.concatenate([h_pyr, self.tau_max - ha, self.tau_max + ha])
-        x, status, solve_ms = self._solve(H, g, G, hvec, A, b)
+                G_pyr[r0 : r0 + 5, c0 : c0 + 3] = D
+        # torque limits: first only the joints near their limit at the last tick (the others are
+        # far from it); if the solution breaks any limit, solve again with every joint's rows
+        near = np.abs(self.last_tau) >= s.torque_rows_above * self.tau_max
+        for rows in (near, np.ones(nv - 6, bool)):
+            G = np.vstack([G_pyr, T[rows], -T[rows]])
+            hvec = np.concatenate([h_pyr, (self.tau_max - ha)[rows], (self.tau_max + ha)[rows]])
+            x, status, solve_ms = self._solve(H, g, G, hvec, A, b)
+            if x is None or rows.all():
+                break
+            tau_try = T @ x + ha
+            if np.all(np.abs(tau_try) <= self.tau_max * (1.0 + 1e-9)):
+                break
         forces = np.zeros((8, 3))
         if x is not None:
             v_dot = x[:nv]
