@@ -137,3 +137,10 @@ def test_adaptation_removes_the_nominal_sag() -> None:
     # the nominal MPC sags by theta / (m k1 k2) ~ 0.1 m; the adaptive one stays within 5 mm
     assert nominal["com_height_err_final_m"] > 0.05
     assert adaptive["com_height_err_final_m"] < 0.1 * nominal["com_height_err_final_m"]
+
+
+@pytest.mark.slow
+def test_second_humanoid_g1_walks_with_payload() -> None:
+    s = run("g1_walk_payload.toml")
+    assert s["robot"] == "g1" and abs(s["mass_kg"] - 33.34) < 0.01
+    assert_acceptance(s)

@@ -23,7 +23,8 @@ Controllers: ``placo`` (placo's LIPM walk + DynamicsSolver, PyBullet only,
 `sims.placo_baseline`), ``nominal`` (no adaptation, no stability
 constraints), ``adaptive`` (adaptive stable MPC).  A trial succeeds when it
 runs to the end without falling; a trial that raises is a failed trial with
-its message.  Results: ``trials.jsonl`` (appended as trials finish),
+its message.  The final CoM height error is averaged over the trials that did not fall.
+Results: ``trials.jsonl`` (appended as trials finish),
 ``table.md``, ``table.csv``, ``success.png``.
 
 This module does not import pybullet (the workers do, for ``--sim pybullet``).
@@ -336,7 +337,7 @@ def is_success(r: dict, max_h_err_m: float | None = None) -> bool:
 
 
 def aggregate(records: list[dict], controllers: Iterable[str] | None = None, max_h_err_m: float | None = None) -> list[dict]:
-    """Per (kind, fraction, controller): n, successes, success %, CoM height error mean/std over successes, errors.
+    """Per (kind, fraction, controller): n, successes, success %, CoM height error mean/std over the runs that did not fall, errors.
 
     ``no_fall_pct`` counts runs that finished standing; ``success_pct`` also needs the
     height criterion when ``max_h_err_m`` is given (the centroidal plant has no
@@ -349,7 +350,7 @@ def aggregate(records: list[dict], controllers: Iterable[str] | None = None, max
     for (kind, frac, ctl), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], order.get(kv[0][2], 99))):
         standing = [r for r in rs if r["success"]]
         ok = [r for r in rs if is_success(r, max_h_err_m)]
-        h = np.array([r["com_height_err_final_m"] for r in ok if r.get("com_height_err_final_m") is not None], float)
+        h = np.array([r["com_height_err_final_m"] for r in standing if r.get("com_height_err_final_m") is not None], float)
         rows.append(dict(
             kind=kind, fraction=frac, mass_kg=rs[0]["mass_kg"], controller=ctl, n=len(rs), n_success=len(ok),
             success_pct=100.0 * len(ok) / len(rs), no_fall_pct=100.0 * len(standing) / len(rs), h_err_mean_m=float(h.mean()) if h.size else None,
@@ -371,7 +372,7 @@ def write_tables(records: list[dict], out_dir: Path, controllers: Iterable[str] 
     by = {(r["kind"], r["fraction"], r["controller"]): r for r in rows}
     sim = records[0].get("sim", "")
     crit = "no fall" if max_h_err_m is None else f"no fall and final CoM height error <= {1e3 * max_h_err_m:g} mm"
-    lines = [f"# Campaign ({sim}): success % ({crit}) and final CoM height error (mean +- std over successful trials) per cell", ""]
+    lines = [f"# Campaign ({sim}): success % ({crit}) and final CoM height error (mean +- std over the trials that did not fall) per cell", ""]
     head = "| payload | mass [kg] (% body) | " + " | ".join(f"{c} success % (n)" for c in ctls) + " | " + " | ".join(f"{c} CoM h err [mm]" for c in ctls) + " |"
     lines += [head, "|" + "---|" * (2 + 2 * len(ctls))]
     for kind, frac, mass in cells:
