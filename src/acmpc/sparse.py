@@ -44,10 +44,6 @@ class SparsePattern:
         self._sub_cache: dict[bytes, _Structure] = {}
         self.values = np.zeros(self._size)
 
-    def block(self, name: str) -> np.ndarray:
-        """Writable view of block ``name``'s values (flat, in registration order)."""
-        return self.values[self._slices[name]]
-
     def set(self, name: str, values) -> None:
         """Write block ``name``'s values (broadcast to the block's size)."""
         sl = self._slices[name]
