@@ -40,6 +40,12 @@ CORNERS_PER_FOOT = 4
 INF = np.inf
 
 
+# friction-pyramid rows of one corner as cos(yaw) * _PYR_COS + sin(yaw) * _PYR_SIN - mu_bar * _PYR_NORMAL
+_PYR_COS = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
+_PYR_SIN = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+_PYR_NORMAL = np.array([[0.0, 0.0, 1.0]] * 4)
+
+
 class ConstraintScope(enum.Enum):
     """Where the Lyapunov / angular-momentum constraints are imposed."""
 
@@ -369,6 +375,9 @@ class MpcQP:
         diag = np.eye(3, dtype=bool)
         self._skew_diag_mask = np.broadcast_to(diag, (N, N_CORNERS, 3, 3)).copy()  # structural zeros of S(a)
         self._all_eq_rows = np.ones(L.n_eq, bool)
+        self._ix_com = L.x(np.arange(1, N + 1)[:, None], np.arange(3))  # (N, 3) columns of c(1..N)
+        self._ix_f0 = L.f(0, np.arange(N_CORNERS)[:, None], np.arange(3))  # (8, 3) columns of f(0)
+        self._w_z1 = np.asarray(settings.w_z1, float)
         self._q_const = np.zeros(L.n)
         self._q_const[L.off_sv : L.off_sv + L.n_lyap] = settings.w_slack_lyapunov
         self._q_const[L.off_se : L.off_se + L.n_eta_slack] = settings.w_slack_eta
@@ -583,15 +592,12 @@ class MpcQP:
         sum_Sf = S_f.sum(axis=1)  # (N, 3, 3) (inactive already zero)
         A.set("hw_c", -dt * sum_Sf[1:])
         # delta coupling: + dt * sum_{j on slot s} S(f_bar_j) R_s E
-        hw_d = np.zeros((N, S, 3, 2))
         if np.any(has_slot):
-            planar = yaw_planar(con.slot_yaw)
             contrib = np.einsum("kjab,kjbc->kjac", S_f, planar[np.where(has_slot, dslot, 0)])  # (N, 8, 3, 2)
-            contrib *= has_slot[:, :, None, None]
-            for sidx in range(S):
-                mask = (dslot == sidx)[:, :, None, None]
-                hw_d[:, sidx] = (contrib * mask).sum(axis=1)
-        A.set("hw_d", dt * hw_d)
+            onehot = (dslot[:, :, None] == np.arange(S)).astype(float)  # (N, 8, S), zero where no slot
+            A.set("hw_d", dt * np.einsum("kjac,kjs->ksac", contrib, onehot))
+        else:
+            A.set("hw_d", 0.0)
         A.set("us_f", np.broadcast_to(-act[:, :, None], (N, N_CORNERS, 3)))
 
         b = np.zeros(L.n_eq)
@@ -620,12 +626,9 @@ class MpcQP:
         # inequalities
         G = self._G
         mu_bar = s.mu_bar
-        cy, sy = np.cos(con.yaw), np.sin(con.yaw)  # (N, 8)
-        pyr = np.empty((N, N_CORNERS, 4, 3))
-        pyr[:, :, 0] = np.stack([cy, sy, np.full_like(cy, -mu_bar)], axis=-1)
-        pyr[:, :, 1] = np.stack([-cy, -sy, np.full_like(cy, -mu_bar)], axis=-1)
-        pyr[:, :, 2] = np.stack([-sy, cy, np.full_like(cy, -mu_bar)], axis=-1)
-        pyr[:, :, 3] = np.stack([sy, -cy, np.full_like(cy, -mu_bar)], axis=-1)
+        # rows (+-(c f_x + s f_y), +-(-s f_x + c f_y)) - mu_bar f_z <= 0: the pyramid in the yawed sole frame
+        cy, sy = np.cos(con.yaw)[:, :, None, None], np.sin(con.yaw)[:, :, None, None]
+        pyr = cy * _PYR_COS + sy * _PYR_SIN - mu_bar * _PYR_NORMAL
         pyr *= act[:, :, None, None]  # inactive corner: row 0 z <= 1, never binding
         G.set("pyramid", pyr)
         h = np.zeros(L.n_in)
@@ -663,11 +666,9 @@ class MpcQP:
 
         # linear cost
         q = self._q_const.copy()
-        kk = np.arange(1, N + 1)
-        a3 = np.arange(3)
-        q[L.x(kk[:, None], a3)] = -2.0 * np.asarray(s.w_z1, float) * tick.com_ref[1 : N + 1]
+        q[self._ix_com] = -2.0 * self._w_z1 * tick.com_ref[1 : N + 1]
         w_rate0 = self._hessian(con.active)
-        q[L.f(0, np.arange(N_CORNERS)[:, None], a3)] += -2.0 * w_rate0[:, None] * tick.f_prev
+        q[self._ix_f0] += -2.0 * w_rate0[:, None] * tick.f_prev
 
         # bounds
         lb = np.full(L.n, -INF)
