@@ -1,0 +1,566 @@
+"""Randomized, seeded trial campaigns in the form of the paper's Table I.
+
+    acmpc campaign CONFIG --trials N [--workers W] [--seed S] [--backend local|ray]
+                   [--sim centroidal|pybullet] [--out DIR] [--set key=value ...]
+
+A *cell* is a payload kind ("box" in the hands, "front": a point load on the
+pelvis 0.35 m ahead of the CoM, picked up over 1 s during a 2 s stand) and a
+payload mass given as a fraction of the robot's body mass.  Each cell runs
+``--trials`` randomized trials per controller; trial ``i`` of a cell has the
+same random parameters for every controller (paired comparison):
+
+- forward speed U(0.1, 0.3) m/s, yaw rate U(-0.2, 0.2) rad/s;
+- point jitter: the front load's application point moves by U(-j, j) per axis
+  (``--jitter``, default 0.03 m; the box is held by the hands, no jitter);
+- a push: time U(0.2, 0.8) of the walk phase, horizontal direction U(0, 2 pi),
+  magnitude U(0, ``--push-max``) N, 0.2 s on ``pybullet.push_link``
+  (PyBullet only: the centroidal simulator has no push window, so the push is
+  sampled and recorded but not applied there);
+- ground friction U(0.6, 1.0) (PyBullet ``pybullet.friction``; the centroidal
+  plant has no friction limit and ``mpc.mu`` stays the controller's belief).
+
+Controllers: ``placo`` (placo's LIPM walk + DynamicsSolver, PyBullet only,
+`sims.placo_baseline`), ``nominal`` (no adaptation, no stability
+constraints), ``adaptive`` (adaptive stable MPC).  A trial succeeds when it
+runs to the end without falling; a trial that raises is a failed trial with
+its message.  The final CoM height error is averaged over the trials that did not fall.
+Results: ``trials.jsonl`` (appended as trials finish),
+``table.md``, ``table.csv``, ``success.png``.
+
+This module does not import pybullet (the workers do, for ``--sim pybullet``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+CONTROLLERS: dict[str, list[str]] = {
+    "placo": [],
+    "nominal": ["controller.adaptive=false", "controller.stability_constraints=false"],
+    "adaptive": ["controller.adaptive=true", "controller.stability_constraints=true"],
+}
+KINDS: dict[str, list[str]] = {
+    "box": ["payload.kind=\"box\""],
+    "front": [
+        "payload.kind=\"point\"",
+        "payload.offset=[0.35, 0.0, 0.0]",
+        "payload.link=\"base_link\"",
+        "payload.ramp_s=1.0",
+        "walk.initial_stand_s=2.0",
+    ],
+}
+FRONT_OFFSET = (0.35, 0.0, 0.0)
+QUIET = ["output.plots=false", "output.progress=false", "output.video=false"]
+PUSH_DURATION_S = 0.2
+SUMMARY_KEYS = ("fell", "com_height_err_final_m", "distance_m", "theta_rel_err", "qp_failures", "duration_s", "wall_time_s")
+
+
+@dataclass
+class CampaignSpec:
+    """What to run; `trial_specs` expands it into one dict per trial (picklable)."""
+
+    config: str
+    trials: int
+    sim: str = "centroidal"
+    seed: int = 0
+    kinds: tuple[str, ...] = ("box", "front")
+    fractions: tuple[float, ...] = (0.0, 0.1, 0.17, 0.25)
+    controllers: tuple[str, ...] = ("nominal", "adaptive")
+    overrides: tuple[str, ...] = ()
+    jitter_m: float = 0.03
+    push_max_N: float = 80.0
+    body_mass_kg: float | None = None
+    timeout_s: float | None = 180.0  # [s] wall clock per trial (a stalled simulation is a failed trial)
+    extra: dict = field(default_factory=dict)
+
+
+def body_mass(config: str, overrides: Iterable[str] = ()) -> float:
+    """The robot's mass [kg] from its URDF (Pinocchio; no pybullet)."""
+    from .config import load_scenario
+    from .robot import load_robot, robot_preset
+
+    sc = load_scenario(config, list(overrides))
+    return float(load_robot(robot_preset(sc.robot.name)).mass)
+
+
+def sample_params(seed: int, trial: int) -> dict[str, float]:
+    """The random parameters of trial ``trial``: the same for every cell and controller with this seed."""
+    rng = np.random.default_rng([int(seed), int(trial)])
+    return dict(
+        forward_speed=float(rng.uniform(0.1, 0.3)),
+        yaw_rate=float(rng.uniform(-0.2, 0.2)),
+        jitter_x=float(rng.uniform(-1.0, 1.0)),
+        jitter_y=float(rng.uniform(-1.0, 1.0)),
+        jitter_z=float(rng.uniform(-1.0, 1.0)),
+        push_phase=float(rng.uniform(0.2, 0.8)),
+        push_angle=float(rng.uniform(0.0, 2.0 * math.pi)),
+        push_scale=float(rng.uniform(0.0, 1.0)),
+        friction=float(rng.uniform(0.6, 1.0)),
+    )
+
+
+def trial_overrides(spec: dict) -> list[str]:
+    """The ``--set`` overrides of one trial (the scenario is loaded from ``spec['config']`` with them)."""
+    from .config import load_scenario
+
+    p = spec["params"]
+    base = [*spec["overrides"], f"sim=\"{spec['sim']}\"", *KINDS[spec["kind"]], *CONTROLLERS.get(spec["controller"], []), *QUIET]
+    walk = load_scenario(spec["config"], base).walk
+    out = [*base, f"payload.mass={spec['mass_kg']}", f"walk.forward_speed={p['forward_speed']}", f"walk.yaw_rate={p['yaw_rate']}"]
+    if spec["kind"] == "front":
+        j = spec["jitter_m"]
+        off = [FRONT_OFFSET[0] + j * p["jitter_x"], FRONT_OFFSET[1] + j * p["jitter_y"], FRONT_OFFSET[2] + j * p["jitter_z"]]
+        out.append(f"payload.offset=[{off[0]:.6f}, {off[1]:.6f}, {off[2]:.6f}]")
+    if spec["sim"] == "pybullet":
+        walk_s = walk.n_steps * (walk.single_support_s + walk.double_support_s)
+        t_push = walk.initial_stand_s + p["push_phase"] * walk_s
+        mag = spec["push_max_N"] * p["push_scale"]
+        fx, fy = mag * math.cos(p["push_angle"]), mag * math.sin(p["push_angle"])
+        out += [
+            f"pybullet.friction={p['friction']}",
+            f"pybullet.push_force=[{fx:.4f}, {fy:.4f}, 0.0]",
+            f"pybullet.push_start_s={t_push:.4f}",
+            f"pybullet.push_duration_s={PUSH_DURATION_S if mag > 0 else 0.0}",
+        ]
+    return out
+
+
+def trial_specs(c: CampaignSpec) -> list[dict]:
+    """One dict per trial, ordered trial index first so a campaign cut short stays balanced across cells."""
+    if c.sim != "pybullet" and "placo" in c.controllers:
+        raise ValueError("the placo baseline runs in PyBullet only (--sim pybullet)")
+    for k in c.kinds:
+        if k not in KINDS:
+            raise ValueError(f"unknown payload kind {k!r}, allowed: {', '.join(KINDS)}")
+    for ctl in c.controllers:
+        if ctl not in CONTROLLERS:
+            raise ValueError(f"unknown controller {ctl!r}, allowed: {', '.join(CONTROLLERS)}")
+    m_body = c.body_mass_kg if c.body_mass_kg is not None else body_mass(c.config, c.overrides)
+    specs = []
+    for i in range(c.trials):
+        params = sample_params(c.seed, i)
+        for kind in c.kinds:
+            for frac in c.fractions:
+                for ctl in c.controllers:
+                    specs.append(dict(
+                        config=str(c.config), sim=c.sim, kind=kind, fraction=float(frac),
+                        mass_kg=round(float(frac) * m_body, 2), controller=ctl, trial=i, seed=c.seed,
+                        params=params, overrides=list(c.overrides), jitter_m=c.jitter_m, push_max_N=c.push_max_N, timeout_s=c.timeout_s,
+                    ))
+    return specs
+
+
+class TrialTimeout(Exception):
+    """A trial ran past its wall-clock limit."""
+
+
+def _on_alarm(signum, frame):  # noqa: ARG001
+    raise TrialTimeout("trial exceeded its wall-clock limit")
+
+
+def run_trial(spec: dict) -> dict:
+    """Run one trial; never raises: an exception (or the wall-clock limit ``spec['timeout_s']``,
+    SIGALRM in the worker's main thread) becomes a failed trial with its message."""
+    import signal
+    import threading
+
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    rec: dict[str, Any] = {k: spec[k] for k in ("sim", "kind", "fraction", "mass_kg", "controller", "trial", "seed", "params")}
+    t0 = time.perf_counter()
+    timeout = spec.get("timeout_s")
+    use_alarm = bool(timeout) and threading.current_thread() is threading.main_thread()
+    if use_alarm:
+        old = signal.signal(signal.SIGALRM, _on_alarm)
+        signal.setitimer(signal.ITIMER_REAL, float(timeout))
+    try:
+        from .config import load_scenario
+
+        sc = load_scenario(spec["config"], trial_overrides(spec))
+        if spec["controller"] == "placo":
+            from sims.placo_baseline import run_placo
+
+            s = run_placo(sc)
+        elif sc.sim == "pybullet":
+            from sims.pybullet_loop import build_pybullet, run_pybullet
+
+            s = run_pybullet(build_pybullet(sc), None, video=False)
+        else:
+            from .centroidal_sim import build_setup, run_centroidal
+
+            s = run_centroidal(build_setup(sc), None)
+        rec.update({k: _plain(s.get(k)) for k in SUMMARY_KEYS})
+        rec["error"] = None
+        rec["success"] = not bool(s.get("fell"))
+    except BaseException as exc:  # noqa: BLE001 - a trial's failure must not stop the campaign
+        if isinstance(exc, KeyboardInterrupt):
+            raise
+        rec.update(error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(limit=6), success=False, fell=None)
+    finally:
+        if use_alarm:
+            signal.setitimer(signal.ITIMER_REAL, 0.0)
+            signal.signal(signal.SIGALRM, old)
+    rec["trial_wall_s"] = time.perf_counter() - t0
+    return rec
+
+
+def _key(r: dict) -> tuple:
+    return (r["seed"], r["trial"], r["kind"], r["fraction"], r["controller"])
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        return v.item()
+    return v
+
+
+# --------------------------------------------------------------------------- execution
+
+
+def _failed(spec: dict, message: str) -> dict:
+    return {**{k: spec[k] for k in ("sim", "kind", "fraction", "mass_kg", "controller", "trial", "seed", "params")},
+            "error": message, "success": False, "fell": None}
+
+
+def _run_local(specs: list[dict], workers: int, on_result, deadline: float | None) -> None:
+    """Process pool with at most ``workers`` trials in flight, so a worker that dies (segfault,
+    OOM kill) breaks the pool with a known set of suspects: each is retried once, alone, in a new
+    pool, and a trial that kills its worker twice is recorded as failed."""
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    queue = list(range(len(specs)))
+    strikes: dict[int, int] = {}
+    while queue:
+        pool = ProcessPoolExecutor(max_workers=workers)
+        inflight: dict = {}
+        started: dict = {}
+        broken = False
+        try:
+            while (queue or inflight) and not broken:
+                while queue and len(inflight) < (1 if strikes.get(queue[0]) or any(strikes.get(j) for j in inflight.values()) else workers) \
+                        and (deadline is None or time.time() < deadline):  # a suspect runs alone
+                    i = queue.pop(0)
+                    fut = pool.submit(run_trial, specs[i])
+                    inflight[fut] = i
+                    started[fut] = time.time()
+                if not inflight:
+                    queue.clear()  # past the deadline
+                    break
+                finished, _ = wait(list(inflight), timeout=2.0, return_when=FIRST_COMPLETED)
+                if not finished and _kill_stalled(pool, inflight, started, specs, on_result):
+                    broken = True  # the stalled trial is recorded; its pool is gone, the others are retried
+                    for i in inflight.values():
+                        strikes[i] = strikes.get(i, 0) - 1  # not their fault
+                    break
+                for fut in finished:
+                    i = inflight.pop(fut)
+                    try:
+                        on_result(fut.result())
+                    except BrokenProcessPool:
+                        broken = True
+                        inflight[fut] = i
+                    except Exception as exc:  # noqa: BLE001
+                        on_result(_failed(specs[i], f"{type(exc).__name__}: {exc}"))
+        except KeyboardInterrupt:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown(wait=not broken, cancel_futures=True)
+        if broken:
+            retry = []
+            for i in inflight.values():
+                strikes[i] = strikes.get(i, 0) + 1
+                if strikes[i] >= 2:
+                    on_result(_failed(specs[i], "the worker process died running this trial (twice)"))
+                else:
+                    retry.append(i)
+            print(f"acmpc campaign: a worker died; retrying {len(retry)} trials in a new pool", file=sys.stderr)
+            queue = retry + queue
+
+
+def _kill_stalled(pool, inflight: dict, started: dict, specs: list[dict], on_result) -> bool:
+    """A trial stuck in a native call (SIGALRM waits for it to return) past its limit + 15 s:
+    record it as failed and kill the pool's workers."""
+    now = time.time()
+    stalled = [(f, i) for f, i in inflight.items() if specs[i].get("timeout_s") and now - started[f] > specs[i]["timeout_s"] + 15.0]
+    if not stalled:
+        return False
+    for f, i in stalled:
+        on_result(_failed(specs[i], f"TrialTimeout: killed after {now - started[f]:.0f} s (stuck inside a native call)"))
+        del inflight[f]
+    for proc in list(getattr(pool, "_processes", {}).values()):
+        try:
+            proc.kill()
+        except Exception:  # noqa: BLE001
+            pass
+    return True
+
+
+def _run_ray(specs: list[dict], workers: int, on_result, deadline: float | None, address: str | None = None) -> None:
+    try:
+        import ray
+    except ImportError as exc:
+        raise RuntimeError("--backend ray needs ray: pip install ray") from exc
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address)
+        else:
+            root = str(Path(__file__).resolve().parents[2])
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}})
+    remote = ray.remote(num_cpus=1, max_retries=0)(run_trial)
+    refs = {}
+    queue = list(range(len(specs)))
+    while queue or refs:
+        while queue and len(refs) < 2 * workers and (deadline is None or time.time() < deadline):
+            i = queue.pop(0)
+            refs[remote.remote(specs[i])] = i
+        if not refs:
+            break
+        ready, _ = ray.wait(list(refs), num_returns=1)
+        for r in ready:
+            i = refs.pop(r)
+            try:
+                rec = ray.get(r)
+            except Exception as exc:  # noqa: BLE001 - RayTaskError, worker crash
+                rec = _failed(specs[i], f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+            on_result(rec)
+        if deadline is not None and time.time() > deadline:
+            queue.clear()
+
+
+def run_campaign(c: CampaignSpec, out_dir: Path, workers: int = 1, backend: str = "local", progress: bool = True,
+                 max_wall_s: float | None = None, ray_address: str | None = None, max_h_err_m: float | None = None,
+                 resume: bool = False) -> list[dict]:
+    """Run every trial of ``c`` (results appended to out_dir/trials.jsonl) and write the tables; return the records.
+
+    ``resume``: keep the trials already in out_dir/trials.jsonl and run only the others."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    specs = trial_specs(c)
+    old: list[dict] = []
+    if resume and (out_dir / "trials.jsonl").exists():
+        old = load_records(out_dir / "trials.jsonl")
+        seen = {_key(r) for r in old}
+        specs = [s for s in specs if _key(s) not in seen]
+    (out_dir / "campaign.json").write_text(json.dumps(dict(
+        config=str(c.config), sim=c.sim, trials=c.trials, seed=c.seed, kinds=list(c.kinds), fractions=list(c.fractions),
+        controllers=list(c.controllers), overrides=list(c.overrides), jitter_m=c.jitter_m, push_max_N=c.push_max_N,
+        body_mass_kg=next((s["mass_kg"] / s["fraction"] for s in specs if s["fraction"]), c.body_mass_kg),
+        workers=workers, backend=backend, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    ), indent=1) + "\n")
+    jsonl = open(out_dir / "trials.jsonl", "a" if resume else "w")
+    records: list[dict] = list(old)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(specs) + len(old), initial=len(old), unit="trial", desc=f"campaign {c.sim}", file=sys.stderr)
+
+    def on_result(rec: dict) -> None:
+        records.append(rec)
+        jsonl.write(json.dumps(rec, default=_plain) + "\n")
+        jsonl.flush()
+        if bar is not None:
+            ok = sum(r["success"] for r in records)
+            bar.set_postfix_str(f"ok {ok}/{len(records)}", refresh=False)
+            bar.update(1)
+
+    deadline = time.time() + max_wall_s if max_wall_s else None
+    try:
+        if backend == "ray":
+            _run_ray(specs, workers, on_result, deadline, ray_address)
+        elif backend == "local":
+            _run_local(specs, workers, on_result, deadline)
+        else:
+            raise ValueError(f"unknown backend {backend!r}: local or ray")
+    finally:
+        jsonl.close()
+        if bar is not None:
+            bar.close()
+        if records:
+            write_tables(records, out_dir, c.controllers, max_h_err_m)
+    return records
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def is_success(r: dict, max_h_err_m: float | None = None) -> bool:
+    """No fall and no exception; with ``max_h_err_m`` also a final CoM height error within it."""
+    if not r["success"]:
+        return False
+    if max_h_err_m is None:
+        return True
+    h = r.get("com_height_err_final_m")
+    return h is not None and h <= max_h_err_m
+
+
+def aggregate(records: list[dict], controllers: Iterable[str] | None = None, max_h_err_m: float | None = None) -> list[dict]:
+    """Per (kind, fraction, controller): n, successes, success %, CoM height error mean/std over the runs that did not fall, errors.
+
+    ``no_fall_pct`` counts runs that finished standing; ``success_pct`` also needs the
+    height criterion when ``max_h_err_m`` is given (the centroidal plant has no
+    kinematic limits: a nominal controller sags instead of falling)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["kind"], r["fraction"], r["controller"]), []).append(r)
+    order = {c: i for i, c in enumerate(controllers or CONTROLLERS)}
+    rows = []
+    for (kind, frac, ctl), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], order.get(kv[0][2], 99))):
+        standing = [r for r in rs if r["success"]]
+        ok = [r for r in rs if is_success(r, max_h_err_m)]
+        h = np.array([r["com_height_err_final_m"] for r in standing if r.get("com_height_err_final_m") is not None], float)
+        rows.append(dict(
+            kind=kind, fraction=frac, mass_kg=rs[0]["mass_kg"], controller=ctl, n=len(rs), n_success=len(ok),
+            success_pct=100.0 * len(ok) / len(rs), no_fall_pct=100.0 * len(standing) / len(rs), h_err_mean_m=float(h.mean()) if h.size else None,
+            h_err_std_m=float(h.std()) if h.size else None, n_errors=sum(1 for r in rs if r.get("error")),
+        ))
+    return rows
+
+
+def write_tables(records: list[dict], out_dir: Path, controllers: Iterable[str] | None = None, max_h_err_m: float | None = None) -> list[dict]:
+    """table.csv (long form), table.md (Table I form), success.png."""
+    out_dir = Path(out_dir)
+    rows = aggregate(records, controllers, max_h_err_m)
+    with open(out_dir / "table.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    ctls = [c for c in (controllers or CONTROLLERS) if any(r["controller"] == c for r in rows)]
+    cells = sorted({(r["kind"], r["fraction"], r["mass_kg"]) for r in rows})
+    by = {(r["kind"], r["fraction"], r["controller"]): r for r in rows}
+    sim = records[0].get("sim", "")
+    crit = "no fall" if max_h_err_m is None else f"no fall and final CoM height error <= {1e3 * max_h_err_m:g} mm"
+    lines = [f"# Campaign ({sim}): success % ({crit}) and final CoM height error (mean +- std over the trials that did not fall) per cell", ""]
+    head = "| payload | mass [kg] (% body) | " + " | ".join(f"{c} success % (n)" for c in ctls) + " | " + " | ".join(f"{c} CoM h err [mm]" for c in ctls) + " |"
+    lines += [head, "|" + "---|" * (2 + 2 * len(ctls))]
+    for kind, frac, mass in cells:
+        succ, herr = [], []
+        for c in ctls:
+            r = by.get((kind, frac, c))
+            if r is None:
+                succ.append("-")
+                herr.append("-")
+                continue
+            extra = f", {r['n_errors']} errors" if r["n_errors"] else ""
+            nf = "" if max_h_err_m is None else f", no fall {r['no_fall_pct']:.0f} %"
+            succ.append(f"{r['success_pct']:.0f} ({r['n']}{nf}{extra})")
+            herr.append("-" if r["h_err_mean_m"] is None else f"{1e3 * r['h_err_mean_m']:.2f} +- {1e3 * r['h_err_std_m']:.2f}")
+        lines.append(f"| {kind} | {mass:g} ({100 * frac:.0f} %) | " + " | ".join(succ) + " | " + " | ".join(herr) + " |")
+    errs = [r for r in records if r.get("error")]
+    if errs:
+        lines += ["", f"{len(errs)} trials raised; first messages:"]
+        for msg in sorted({r["error"] for r in errs})[:10]:
+            lines.append(f"- `{msg[:200]}`")
+    (out_dir / "table.md").write_text("\n".join(lines) + "\n")
+    try:
+        _plot(rows, ctls, out_dir / "success.png", sim)
+    except Exception as exc:  # noqa: BLE001 - the plot is a convenience
+        print(f"acmpc campaign: plot failed: {exc}", file=sys.stderr)
+    return rows
+
+
+def _plot(rows: list[dict], ctls: list[str], path: Path, sim: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kinds = sorted({r["kind"] for r in rows})
+    fig, axes = plt.subplots(1, len(kinds), figsize=(4.5 * len(kinds), 3.4), squeeze=False)
+    for ax, kind in zip(axes[0], kinds):
+        for k, c in enumerate(ctls):
+            rs = sorted((r for r in rows if r["kind"] == kind and r["controller"] == c), key=lambda r: r["mass_kg"])
+            if rs:
+                dx = 0.25 * (k - 0.5 * (len(ctls) - 1))  # [kg] side by side, so equal values stay visible
+                ax.plot([r["mass_kg"] + dx for r in rs], [r["success_pct"] for r in rs], "os^dv"[k % 5] + "-",
+                        label=f"{c} (n={min(r['n'] for r in rs)}/cell)")
+        ax.set_title(f"{sim}: {kind} payload")
+        ax.set_xlabel("payload [kg]")
+        ax.set_ylabel("success [%]")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def load_records(path: Path) -> list[dict]:
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="base scenario TOML (the walk, solver, ...; payload and commands are set per trial)")
+    p.add_argument("--trials", type=int, default=10, help="randomized trials per cell and controller")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (local) or Ray CPUs")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", choices=("local", "ray"), default="local")
+    p.add_argument("--ray-address", default=None, help="connect to a running Ray cluster instead of starting a local one")
+    p.add_argument("--sim", choices=("centroidal", "pybullet"), default=None, help="simulator (default: the config's)")
+    p.add_argument("--out", default=None, help="output directory (default out/campaign_<sim>)")
+    p.add_argument("--kinds", default="box,front", help="payload kinds: box, front")
+    p.add_argument("--fractions", default="0,0.1,0.17,0.25", help="payload masses as fractions of the body mass")
+    p.add_argument("--controllers", default=None, help="nominal,adaptive (+ placo with --sim pybullet, the default there)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override for every trial, e.g. walk.n_steps=4")
+    p.add_argument("--jitter", type=float, default=0.03, help="front-load point jitter U(-j, j) per axis [m]")
+    p.add_argument("--push-max", type=float, default=80.0, help="push magnitude U(0, max) [N] (PyBullet)")
+    p.add_argument("--max-wall-s", type=float, default=None, help="stop starting trials after this wall time; tables from what finished")
+    p.add_argument("--max-h-err", type=float, default=None, metavar="M", help="success also needs the final CoM height error <= M [m]")
+    p.add_argument("--report", action="store_true", help="only rebuild the tables from OUT/trials.jsonl")
+    p.add_argument("--merge", action="append", default=[], metavar="DIR", help="with --report: also read DIR/trials.jsonl (another seed)")
+    p.add_argument("--trial-timeout", type=float, default=180.0, help="wall-clock limit per trial [s] (0 = none)")
+    p.add_argument("--resume", action="store_true", help="keep OUT/trials.jsonl and run only the missing trials")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def main(args: argparse.Namespace) -> int:
+    from .config import load_scenario
+    from .exceptions import ConfigError
+
+    try:
+        sim = args.sim or load_scenario(args.config, list(args.overrides)).sim
+    except ConfigError as exc:
+        print(f"acmpc: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("out") / f"campaign_{sim}"
+    if args.report:
+        recs = load_records(out / "trials.jsonl")
+        for extra in args.merge:  # campaigns run with other seeds (e.g. a second process started later)
+            recs += load_records(Path(extra) / "trials.jsonl")
+        recs = list({(r["seed"], r["trial"], r["kind"], r["fraction"], r["controller"]): r for r in recs}.values())  # a trial once
+        write_tables(recs, out, None, args.max_h_err)
+        print((out / "table.md").read_text())
+        return 0
+    ctls = args.controllers or ("placo,nominal,adaptive" if sim == "pybullet" else "nominal,adaptive")
+    spec = CampaignSpec(
+        config=args.config, trials=args.trials, sim=sim, seed=args.seed, kinds=tuple(args.kinds.split(",")),
+        fractions=tuple(float(x) for x in args.fractions.split(",")), controllers=tuple(ctls.split(",")),
+        overrides=tuple(args.overrides), jitter_m=args.jitter, push_max_N=args.push_max,
+        timeout_s=args.trial_timeout or None,
+    )
+    try:
+        load_scenario(args.config, [*args.overrides, f"sim=\"{sim}\""])
+        records = run_campaign(spec, out, workers=args.workers, backend=args.backend, progress=not args.no_progress,
+                               max_wall_s=args.max_wall_s, ray_address=args.ray_address, max_h_err_m=args.max_h_err, resume=args.resume)
+    except (ConfigError, ValueError, RuntimeError) as exc:
+        print(f"acmpc: error: {exc}", file=sys.stderr)
+        return 2
+    print((out / "table.md").read_text() if records else "no trial finished")
+    print(f"trials.jsonl, table.md, table.csv, success.png in {out}/")
+    return 0

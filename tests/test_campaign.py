@@ -1,0 +1,122 @@
+"""Smoke tests of `acmpc campaign` (centroidal, 2-step walks, one trial per cell)."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from acmpc import campaign as camp
+from acmpc.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = str(ROOT / "configs" / "walk.toml")
+SHORT = ["walk.n_steps=2", "walk.final_stand_s=0.5", "walk.initial_stand_s=0.5"]
+
+
+def test_module_does_not_import_pybullet():
+    import subprocess
+
+    code = "import sys, acmpc.campaign, acmpc.cli; sys.exit('pybullet' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_seeding_same_seed_same_parameters():
+    spec = dict(config=CONFIG, trials=3, body_mass_kg=90.0)
+    a = camp.trial_specs(camp.CampaignSpec(**spec, seed=7))
+    b = camp.trial_specs(camp.CampaignSpec(**spec, seed=7))
+    c = camp.trial_specs(camp.CampaignSpec(**spec, seed=8))
+    assert [s["params"] for s in a] == [s["params"] for s in b]
+    assert [s["params"] for s in a] != [s["params"] for s in c]
+    # trial i has the same parameters in every cell and for every controller (paired comparison)
+    assert len({json.dumps(s["params"]) for s in a if s["trial"] == 1}) == 1
+    p = a[0]["params"]
+    assert 0.1 <= p["forward_speed"] <= 0.3 and -0.2 <= p["yaw_rate"] <= 0.2 and 0.6 <= p["friction"] <= 1.0
+    assert {s["mass_kg"] for s in a} == {0.0, 9.0, 15.3, 22.5}
+    # the overrides a trial gets: front load on the pelvis, picked up during a 2 s stand; pushes only in PyBullet
+    front = next(s for s in a if s["kind"] == "front" and s["controller"] == "nominal")
+    ov = camp.trial_overrides(front)
+    assert "payload.link=\"base_link\"" in ov and "walk.initial_stand_s=2.0" in ov and "controller.adaptive=false" in ov
+    assert not any(o.startswith("pybullet.push") for o in ov)
+    ov_pb = camp.trial_overrides({**front, "sim": "pybullet"})
+    assert any(o.startswith("pybullet.push_force") for o in ov_pb) and any(o.startswith("pybullet.friction") for o in ov_pb)
+
+
+def test_failed_trial_is_recorded_not_raised():
+    spec = camp.trial_specs(camp.CampaignSpec(config=CONFIG, trials=1, body_mass_kg=90.0, kinds=("box",), fractions=(0.0,), controllers=("nominal",)))[0]
+    rec = camp.run_trial({**spec, "overrides": ["walk.n_steps=-3"]})
+    assert rec["success"] is False and "n_steps" in rec["error"]
+
+
+@pytest.mark.slow
+def test_smoke_campaign_centroidal(tmp_path):
+    args = ["campaign", CONFIG, "--trials", "1", "--fractions", "0,0.25", "--kinds", "box", "--workers", "2", "--seed", "3",
+            "--out", str(tmp_path), "--no-progress", "--max-h-err", "0.1"] + [a for s in SHORT for a in ("--set", s)]
+    assert main(args) == 0
+    for name in ("table.md", "table.csv", "trials.jsonl", "campaign.json", "success.png"):
+        assert (tmp_path / name).exists(), name
+    recs = camp.load_records(tmp_path / "trials.jsonl")
+    assert len(recs) == 4 and all(r["error"] is None for r in recs)
+    rows = list(csv.DictReader(open(tmp_path / "table.csv")))
+    assert len(rows) == 4 and all(int(r["n"]) == 1 for r in rows)
+    by = {(r["fraction"], r["controller"]): r for r in rows}
+    assert float(by[("0.25", "adaptive")]["success_pct"]) == 100.0
+    # the nominal MPC sags by more than 0.1 m under a quarter of the body mass (centroidal: it does not fall)
+    assert float(by[("0.25", "nominal")]["success_pct"]) == 0.0 and float(by[("0.25", "nominal")]["no_fall_pct"]) == 100.0
+    assert "| box |" in (tmp_path / "table.md").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray not installed")
+def test_ray_backend(tmp_path):
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1"}})
+    try:
+        c = camp.CampaignSpec(config=CONFIG, trials=1, kinds=("box",), fractions=(0.0,), controllers=("nominal", "adaptive"),
+                              overrides=tuple(SHORT), body_mass_kg=90.27, seed=3)
+        recs = camp.run_campaign(c, tmp_path, workers=2, backend="ray", progress=False)
+    finally:
+        ray.shutdown()
+    assert len(recs) == 2 and all(r["success"] and r["error"] is None for r in recs)
+    assert (tmp_path / "table.md").exists()
+
+
+def _crashing_trial(spec):
+    """Stands in for `run_trial`: trial 0 of the nominal 0 kg cell kills its worker process."""
+    import os
+
+    if spec["trial"] == 0 and spec["controller"] == "nominal" and spec["fraction"] == 0.0:
+        os._exit(3)
+    keys = ("sim", "kind", "fraction", "mass_kg", "controller", "trial", "seed", "params")
+    return {**{k: spec[k] for k in keys}, "success": True, "fell": False, "error": None, "com_height_err_final_m": 0.0}
+
+
+def test_worker_crash_is_one_failed_trial(tmp_path, monkeypatch):
+    monkeypatch.setattr(camp, "run_trial", _crashing_trial)  # the forked workers inherit it
+    c = camp.CampaignSpec(config=CONFIG, trials=3, body_mass_kg=90.0, kinds=("box",), fractions=(0.0, 0.1))
+    recs = camp.run_campaign(c, tmp_path, workers=2, progress=False)
+    assert len(recs) == 12
+    failed = [r for r in recs if not r["success"]]
+    assert len(failed) == 1 and failed[0]["trial"] == 0 and "died" in failed[0]["error"]
+    assert (tmp_path / "table.md").exists()
+
+
+def _ok_trial(spec):
+    keys = ("sim", "kind", "fraction", "mass_kg", "controller", "trial", "seed", "params")
+    return {**{k: spec[k] for k in keys}, "success": True, "fell": False, "error": None, "com_height_err_final_m": 0.001}
+
+
+def test_resume_runs_only_the_missing_trials(tmp_path, monkeypatch):
+    monkeypatch.setattr(camp, "run_trial", _ok_trial)
+    c = camp.CampaignSpec(config=CONFIG, trials=1, body_mass_kg=90.0, kinds=("box",), fractions=(0.0, 0.1))
+    assert len(camp.run_campaign(c, tmp_path, progress=False)) == 4
+    c2 = camp.CampaignSpec(config=CONFIG, trials=2, body_mass_kg=90.0, kinds=("box",), fractions=(0.0, 0.1))
+    recs = camp.run_campaign(c2, tmp_path, progress=False, resume=True)
+    assert len(recs) == 8 and len(camp.load_records(tmp_path / "trials.jsonl")) == 8
+    assert sorted(r["trial"] for r in recs) == [0] * 4 + [1] * 4
