@@ -116,16 +116,7 @@ def mpc_for_config(config: str | Path) -> MpcQP:
 
 def linearization_from(qp: MpcQP, z: np.ndarray, tick: TickInput) -> Linearization:
     """Re-linearisation at a full-layout iterate (what the controller does between SQP iterations)."""
-    view = qp.unpack(z, tick.x0)
-    N = qp.layout.N
-    return Linearization(
-        com=view.states[:N, 0:3].copy(),
-        forces=view.forces.copy(),
-        delta=view.delta.copy(),
-        h_ang=view.states[:, 6:9].copy(),
-        h_lin=view.states[:N, 3:6].copy(),
-        u_s=view.u_s.copy(),
-    )
+    return Linearization.at(qp.unpack(z, tick.x0))
 
 
 def pack_linearization(qp: MpcQP, tick: TickInput, lin: Linearization) -> np.ndarray:

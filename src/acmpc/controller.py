@@ -275,7 +275,7 @@ class AdaptiveMpcController:
                 break  # keep the last good SQP iterate, if any
             z_good = reduced.expand(result.x)
             view = self.qp.unpack(z_good, tick.x0)
-            lin = self._linearization_from(view, tick)
+            lin = Linearization.at(view)
             initvals = z_good
         if view is not None and s.time_budget_ms > 0 and build_ms + solve_ms > s.time_budget_ms:
             status = "over_budget"  # a real-time loop would not have had this solution in time
@@ -341,17 +341,6 @@ class AdaptiveMpcController:
         return TickOutput(forces=forces, active=active, points=points, info=info)
 
     # ----------------------------------------------------------- linearisation
-    def _linearization_from(self, view: QPSolutionView, tick: TickInput) -> Linearization:
-        N = self.settings.horizon
-        return Linearization(
-            com=view.states[:N, 0:3].copy(),
-            forces=view.forces.copy(),
-            delta=view.delta.copy(),
-            h_ang=view.states[:, 6:9].copy(),
-            h_lin=view.states[:N, 3:6].copy(),
-            u_s=view.u_s.copy(),
-        )
-
     def _nominal_forces(self, tick: TickInput) -> np.ndarray:
         """Weight (plus estimate) spread evenly over the active corners at each knot."""
         act = tick.contacts.active

@@ -225,6 +225,19 @@ class Linearization:
     h_lin: np.ndarray
     u_s: np.ndarray
 
+    @classmethod
+    def at(cls, view: "QPSolutionView") -> "Linearization":
+        """The linearisation at a solution (what an SQP iteration re-linearises around)."""
+        N = view.forces.shape[0]
+        return cls(
+            com=view.states[:N, 0:3].copy(),
+            forces=view.forces.copy(),
+            delta=view.delta.copy(),
+            h_ang=view.states[:, 6:9].copy(),
+            h_lin=view.states[:N, 3:6].copy(),
+            u_s=view.u_s.copy(),
+        )
+
 
 def skew(v: np.ndarray) -> np.ndarray:
     """S(v) with S(v) y = v x y; v (..., 3) -> (..., 3, 3)."""
