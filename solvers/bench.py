@@ -95,7 +95,7 @@ import numpy as np  # noqa: E402
 import qpsolvers  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
-from acmpc.qp import QPResult, QPSettings, QPStatus, available_backends, make_backend  # noqa: E402
+from acmpc.qp import QPResult, QPSettings, QPStatus, available_backends, make_backend, residual_scale  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_EXTERNAL = Path(os.environ.get("ACMPC_QPBENCH_DIR", str(ROOT.parent / "shared" / "external" / "mpc_qpbenchmark" / "data")))
@@ -140,13 +140,7 @@ class Canon:
 
     def scale(self) -> float:
         """max(1, |h|_inf (finite entries), |b|_inf): the residual scale of acmpc.qp."""
-        s = 1.0
-        hf = self.h[np.isfinite(self.h)]
-        if hf.size:
-            s = max(s, float(np.max(np.abs(hf))))
-        if self.b.size:
-            s = max(s, float(np.max(np.abs(self.b))))
-        return s
+        return residual_scale(self.h, self.b)
 
     def objective(self, x: np.ndarray) -> float:
         return float(0.5 * x @ (self.P @ x) + self.q @ x)

@@ -316,13 +316,18 @@ class _Canon:
         return r
 
     def residual_scale(self) -> float:
-        s = 1.0
-        hf = self.h[np.isfinite(self.h)]
-        if hf.size:
-            s = max(s, float(np.max(np.abs(hf))))
-        if self.b.size:
-            s = max(s, float(np.max(np.abs(self.b))))
-        return s
+        return residual_scale(self.h, self.b)
+
+
+def residual_scale(h: np.ndarray, b: np.ndarray) -> float:
+    """max(1, |h|_inf over finite entries, |b|_inf): the scale of the residual tolerance."""
+    s = 1.0
+    hf = h[np.isfinite(h)]
+    if hf.size:
+        s = max(s, float(np.max(np.abs(hf))))
+    if b.size:
+        s = max(s, float(np.max(np.abs(b))))
+    return s
 
 
 def _keys_equal(a: tuple | None, b: tuple | None) -> bool:
