@@ -135,7 +135,7 @@ class WholeBodyController:
         self.q_posture = np.asarray(q_posture, float).copy()
         self.nv = model.nv
         self.tau_max = settings.torque_margin * np.asarray(model.effortLimit[6:], float)
-        fallback = "proxqp" if settings.solver == "quadprog" else settings.solver
+        fallback = "clarabel" if settings.solver == "quadprog" else settings.solver  # bounded IPM (proxqp stalled here)
         # bounded: a whole-body solve that does not converge must not stall the 500 Hz loop (campaign: a hung fallback)
         self.backend = backend or make_backend(fallback, QPSettings(eps_abs=1e-8, dense=True, max_iter=1000, time_limit_s=0.01))
         self.mu_bar = settings.mu / np.sqrt(2.0)
