@@ -12,7 +12,8 @@ import pytest
 
 from acmpc.centroidal_sim import build_setup, run_centroidal
 from acmpc.config import load_scenario
-from acmpc.qp import QPResult, QPStatus
+from acmpc.qp import QPStatus
+from fake_backends import StatusBackend
 
 ROOT = Path(__file__).resolve().parents[1]
 G = 9.81
@@ -57,23 +58,10 @@ def test_stand_with_payload_converges(tmp_path: Path) -> None:
     assert np.all(log["lyapunov_rate"][unused] <= 1e-6 * max(1.0, np.abs(log["lyapunov_rate"]).max()))
 
 
-class FailingBackend:
-    """A backend whose every solve fails (the controller must fall back, never raise)."""
-
-    name = "always-fails"
-
-    def solve(self, problem, initvals=None) -> QPResult:
-        return QPResult(status=QPStatus.FAILED, x=None, y=None, z=None, solve_time_s=0.0, setup_time_s=0.0,
-                        iterations=None, primal_residual=float("inf"), message="injected failure")
-
-    def reset(self) -> None:
-        pass
-
-
 def test_failed_solves_fall_back_and_are_counted() -> None:
     sc = load_scenario(ROOT / "configs" / "stand.toml", ["duration_s=1.0", "output.plots=false"])
     setup = build_setup(sc)
-    setup.controller.backend = FailingBackend()
+    setup.controller.backend = StatusBackend(QPStatus.FAILED)
     s = run_centroidal(setup)
     assert s["qp_failures"] == s["mpc_ticks"] == 50
     assert not s["fell"]  # the adaptive law spread over the corners still stands

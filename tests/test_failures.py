@@ -9,28 +9,14 @@ import pytest
 
 from acmpc.centroidal_sim import build_setup, run_centroidal
 from acmpc.config import load_scenario
-from acmpc.qp import QPResult, QPStatus
+from acmpc.qp import QPStatus
+from fake_backends import StatusBackend
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def stand(*overrides: str):
     return build_setup(load_scenario(ROOT / "configs" / "stand.toml", ["output.plots=false", *overrides]))
-
-
-class StatusBackend:
-    """Reports a fixed failure status on every solve."""
-
-    def __init__(self, status: QPStatus):
-        self.status = status
-        self.name = f"fake-{status.value}"
-
-    def solve(self, problem, initvals=None) -> QPResult:
-        return QPResult(status=self.status, x=None, y=None, z=None, solve_time_s=0.0, setup_time_s=0.0,
-                        iterations=None, primal_residual=float("inf"), message="injected")
-
-    def reset(self) -> None:
-        pass
 
 
 def test_infeasible_reports_fall_back() -> None:
