@@ -107,6 +107,7 @@ class AdaptiveMpcController:
         backend: QPBackend,
         payload_offset: np.ndarray | None = None,
         shift_com: bool = True,
+        warm_start: bool = True,
     ):
         self.mass = float(mass)
         self.corners = corners
@@ -124,11 +125,11 @@ class AdaptiveMpcController:
         self._prev: QPSolutionView | None = None
         self._prev_t: float | None = None
         self._warm: np.ndarray | None = None
-        self.settings_warm_start = True
         self._f_applied = np.zeros((N_CORNERS, 3))
         self.period = 1.0 / settings.rate_hz
         self.failures = 0
         self.shift_com = shift_com
+        self.warm_start = warm_start  # hand the backend the shifted previous solution as its initial guess
         self.recorder = None  # optional callable(t, tick, lin, problem, x, status, solve_ms), e.g. acmpc.record.QPRecorder
         self.com_shift = np.zeros(3)  # [m] world, added to the CoM reference
 
@@ -258,7 +259,7 @@ class AdaptiveMpcController:
         status = "solved"
         view: QPSolutionView | None = None
         iterations = 0
-        initvals = self._warm if self.settings_warm_start else None
+        initvals = self._warm if self.warm_start else None
         z_good: np.ndarray | None = None
         for _ in range(s.sqp_iterations):
             tb = time.perf_counter()
