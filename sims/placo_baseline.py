@@ -209,8 +209,8 @@ def run_placo(sc, out_dir: Path | None = None) -> dict[str, Any]:
         else:
             weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
             env.add_external_force(weight, pl.link, com_offset_world=np.asarray(pl.offset, float), t_start=pl.start_s, ramp_s=pl.ramp_s)
-    if sc.pybullet.push_duration_s > 0:
-        env.push(sc.pybullet.push_force, sc.pybullet.push_link, t_start=sc.pybullet.push_start_s, duration=sc.pybullet.push_duration_s)
+    if sc.push.duration_s > 0:
+        env.push(sc.push.force, sc.push.link, t_start=sc.push.start_s, duration=sc.push.duration_s)
     wall0 = time.perf_counter()
     walker = PlacoWalker(sc, env, params)
     duration = sc.duration_s if sc.duration_s > 0 else walker.t0 + walker.traj.t_end + sc.walk.final_stand_s

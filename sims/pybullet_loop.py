@@ -93,8 +93,8 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
             weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
             offset = rot_z(0.0) @ np.asarray(pl.offset, float)
             env.add_external_force(weight, pl.link, com_offset_world=offset, t_start=pl.start_s, ramp_s=pl.ramp_s)
-    if sc.pybullet.push_duration_s > 0:
-        env.push(sc.pybullet.push_force, sc.pybullet.push_link, t_start=sc.pybullet.push_start_s, duration=sc.pybullet.push_duration_s)
+    if sc.push.duration_s > 0:
+        env.push(sc.push.force, sc.push.link, t_start=sc.push.start_s, duration=sc.push.duration_s)
     # the plan starts where the robot stands
     return PybulletRun(setup=setup, env=env, wbc=wbc)
 
@@ -267,6 +267,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     partial = True
     error = None
     wbc_fail = 0
+    saturated = False  # since the last MPC tick: a whole-body failure or a torque at its limit
+    held_ticks = 0
     wbc_ms: list[float] = []
     contact_err: list[float] = []
     wall0 = time.perf_counter()
@@ -290,13 +292,15 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             for foot, side in enumerate(("left", "right")):
                 _switch_contact(run, foot, t, plan_stance[foot], foot_f[side][2] > TOUCHDOWN_FORCE_N, dt)
             if i % mpc_every == 0:
-                out = ctrl.step(t, x, payload_point=p_theta)
+                out = ctrl.step(t, x, payload_point=p_theta, adapt=not saturated)
+                held_ticks += int(saturated and ctrl.estimator.enabled)
+                saturated = False
                 forces = out.forces
                 theta_hat = out.info.theta_hat
                 com_ref, _, _ = ctrl.reference.sample(t)
                 yaw = ctrl.horizon_contacts(t).yaw[0]
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
-                log.record_tick(out, x, com_ref, true_disturbance(sc, t), viol)
+                log.record_tick(out, x, com_ref, true_disturbance(sc, t) + sc.push.force_at(t), viol)
                 log.record(
                     foot_force_left=foot_f["left"],
                     foot_force_right=foot_f["right"],
@@ -340,6 +344,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             if res.status != "solved":
                 wbc_fail += 1
             tau = res.tau
+            if res.status != "solved" or np.max(np.abs(tau) / wbc.tau_max) >= sc.pybullet.hold_adaptation_torque_ratio:
+                saturated = True
             wbc_forces = res.forces
             env.set_torques(tau)
             env.step()
@@ -360,6 +366,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             real_time_factor_without_video=env.time / max(wall - render_s, 1e-9),
             video_render_s=render_s,
             wbc_failures=wbc_fail,
+            adaptation_held_ticks=held_ticks,
             wbc_solve_ms={"median": float(np.median(wbc_ms)) if wbc_ms else None, "p99": float(np.percentile(wbc_ms, 99)) if wbc_ms else None},
             torque_clip_counts={n: int(c) for n, c in zip(env.joint_names, env.clip_counts) if c},
             torque_saturated_ticks=_saturation(log, env.joint_names),

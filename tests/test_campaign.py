@@ -37,13 +37,14 @@ def test_seeding_same_seed_same_parameters():
     p = a[0]["params"]
     assert 0.1 <= p["forward_speed"] <= 0.3 and -0.2 <= p["yaw_rate"] <= 0.2 and 0.6 <= p["friction"] <= 1.0
     assert {s["mass_kg"] for s in a} == {0.0, 9.0, 15.3, 22.5}
-    # the overrides a trial gets: front load on the pelvis, picked up during a 2 s stand; pushes only in PyBullet
+    # the overrides a trial gets: front load on the pelvis, picked up during a 2 s stand; the same push in both sims
     front = next(s for s in a if s["kind"] == "front" and s["controller"] == "nominal")
     ov = camp.trial_overrides(front)
     assert "payload.link=\"base_link\"" in ov and "walk.initial_stand_s=2.0" in ov and "controller.adaptive=false" in ov
-    assert not any(o.startswith("pybullet.push") for o in ov)
+    assert not any(o.startswith("pybullet.") for o in ov)
     ov_pb = camp.trial_overrides({**front, "sim": "pybullet"})
-    assert any(o.startswith("pybullet.push_force") for o in ov_pb) and any(o.startswith("pybullet.friction") for o in ov_pb)
+    assert any(o.startswith("pybullet.friction") for o in ov_pb)
+    assert [o for o in ov if o.startswith("push.")] == [o for o in ov_pb if o.startswith("push.")] != []
 
 
 def test_failed_trial_is_recorded_not_raised():

@@ -132,3 +132,33 @@ def test_second_humanoid_g1_walks_with_payload() -> None:
     s = run("g1_walk_payload.toml")
     assert s["robot"] == "g1" and abs(s["mass_kg"] - 33.34) < 0.01
     assert_acceptance(s)
+
+
+def test_push_moves_the_com_and_is_rejected(tmp_path: Path) -> None:
+    """A 150 N lateral push at the CoM for 0.2 s (centroidal sim): logged as part of theta_true,
+    the CoM is pushed sideways (momentum 30 N s on 90 kg) and comes back."""
+    push = ["push.force=[0.0, 150.0, 0.0]", "push.start_s=1.0", "push.duration_s=0.2", "duration_s=3.0"]
+    s = run("stand.toml", *push, out=tmp_path)
+    quiet = np.load(tmp_path / "log.npz")
+    assert not s["fell"] and s["qp_failures"] == 0
+    t, y = quiet["t"], quiet["com"][:, 1] - quiet["com"][0, 1]
+    window = (t >= 1.0) & (t < 1.2)
+    assert np.allclose(quiet["theta_true"][window], [0.0, 150.0, 0.0])
+    assert np.allclose(quiet["theta_true"][~window], 0.0)
+    assert y[t < 1.0].max() < 1e-6  # nothing before the push
+    assert y.max() > 0.005  # pushed towards +y
+    assert abs(y[-1]) < 0.25 * y.max()  # and recovering
+
+
+def test_held_adaptation_keeps_theta_hat() -> None:
+    """``step(adapt=False)`` holds theta_hat (conditional integration); the next step adapts again."""
+    sc = load_scenario(ROOT / "configs" / "stand.toml", ["payload.mass=15", "output.progress=false"])
+    ctrl = build_setup(sc).controller
+    x = np.zeros(9)
+    x[0:3] = ctrl.reference.sample(0.0)[0] - np.array([0.0, 0.0, 0.02])  # 2 cm low: z2 != 0
+    first = ctrl.step(0.0, x).info
+    assert first.adapted and np.linalg.norm(first.theta_hat) > 0
+    held = ctrl.step(ctrl.period, x, adapt=False).info
+    assert not held.adapted and np.array_equal(held.theta_hat, first.theta_hat)
+    again = ctrl.step(2 * ctrl.period, x).info
+    assert again.adapted and not np.array_equal(again.theta_hat, first.theta_hat)

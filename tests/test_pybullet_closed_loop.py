@@ -39,6 +39,35 @@ def test_stand_then_two_steps_with_a_box(box_two_steps) -> None:
     assert s["com_height_err_final_m"] <= 0.005
 
 
+def test_held_adaptation_is_logged_and_counted(box_two_steps) -> None:
+    s, out = box_two_steps
+    log = np.load(out / "log.npz")
+    assert s["adaptation_held_ticks"] == int(np.sum(log["adapted"] == 0.0))
+    # held ticks keep theta_hat exactly
+    held = np.flatnonzero(log["adapted"][1:] == 0.0) + 1
+    assert np.array_equal(log["theta_hat"][held], log["theta_hat"][held - 1])
+
+
+@pytest.mark.slow
+def test_push_in_single_support_with_front_load_setup() -> None:
+    """Campaign seed 1 trial 8 (front-load set-up, 0 kg, a 70 N push at 5.2 s in single support):
+    the adaptive MPC fell when theta_hat kept integrating while the arms' torques were at their
+    limits (wind-up); with the adaptation held on saturated ticks it walks on."""
+    from acmpc.campaign import CampaignSpec, trial_overrides, trial_specs
+
+    spec = next(
+        s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=9, sim="pybullet", seed=1,
+                                            kinds=("front",), fractions=(0.0,), controllers=("adaptive",), overrides=("walk.n_steps=6",),
+                                            body_mass_kg=90.27))
+        if s["trial"] == 8
+    )
+    sc = load_scenario(spec["config"], trial_overrides(spec))
+    assert abs(np.linalg.norm(sc.push.force) - 69.7) < 0.1
+    s = run_pybullet(build_pybullet(sc), None, video=False)
+    assert not s["fell"], s
+    assert s["adaptation_held_ticks"] > 0
+
+
 def test_stance_contact_forces_match_the_mpc(box_two_steps) -> None:
     """In double support the ground forces PyBullet reports sum to the MPC's within 3 % of the weight carried."""
     s, out = box_two_steps

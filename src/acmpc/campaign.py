@@ -13,9 +13,8 @@ same random parameters for every controller (paired comparison):
 - point jitter: the front load's application point moves by U(-j, j) per axis
   (``--jitter``, default 0.03 m; the box is held by the hands, no jitter);
 - a push: time U(0.2, 0.8) of the walk phase, horizontal direction U(0, 2 pi),
-  magnitude U(0, ``--push-max``) N, 0.2 s on ``pybullet.push_link``
-  (PyBullet only: the centroidal simulator has no push window, so the push is
-  sampled and recorded but not applied there);
+  magnitude U(0, ``--push-max``) N, 0.2 s (``push.*``: on ``push.link`` in
+  PyBullet, at the CoM in the centroidal simulator);
 - ground friction U(0.6, 1.0) (PyBullet ``pybullet.friction``; the centroidal
   plant has no friction limit and ``mpc.mu`` stays the controller's belief).
 
@@ -123,17 +122,17 @@ def trial_overrides(spec: dict) -> list[str]:
         j = spec["jitter_m"]
         off = [FRONT_OFFSET[0] + j * p["jitter_x"], FRONT_OFFSET[1] + j * p["jitter_y"], FRONT_OFFSET[2] + j * p["jitter_z"]]
         out.append(f"payload.offset=[{off[0]:.6f}, {off[1]:.6f}, {off[2]:.6f}]")
+    walk_s = walk.n_steps * (walk.single_support_s + walk.double_support_s)
+    t_push = walk.initial_stand_s + p["push_phase"] * walk_s
+    mag = spec["push_max_N"] * p["push_scale"]
+    fx, fy = mag * math.cos(p["push_angle"]), mag * math.sin(p["push_angle"])
     if spec["sim"] == "pybullet":
-        walk_s = walk.n_steps * (walk.single_support_s + walk.double_support_s)
-        t_push = walk.initial_stand_s + p["push_phase"] * walk_s
-        mag = spec["push_max_N"] * p["push_scale"]
-        fx, fy = mag * math.cos(p["push_angle"]), mag * math.sin(p["push_angle"])
-        out += [
-            f"pybullet.friction={p['friction']}",
-            f"pybullet.push_force=[{fx:.4f}, {fy:.4f}, 0.0]",
-            f"pybullet.push_start_s={t_push:.4f}",
-            f"pybullet.push_duration_s={PUSH_DURATION_S if mag > 0 else 0.0}",
-        ]
+        out.append(f"pybullet.friction={p['friction']}")
+    out += [
+        f"push.force=[{fx:.4f}, {fy:.4f}, 0.0]",
+        f"push.start_s={t_push:.4f}",
+        f"push.duration_s={PUSH_DURATION_S if mag > 0 else 0.0}",
+    ]
     return out
 
 

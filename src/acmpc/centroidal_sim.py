@@ -152,7 +152,7 @@ def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = F
         for i in range(n_steps):
             t = i * dt_plant
             ctrl.commit_touchdowns(t)
-            theta = true_disturbance(sc, t)
+            theta = true_disturbance(sc, t)  # the payload; the push is added to the log's theta_true below
             heading = float(ctrl.reference.heading(t))
             offset_w = rot_z(heading) @ ctrl.payload_offset
             if i % ticks_every == 0:
@@ -161,11 +161,16 @@ def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = F
                 com_ref, _, _ = ctrl.reference.sample(t)
                 yaw = ctrl.horizon_contacts(t).yaw[0]
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
-                log.record_tick(out, x, com_ref, theta, viol)
+                log.record_tick(out, x, com_ref, theta + sc.push.force_at(t), viol)
                 if bar is not None:
                     bar.update(ticks_every)
             active, points = ctrl.current_contacts(t)
-            contacts = ContactForces(points=points, forces=forces, active=active)
+            push = sc.push.force_at(t)
+            if np.any(push):  # at the CoM, held over the plant step like the contact forces
+                points, forces_all, active = np.vstack([points, x[0:3]]), np.vstack([forces, push]), np.append(active, True)
+            else:
+                forces_all = forces
+            contacts = ContactForces(points=points, forces=forces_all, active=active)
             x = rk4_step(x, dt_plant, m, contacts, Disturbance(theta, x[0:3] + offset_w), disturbance_offset=offset_w)
             if not np.all(np.isfinite(x)) or x[2] < sc.plant.fall_height_ratio * setup.robot.com_height:
                 fell = True

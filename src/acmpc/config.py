@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .adaptation import AdaptiveGains
 from .exceptions import ConfigError
 from .mpc import MpcSettings
@@ -106,19 +108,45 @@ class OutputConfig:
 
 @dataclass(frozen=True)
 class PybulletConfig:
-    """PyBullet closed loop: ground friction, GUI, WBC rate [Hz] (torques held between WBC ticks)."""
+    """PyBullet closed loop: ground friction, GUI, WBC rate [Hz] (torques held between WBC ticks),
+    and when the adaptation is held (actuation saturated)."""
 
     friction: float = 1.0
     gui: bool = False
     wbc_rate_hz: float = 500.0
-    push_force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [N] world, on `push_link`
-    push_start_s: float = 0.0
-    push_duration_s: float = 0.0
-    push_link: str = "torso_2_link"
+    # hold theta_hat on an MPC tick when, since the previous one, the whole-body QP failed or
+    # some joint torque reached this fraction of its URDF limit (> 1: never hold)
+    hold_adaptation_torque_ratio: float = 0.999
 
     def __post_init__(self) -> None:
         _positive("friction", self.friction)
         _positive("wbc_rate_hz", self.wbc_rate_hz)
+        _positive("hold_adaptation_torque_ratio", self.hold_adaptation_torque_ratio)
+
+
+@dataclass(frozen=True)
+class PushConfig:
+    """A timed push: ``force`` [N] (world) for ``duration_s`` from ``start_s`` [s].
+
+    PyBullet applies it at the origin of ``link``; the centroidal simulator at the CoM
+    (no moment).  It is part of the true disturbance, not of the payload the controller
+    is told about."""
+
+    force: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start_s: float = 0.0
+    duration_s: float = 0.0
+    link: str = "torso_2_link"
+
+    def __post_init__(self) -> None:
+        if not _is_number(self.start_s) or self.start_s < 0:
+            raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
+        if not _is_number(self.duration_s) or self.duration_s < 0:
+            raise ConfigError("duration_s", f"must be a number >= 0 [s], got {self.duration_s!r}")
+
+    def force_at(self, t: float) -> np.ndarray:
+        """The push force [N] (world) at time t [s] (zero outside the window)."""
+        on = self.duration_s > 0 and self.start_s <= t < self.start_s + self.duration_s
+        return np.asarray(self.force, float) if on else np.zeros(3)
 
 
 @dataclass(frozen=True)
@@ -131,6 +159,7 @@ class Scenario:
     robot: RobotConfig = field(default_factory=RobotConfig)
     walk: WalkCommand = field(default_factory=WalkCommand)
     payload: PayloadConfig = field(default_factory=PayloadConfig)
+    push: PushConfig = field(default_factory=PushConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     adaptation: AdaptiveGains = field(default_factory=AdaptiveGains)
     mpc: MpcSettings = field(default_factory=MpcSettings)

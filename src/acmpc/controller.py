@@ -70,6 +70,7 @@ class TickInfo:
     eta_form: str
     sqp_iterations: int
     com_ref: np.ndarray  # [m] the CoM reference this tick tracked (plan + payload shift)
+    adapted: bool = True  # False: theta_hat was held this tick (``step(adapt=False)``, or an invalid state)
 
 
 @dataclass
@@ -222,8 +223,12 @@ class AdaptiveMpcController:
         c, s = np.cos(dpsi), np.sin(dpsi)
         return np.column_stack([c * arm0[0] - s * arm0[1], s * arm0[0] + c * arm0[1], np.full(N, arm0[2])])
 
-    def step(self, t: float, x: np.ndarray, payload_point: np.ndarray | None = None) -> TickOutput:
-        """One MPC tick at time t [s] on the measured state x = (c, h_l, h_w) (world)."""
+    def step(self, t: float, x: np.ndarray, payload_point: np.ndarray | None = None, adapt: bool = True) -> TickOutput:
+        """One MPC tick at time t [s] on the measured state x = (c, h_l, h_w) (world).
+
+        ``adapt=False`` holds theta_hat this tick (conditional integration: the caller
+        knows the last commanded forces were not realised, e.g. joint torques at their
+        limits, so the tracking error says nothing about theta)."""
         t_tick = time.perf_counter()
         s = self.settings
         N, dt = s.horizon, s.dt
@@ -237,7 +242,7 @@ class AdaptiveMpcController:
         arm = self.payload_arm(t, x[0:3], payload_point)
         com_ref = com_ref + self.com_shift  # shift chosen last tick (theta_hat changes slowly)
         z1, z2 = tracking_errors(x[0:3], x[3:6], m, com_ref[0], vel_ref[0], k1)
-        theta_hat = self.estimator.update(z2, self.period).copy()
+        theta_hat = (self.estimator.update(z2, self.period) if adapt else self.estimator.theta_hat).copy()
         if self.shift_com:
             self.com_shift = payload_com_shift(theta_hat, arm[0], m)
         u_t = tracking_force(z1, z2, acc_ref[0], theta_hat, m, k1, k2)
@@ -321,6 +326,7 @@ class AdaptiveMpcController:
             eta_form=eta_form,
             sqp_iterations=iterations,
             com_ref=com_ref[0].copy(),
+            adapted=bool(adapt and self.estimator.enabled),
         )
         _, points = self.current_contacts(t)
         return TickOutput(forces=forces, active=active0.copy(), points=points, info=info)
@@ -338,6 +344,7 @@ class AdaptiveMpcController:
             tick_ms=1e3 * (time.perf_counter() - t_tick), theta_hat=self.estimator.theta_hat.copy(),
             u_t=nan3, u_s=nan3, z1=nan3, z2=nan3, lyapunov_rate=float("nan"), lyapunov_slack=0.0,
             eta_slack=0.0, eta_margin=float("nan"), eta_form="off", sqp_iterations=0, com_ref=np.asarray(com_ref, float).copy(),
+            adapted=False,
         )
         return TickOutput(forces=forces, active=active, points=points, info=info)
 

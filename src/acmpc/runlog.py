@@ -67,6 +67,7 @@ class RunLog:
             tick_ms=i.tick_ms,
             fallback=float(i.fallback),
             friction_violation=friction_viol,
+            adapted=float(i.adapted),
         )
         self.rows.setdefault("status", []).append(i.status)
         self.rows.setdefault("eta_form", []).append(i.eta_form)
