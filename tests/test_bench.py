@@ -153,6 +153,18 @@ def test_external_problem_every_backend(backend):
             assert row["dual_res"] < 1e-3
 
 
+@pytest.mark.skipif(not (bench.DEFAULT_EXTERNAL / "LIPMWALK4.npz").exists(), reason="mpc_qpbenchmark data not available")
+@pytest.mark.parametrize("backend", [b for b in ("proxqp", "osqp") if b in available_backends()])
+def test_external_zero_row_problem_sparse(backend):
+    """LIPMWALK4 has an all-zero row of G with h = -7e-18: proxqp (sparse) and OSQP called it infeasible."""
+    prob = bench._sparsify(qpsolvers.Problem.load(str(bench.DEFAULT_EXTERNAL / "LIPMWALK4.npz")))
+    ref = make_backend("clarabel", QPSettings(eps_abs=1e-9)).solve(prob)
+    c = bench.Canon(prob)
+    res = bench.solve_guarded(make_backend(backend, QPSettings(eps_abs=1e-6, dense=False)), prob, None)
+    row = bench.evaluate(prob, res, 1e-6, dict(cost=c.objective(ref.x), x=ref.x), c)
+    assert row["success"] and row["agrees"], (row["status"], row["message"], row.get("cost_rel_err"))
+
+
 def test_load_external_sparsifies():
     if not EXTERNAL.exists():
         pytest.skip("mpc_qpbenchmark data not available")

@@ -302,6 +302,28 @@ def test_trivially_infeasible_bounds():
     assert res.status is QPStatus.INFEASIBLE and "lb > ub" in res.message
 
 
+@pytest.mark.parametrize("name", BACKENDS)
+def test_zero_row_with_rounding_noise_is_feasible(name):
+    """An all-zero row of G with h = -7e-18 (as in the external LIPMWALK problems) is
+    0 <= 0 to every backend; the row is kept, so the dual has one entry per row."""
+    fam = QPFamily(seed=1)
+    prob = fam.problem(np.random.default_rng(11))
+    x_ref = reference(prob)
+    G = sp.vstack([sp.csc_matrix(prob.G), sp.csc_matrix((1, prob.G.shape[1]))], format="csc")
+    noisy = qpsolvers.Problem(prob.P, prob.q, G, np.append(prob.h, -7e-18), prob.A, prob.b, prob.lb, prob.ub)
+    res = make_backend(name, S).solve(noisy)
+    assert_matches(res, noisy, x_ref, name)
+    if res.z is not None:
+        assert res.z.shape == (G.shape[0],)
+
+
+def test_zero_row_with_negative_h_is_infeasible():
+    G = sp.csc_matrix(np.array([[1.0, 0.0], [0.0, 0.0]]))
+    prob = qpsolvers.Problem(sp.identity(2, format="csc"), np.zeros(2), G, np.array([1.0, -1e-3]))
+    res = make_backend("clarabel").solve(prob)
+    assert res.status is QPStatus.INFEASIBLE and "row 1 of G is zero" in res.message
+
+
 def test_nan_data_is_failed():
     prob = QPFamily(seed=5).problem(np.random.default_rng(5))
     prob.q[0] = np.nan

@@ -224,7 +224,15 @@ def _vec(v: Any, size: int, name: str) -> np.ndarray:
 
 
 class _Canon:
-    """A validated, canonical view of a qpsolvers.Problem (values untouched)."""
+    """A validated, canonical view of a qpsolvers.Problem.
+
+    Values are untouched except one case: a row of G that is all zeros with h only
+    rounding-noise negative (0 <= -7e-18, seen in the LIPMWALK problems of the
+    external set) gets h = 0; some backends (proxsuite sparse, OSQP) report such a
+    problem infeasible.  The row stays, so the dual sizes do not change.  A zero row
+    with a clearly negative h is reported by `trivially_infeasible`."""
+
+    ZERO_ROW_TOL = 1e-12  # [relative to max(1, |h|_inf)] below this a zero row's negative h is noise
 
     def __init__(self, problem: qpsolvers.Problem):
         P, q, G, h, A, b, lb, ub = problem.unpack()
@@ -237,8 +245,17 @@ class _Canon:
             h = np.asarray(h, dtype=float).reshape(-1)
             self.G = _csc(G, (h.size, n), "G")
             self.h = h
+            self.zero_rows = np.flatnonzero(np.bincount(self.G.indices[self.G.data != 0], minlength=h.size) == 0)
+            if self.zero_rows.size:
+                hz = h[self.zero_rows]
+                tol = self.ZERO_ROW_TOL * max(1.0, float(np.max(np.abs(h[np.isfinite(h)]), initial=0.0)))
+                noise = self.zero_rows[(hz < 0) & (hz >= -tol)]
+                if noise.size:
+                    self.h = h.copy()
+                    self.h[noise] = 0.0
         else:
             self.G, self.h = None, np.zeros(0)
+            self.zero_rows = np.zeros(0, int)
         if A is not None and (A.shape[0] if hasattr(A, "shape") and np.ndim(A) == 2 else 1) > 0:
             if b is None:
                 raise ValueError("A is set but b is None")
@@ -275,6 +292,9 @@ class _Canon:
     def trivially_infeasible(self) -> str | None:
         if (self.h == -np.inf).any():
             return "h contains -inf"
+        if self.zero_rows.size and (self.h[self.zero_rows] < 0).any():
+            i = int(self.zero_rows[self.h[self.zero_rows] < 0][0])
+            return f"row {i} of G is zero but h[{i}] = {self.h[i]:g} < 0"
         if (self.lb > self.ub).any():
             i = int(np.flatnonzero(self.lb > self.ub)[0])
             return f"lb > ub at index {i} ({self.lb[i]} > {self.ub[i]})"
