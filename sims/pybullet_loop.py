@@ -268,6 +268,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     error = None
     wbc_fail = 0
     saturated = False  # since the last MPC tick: a whole-body failure or a torque at its limit
+    held_axes = np.array([a in sc.pybullet.hold_adaptation_axes for a in "xyz"])
     held_ticks = 0
     wbc_ms: list[float] = []
     contact_err: list[float] = []
@@ -292,7 +293,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             for foot, side in enumerate(("left", "right")):
                 _switch_contact(run, foot, t, plan_stance[foot], foot_f[side][2] > TOUCHDOWN_FORCE_N, dt)
             if i % mpc_every == 0:
-                out = ctrl.step(t, x, payload_point=p_theta, adapt=not saturated)
+                out = ctrl.step(t, x, payload_point=p_theta, adapt=~held_axes if saturated else True)
                 held_ticks += int(saturated and ctrl.estimator.enabled)
                 saturated = False
                 forces = out.forces

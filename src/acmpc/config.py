@@ -117,11 +117,14 @@ class PybulletConfig:
     # hold theta_hat on an MPC tick when, since the previous one, the whole-body QP failed or
     # some joint torque reached this fraction of its URDF limit (> 1: never hold)
     hold_adaptation_torque_ratio: float = 0.999
+    hold_adaptation_axes: str = "xyz"  # which world components of theta_hat are held then
 
     def __post_init__(self) -> None:
         _positive("friction", self.friction)
         _positive("wbc_rate_hz", self.wbc_rate_hz)
         _positive("hold_adaptation_torque_ratio", self.hold_adaptation_torque_ratio)
+        if not self.hold_adaptation_axes or set(self.hold_adaptation_axes) - set("xyz"):
+            raise ConfigError("hold_adaptation_axes", f"got {self.hold_adaptation_axes!r}, allowed: a non-empty subset of 'xyz', e.g. \"xy\"")
 
 
 @dataclass(frozen=True)

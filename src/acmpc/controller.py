@@ -223,12 +223,15 @@ class AdaptiveMpcController:
         c, s = np.cos(dpsi), np.sin(dpsi)
         return np.column_stack([c * arm0[0] - s * arm0[1], s * arm0[0] + c * arm0[1], np.full(N, arm0[2])])
 
-    def step(self, t: float, x: np.ndarray, payload_point: np.ndarray | None = None, adapt: bool = True) -> TickOutput:
+    def step(
+        self, t: float, x: np.ndarray, payload_point: np.ndarray | None = None, adapt: bool | np.ndarray = True
+    ) -> TickOutput:
         """One MPC tick at time t [s] on the measured state x = (c, h_l, h_w) (world).
 
         ``adapt=False`` holds theta_hat this tick (conditional integration: the caller
         knows the last commanded forces were not realised, e.g. joint torques at their
-        limits, so the tracking error says nothing about theta)."""
+        limits, so the tracking error says nothing about theta); a (3,) bool mask
+        holds only the world axes where it is False."""
         t_tick = time.perf_counter()
         s = self.settings
         N, dt = s.horizon, s.dt
@@ -242,7 +245,8 @@ class AdaptiveMpcController:
         arm = self.payload_arm(t, x[0:3], payload_point)
         com_ref = com_ref + self.com_shift  # shift chosen last tick (theta_hat changes slowly)
         z1, z2 = tracking_errors(x[0:3], x[3:6], m, com_ref[0], vel_ref[0], k1)
-        theta_hat = (self.estimator.update(z2, self.period) if adapt else self.estimator.theta_hat).copy()
+        mask = np.broadcast_to(np.asarray(adapt, dtype=bool), (3,))
+        theta_hat = self.estimator.update(np.where(mask, z2, 0.0), self.period).copy()
         if self.shift_com:
             self.com_shift = payload_com_shift(theta_hat, arm[0], m)
         u_t = tracking_force(z1, z2, acc_ref[0], theta_hat, m, k1, k2)
@@ -326,7 +330,7 @@ class AdaptiveMpcController:
             eta_form=eta_form,
             sqp_iterations=iterations,
             com_ref=com_ref[0].copy(),
-            adapted=bool(adapt and self.estimator.enabled),
+            adapted=bool(mask.all() and self.estimator.enabled),
         )
         _, points = self.current_contacts(t)
         return TickOutput(forces=forces, active=active0.copy(), points=points, info=info)
