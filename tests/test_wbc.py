@@ -79,3 +79,13 @@ def test_a_binding_torque_limit_is_respected(talos) -> None:
     out = wbc.compute(q, v, cmd)
     assert out.status == "solved"
     assert abs(out.tau[j]) <= wbc.tau_max[j] * (1 + 1e-6), (out.tau[j], wbc.tau_max[j])
+
+
+def test_arm_posture_weight_selects_the_arm_joints(talos) -> None:
+    spec, model, robot = talos
+    wbc = make(talos, w_posture=0.1, w_posture_arms=2.0)
+    names = [n for n in model.names[2:]]  # one velocity per actuated joint on Talos
+    assert len(names) == model.nv - 6
+    for name, w in zip(names, wbc.posture_weights):
+        assert w == (2.0 if name.startswith("arm_") else 0.1), name
+    assert int(np.sum(wbc.posture_weights == 2.0)) == 14

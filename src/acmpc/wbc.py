@@ -47,6 +47,7 @@ class WbcSettings:
     w_swing: float = 1.0e3
     w_torso: float = 10.0
     w_posture: float = 1.0e-1
+    w_posture_arms: float = 1.0e-1  # the posture weight of the arm joints (names starting with "arm_")
     w_reg: float = 1.0e-5
     kp_com: float = 50.0
     kd_com: float = 14.0
@@ -134,6 +135,12 @@ class WholeBodyController:
         self.corners = tuple(np.asarray(c, float) for c in corners)  # (4, 3) sole-frame offsets
         self.q_posture = np.asarray(q_posture, float).copy()
         self.nv = model.nv
+        arm = np.zeros(model.nv - 6, dtype=bool)
+        for j in range(2, model.njoints):  # 0: universe, 1: the free flyer
+            jt = model.joints[j]
+            if model.names[j].startswith("arm_") and jt.nv:
+                arm[jt.idx_v - 6 : jt.idx_v - 6 + jt.nv] = True
+        self.posture_weights = np.where(arm, settings.w_posture_arms, settings.w_posture)
         self.tau_max = settings.torque_margin * np.asarray(model.effortLimit[6:], float)
         fallback = "clarabel" if settings.solver == "quadprog" else settings.solver  # bounded IPM (proxqp stalled here)
         # bounded: a whole-body solve that does not converge must not stall the 500 Hz loop (campaign: a hung fallback)
@@ -219,10 +226,10 @@ class WholeBodyController:
         e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
         task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_torso)
         # posture (joints only)
-        Jp = np.zeros((nv - 6, nv))
-        Jp[:, 6:] = np.eye(nv - 6)
         dq = pin.difference(self.model, q, self.q_posture)[6:]
-        task(Jp, s.kp_posture * dq - s.kd_posture * v[6:], s.w_posture)
+        wp = self.posture_weights
+        H[6:nv, 6:nv] += np.diag(wp)
+        g[6:nv] -= wp * (s.kp_posture * dq - s.kd_posture * v[6:])
         # forces and regularisation
         H[nv:, nv:] += s.w_force * np.eye(nf)
         g[nv:] -= s.w_force * f_des
