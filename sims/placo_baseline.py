@@ -208,7 +208,9 @@ def run_placo(sc, out_dir: Path | None = None) -> dict[str, Any]:
             env.add_box_payload(pl.mass, size=pl.box_size)
         else:
             weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
-            env.add_external_force(weight, pl.link, com_offset_world=np.asarray(pl.offset, float), t_start=pl.start_s, ramp_s=pl.ramp_s)
+            env.add_external_force(
+                weight, pl.link, com_offset_world=np.asarray(pl.offset, float), offset_in_heading=True, t_start=pl.start_s, ramp_s=pl.ramp_s
+            )
     if sc.push.duration_s > 0:
         env.push(sc.push.force, sc.push.link, t_start=sc.push.start_s, duration=sc.push.duration_s)
     wall0 = time.perf_counter()

@@ -33,6 +33,7 @@ Conventions verified on PyBullet 3.2.7 (see tests/test_pybullet_bridge.py):
 
 from __future__ import annotations
 
+import math
 import time as _time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -123,10 +124,11 @@ class _ExternalForce:
     force: np.ndarray  # world [N]
     link: int  # PyBullet link index (-1 base)
     local_point: np.ndarray | None  # in the link's inertial frame, or None
-    com_offset: np.ndarray | None  # world offset from the robot CoM, or None
+    com_offset: np.ndarray | None  # offset from the robot CoM (world axes, or the link's heading axes), or None
     t_start: float
     t_end: float
     ramp_s: float = 0.0  # [s] the force grows linearly from 0 over this time after t_start (a load picked up)
+    offset_in_heading: bool = False  # com_offset turns with the link's yaw (a load carried ahead of the robot)
 
     def scale(self, t: float) -> float:
         """Fraction of the force applied at time t [s]."""
@@ -491,6 +493,7 @@ class HumanoidEnv:
         *,
         point_world: Sequence[float] | None = None,
         com_offset_world: Sequence[float] | None = None,
+        offset_in_heading: bool = False,
         t_start: float = 0.0,
         duration: float = np.inf,
         ramp_s: float = 0.0,
@@ -500,7 +503,9 @@ class HumanoidEnv:
         Where it acts: ``point_world`` (a world point now, then fixed to the
         link and moving with it), or ``com_offset_world`` (the robot's current
         CoM plus this world offset, recomputed every step: e.g. (0.35, 0, 0)
-        for a load 0.35 m ahead of the CoM), or neither (the link's CoM).
+        for a load 0.35 m ahead of the CoM; with ``offset_in_heading`` the offset is
+        rotated by the link's current yaw, so the load stays ahead of a turning
+        robot), or neither (the link's CoM).
         Returns a handle for `remove_external_force`.
         """
         if point_world is not None and com_offset_world is not None:
@@ -515,6 +520,7 @@ class HumanoidEnv:
             link=li,
             local_point=local,
             com_offset=None if com_offset_world is None else np.array(com_offset_world, dtype=float).reshape(3),
+            offset_in_heading=bool(offset_in_heading),
             t_start=float(t_start),
             t_end=float(t_start) + float(duration),
             ramp_s=float(ramp_s),
@@ -553,7 +559,13 @@ class HumanoidEnv:
 
     def _force_point(self, ef: _ExternalForce, com: np.ndarray | None) -> np.ndarray:
         if ef.com_offset is not None:
-            return (self.com() if com is None else com) + ef.com_offset
+            offset = ef.com_offset
+            if ef.offset_in_heading:
+                _, R = self._link_inertial_pose(ef.link)
+                yaw = math.atan2(R[1, 0], R[0, 0])
+                c, sn = math.cos(yaw), math.sin(yaw)
+                offset = np.array([c * offset[0] - sn * offset[1], sn * offset[0] + c * offset[1], offset[2]])
+            return (self.com() if com is None else com) + offset
         pos, R = self._link_inertial_pose(ef.link)
         return pos if ef.local_point is None else pos + R @ ef.local_point
 

@@ -91,8 +91,8 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
                 env.add_external_force(pl.force, robot.spec.hand_frames[0], t_start=pl.start_s)
         else:
             weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
-            offset = rot_z(0.0) @ np.asarray(pl.offset, float)
-            env.add_external_force(weight, pl.link, com_offset_world=offset, t_start=pl.start_s, ramp_s=pl.ramp_s)
+            offset = np.asarray(pl.offset, float)  # heading frame; the robot starts facing +x
+            env.add_external_force(weight, pl.link, com_offset_world=offset, offset_in_heading=True, t_start=pl.start_s, ramp_s=pl.ramp_s)
     if sc.push.duration_s > 0:
         env.push(sc.push.force, sc.push.link, t_start=sc.push.start_s, duration=sc.push.duration_s)
     # the plan starts where the robot stands

@@ -348,6 +348,23 @@ def test_friction_and_force_points(env):
     env.remove_external_force(h)
 
 
+def test_front_load_point_turns_with_the_robot(env):
+    """A load 0.35 m ahead of the CoM (heading frame) is 0.35 m to the +y side of it when the robot faces +y;
+    a world-frame offset stays along +x."""
+    q = np.array(env.q0, dtype=float)
+    q[3:7] = [0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]  # yaw +90 deg (x, y, z, w)
+    env.reset_state(q)
+    ahead = env.add_external_force([0.0, 0.0, -50.0], "base_link", com_offset_world=[0.35, 0.0, 0.0], offset_in_heading=True)
+    fixed = env.add_external_force([0.0, 0.0, -50.0], "base_link", com_offset_world=[0.35, 0.0, 0.0])
+    com = env.com()
+    # the yaw is the base's inertial frame's, a few mrad off the link frame on Talos: 1 mm at 0.35 m
+    assert np.allclose(env.external_force_point(ahead) - com, [0.0, 0.35, 0.0], atol=2e-3)
+    assert np.allclose(env.external_force_point(fixed) - com, [0.35, 0.0, 0.0], atol=1e-12)
+    env.remove_external_force(ahead)
+    env.remove_external_force(fixed)
+    env.reset_state(env.q0)
+
+
 def test_torque_clipping(env):
     env.reset_state(env.q0)
     tau = np.zeros(env.jmap.n)
