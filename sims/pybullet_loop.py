@@ -100,12 +100,16 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
 
 
 def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray, heading: float) -> np.ndarray:
-    """p_theta [m] world, known from kinematics: the hands' midpoint for a box, else CoM + offset."""
+    """p_theta [m] world, known from kinematics: the hands' midpoint for a box, else CoM + offset
+    turned by the carrying link's measured yaw (the planned heading if the link is unknown)."""
+    d = run.wbc.data
+    m = run.wbc.model
     if sc.payload.kind == "box":
-        d = run.wbc.data
-        m = run.wbc.model
         pts = [d.oMf[m.getFrameId(f)].translation for f in run.setup.robot.spec.hand_frames]
         return np.mean(pts, axis=0)
+    if m.existFrame(sc.payload.link):
+        R = d.oMf[m.getFrameId(sc.payload.link)].rotation
+        heading = float(np.arctan2(R[1, 0], R[0, 0]))
     return com + rot_z(heading) @ np.asarray(sc.payload.offset, float)
 
 
