@@ -44,6 +44,7 @@ import pinocchio as pin
 import pybullet as p
 import pybullet_data
 
+from acmpc.controller import rot_z
 from acmpc.exceptions import ConfigError
 from acmpc.pybullet_bridge import (
     StateBridge,
@@ -562,9 +563,7 @@ class HumanoidEnv:
             offset = ef.com_offset
             if ef.offset_in_heading:
                 _, R = self._link_inertial_pose(ef.link)
-                yaw = math.atan2(R[1, 0], R[0, 0])
-                c, sn = math.cos(yaw), math.sin(yaw)
-                offset = np.array([c * offset[0] - sn * offset[1], sn * offset[0] + c * offset[1], offset[2]])
+                offset = rot_z(math.atan2(R[1, 0], R[0, 0])) @ offset
             return (self.com() if com is None else com) + offset
         pos, R = self._link_inertial_pose(ef.link)
         return pos if ef.local_point is None else pos + R @ ef.local_point

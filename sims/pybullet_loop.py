@@ -108,8 +108,7 @@ def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray, heading: flo
         pts = [d.oMf[m.getFrameId(f)].translation for f in run.setup.robot.spec.hand_frames]
         return np.mean(pts, axis=0)
     if m.existFrame(sc.payload.link):
-        R = d.oMf[m.getFrameId(sc.payload.link)].rotation
-        heading = float(np.arctan2(R[1, 0], R[0, 0]))
+        heading = _yaw(d.oMf[m.getFrameId(sc.payload.link)].rotation)
     return com + rot_z(heading) @ np.asarray(sc.payload.offset, float)
 
 
@@ -267,6 +266,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     wbc_forces = np.zeros((8, 3))
     theta_hat = np.zeros(3)
     tau = np.zeros(model.nv - 6)
+    tau_ratio = np.zeros(model.nv - 6)  # |tau| / limit of the torques applied now
     fell = False
     partial = True
     error = None
@@ -312,8 +312,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                     mpc_force_left=forces[0:4].sum(0),
                     mpc_force_right=forces[4:8].sum(0),
                     torque_clipped=float(env.clipped.any()),
-                    torque_ratio_max=float(np.max(np.abs(tau) / wbc.tau_max)),
-                    torque_ratio_argmax=float(np.argmax(np.abs(tau) / wbc.tau_max)),
+                    torque_ratio_max=float(np.max(tau_ratio)),
+                    torque_ratio_argmax=float(np.argmax(tau_ratio)),
                     wbc_force_left=wbc_forces[0:4].sum(0),
                     wbc_force_right=wbc_forces[4:8].sum(0),
                 )
@@ -349,7 +349,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             if res.status != "solved":
                 wbc_fail += 1
             tau = res.tau
-            if res.status != "solved" or np.max(np.abs(tau) / wbc.tau_max) >= sc.pybullet.hold_adaptation_torque_ratio:
+            tau_ratio = np.abs(tau) / wbc.tau_max
+            if res.status != "solved" or np.max(tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
                 saturated = True
             wbc_forces = res.forces
             env.set_torques(tau)
