@@ -36,6 +36,7 @@ TOUCHDOWN_FORCE_N = 30.0  # [N] normal force that counts as a touchdown
 EARLY_TOUCHDOWN_PHASE = 0.8  # an early contact after this fraction of the swing ends it
 LATE_TOUCHDOWN_MAX_S = 0.15  # [s] how long a late foot keeps descending before it is declared in stance
 LATE_DESCENT_SPEED = 0.1  # [m/s]
+LIMIT_TOUCH_RAD = math.radians(0.5)  # a joint this close to a URDF position limit counts as at its stop
 SETTLE_S = 0.2  # [s] the robot starts 3 mm above the ground: contact-force errors count from here
 
 
@@ -271,6 +272,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     partial = True
     error = None
     wbc_fail = 0
+    limits_relaxed = 0
+    at_limit_ticks = np.zeros(model.nv - 6, int)  # MPC ticks with a joint's measured position within 0.5 deg of a URDF limit
     saturated = False  # since the last MPC tick: a whole-body failure or a torque at its limit
     held_axes = np.array([a in sc.pybullet.hold_adaptation_axes for a in "xyz"])
     held_ticks = 0
@@ -320,6 +323,9 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                 if t >= SETTLE_S and all(run.feet[f].in_stance for f in (0, 1)) and all(plan_stance):
                     meas = foot_f["left"] + foot_f["right"]
                     contact_err.append(float(np.linalg.norm(meas - forces.sum(0))))
+                qj = q[wbc._lim_q]
+                near = (qj >= wbc.q_max - LIMIT_TOUCH_RAD) | (qj <= wbc.q_min + LIMIT_TOUCH_RAD)
+                at_limit_ticks[wbc._lim_v[near] - 6] += 1
                 if bar is not None:
                     bar.update(mpc_every)
             # the whole-body tick
@@ -348,6 +354,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             wbc_ms.append(res.solve_ms)
             if res.status != "solved":
                 wbc_fail += 1
+            limits_relaxed += int(res.limits_relaxed)
             tau = res.tau
             tau_ratio = np.abs(tau) / wbc.tau_max
             if res.status != "solved" or np.max(tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
@@ -372,6 +379,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             real_time_factor_without_video=env.time / max(wall - render_s, 1e-9),
             video_render_s=render_s,
             wbc_failures=wbc_fail,
+            wbc_limits_relaxed=limits_relaxed,
+            position_limit_ticks={n: int(c) for n, c in zip(env.joint_names, at_limit_ticks) if c},
             adaptation_held_ticks=held_ticks,
             wbc_solve_ms={"median": float(np.median(wbc_ms)) if wbc_ms else None, "p99": float(np.percentile(wbc_ms, 99)) if wbc_ms else None},
             torque_clip_counts={n: int(c) for n, c in zip(env.joint_names, env.clip_counts) if c},

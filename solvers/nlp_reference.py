@@ -148,11 +148,12 @@ def pack_linearization(qp: MpcQP, tick: TickInput, lin: Linearization) -> np.nda
 
 
 def cost_constant(qp: MpcQP, tick: TickInput) -> float:
-    """The constant the QP's cost omits: sum w_z1 |c_ref(k)|^2 (k = 1..N) + sum_j w_rate |f_prev_j|^2 (active at k = 0)."""
+    """The constant the QP's cost omits: sum w_z1 |c_ref(k)|^2 + w_eta |hw_ref(k)|^2 (k = 1..N) + sum_j w_rate |f_prev_j|^2 (active at k = 0)."""
     s = qp.settings
     N = qp.layout.N
     w = np.asarray(s.w_z1, float)
     c = float(np.sum(w * tick.com_ref[1 : N + 1] ** 2))
+    c += float(np.sum(np.asarray(s.w_eta, float) * tick.eta_ref()[1 : N + 1] ** 2))
     act0 = tick.contacts.active[0].astype(float)
     c += float(s.w_force_rate * np.sum(act0[:, None] * tick.f_prev**2))
     return c
@@ -203,8 +204,9 @@ def slack_requirements(qp: MpcQP, tick: TickInput, z: np.ndarray) -> tuple[np.nd
     need_l = np.maximum(res["lyapunov"], 0.0)
     need_e = np.maximum(res["eta"], 0.0)
     if L.n_eta_slack and s.eta_form_enum is EtaForm.POLYHEDRAL:
-        hw1 = z[L.x(1, 6 + np.arange(3))]
-        r0 = max(float(np.linalg.norm(tick.x0[6:9])), s.alpha_bar)
+        href = tick.eta_ref()
+        hw1 = z[L.x(1, 6 + np.arange(3))] - href[1]
+        r0 = max(float(np.linalg.norm(tick.x0[6:9] - href[0])), s.alpha_bar)
         need_e[0] = max(0.0, float(np.max(np.abs(hw1))) - r0 / np.sqrt(3.0))
     return need_l, need_e
 
@@ -370,13 +372,14 @@ class TickNlp:
                 ineq.append(gk - z[L.off_sv + k])
         if L.n_eta_rows:
             eps2 = 1e-12
+            href = tick.eta_ref()
+            eta = [X[k][6:9] - ca.DM(href[k]) for k in range(N + 1)]
             if not poly:
-                r0 = max(float(np.linalg.norm(x0[6:9])), s.alpha_bar)
-                hw1 = X[1][6:9]
-                ineq.append(ca.dot(hw1, hw1) - (r0 + z[L.off_se]) ** 2)
+                r0 = max(float(np.linalg.norm(x0[6:9] - href[0])), s.alpha_bar)
+                ineq.append(ca.dot(eta[1], eta[1]) - (r0 + z[L.off_se]) ** 2)
             for k in range(1, L.n_eta_slack):
-                nk1 = ca.sqrt(ca.dot(X[k + 1][6:9], X[k + 1][6:9]) + eps2)
-                nk = ca.sqrt(ca.dot(X[k][6:9], X[k][6:9]) + eps2)
+                nk1 = ca.sqrt(ca.dot(eta[k + 1], eta[k + 1]) + eps2)
+                nk = ca.sqrt(ca.dot(eta[k], eta[k]) + eps2)
                 ineq.append(nk1 - z[L.off_se + k] - ca.fmax(nk, s.alpha_bar))
         if ineq:
             g_parts.append(ca.vertcat(*ineq))

@@ -80,13 +80,18 @@ def assert_close(name: str, got: np.ndarray, want: np.ndarray, tol: float) -> No
     assert err <= tol, f"{name}: relative error {err:.3e} > {tol:.1e}\ngot  {got}\nwant {want}"
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_linearisations_match_finite_differences(seed: int) -> None:
+@pytest.mark.parametrize("seed,turning", [(0, False), (1, False), (2, False), (3, True), (4, True)])
+def test_linearisations_match_finite_differences(seed: int, turning: bool) -> None:
+    """turning: an angular-momentum reference (eta = h_w - hw_ref), as on a turning walk."""
     rng = np.random.default_rng(seed)
     N, S = 5, 2
     settings = MpcSettings(horizon=N, step_slots=S, lyapunov="horizon", eta="horizon", eta_form="linearized", alpha_bar=0.05)
     qp = MpcQP(settings, AdaptiveGains(), MASS)
     tick = random_tick(rng, N, S)
+    if turning:
+        tick.hw_ref = np.zeros((N + 1, 3))
+        tick.hw_ref[:, 2] = rng.uniform(0.3, 1.0) + rng.normal(scale=0.1, size=N + 1)
+        tick.hw_ref[:, :2] = rng.normal(scale=0.1, size=(N + 1, 2))
     z = random_point(qp, tick, rng)
     prob = qp.build_full(tick, lin_at(qp, z, tick))
     A, G = prob.A.toarray(), prob.G.toarray()
@@ -176,3 +181,23 @@ def test_reduced_problem_solves_the_full_one() -> None:
     inactive = ~reduced.keep
     assert np.max(np.abs(full.x[inactive])) < 1e-6  # decoupled corners sit at zero in the full problem
     np.testing.assert_allclose(z_red[reduced.keep], full.x[reduced.keep], atol=1e-5 * max(1.0, np.abs(full.x).max()))
+
+
+def test_angular_momentum_reference_moves_the_optimum() -> None:
+    """With hw_ref, the cost pulls h_w towards it (linear term -2 w_eta hw_ref); without, towards 0."""
+    rng = np.random.default_rng(7)
+    N, S = 6, 2
+    settings = MpcSettings(horizon=N, step_slots=S, lyapunov="off", eta="off")
+    qp = MpcQP(settings, AdaptiveGains(), MASS)
+    tick = random_tick(rng, N, S)
+    z = random_point(qp, tick, rng)
+    lin = lin_at(qp, z, tick)
+    base = qp.build_full(tick, lin)
+    tick.hw_ref = np.zeros((N + 1, 3))
+    tick.hw_ref[:, 2] = 0.6
+    turn = qp.build_full(tick, lin)
+    L = qp.layout
+    cols = L.x(np.arange(1, N + 1), 8)
+    np.testing.assert_allclose(turn.q[cols] - base.q[cols], -2.0 * settings.w_eta[2] * 0.6)
+    other = np.setdiff1d(np.arange(L.n), cols)
+    np.testing.assert_array_equal(turn.q[other], base.q[other])

@@ -89,3 +89,76 @@ def test_arm_posture_weight_selects_the_arm_joints(talos) -> None:
     for name, w in zip(names, wbc.posture_weights):
         assert w == (2.0 if name.startswith("arm_") else 0.1), name
     assert int(np.sum(wbc.posture_weights == 2.0)) == 14
+
+
+def _joint(model, name: str) -> tuple[int, int]:
+    jt = model.joints[model.getJointId(name)]
+    return jt.idx_q, jt.idx_v
+
+
+def test_acceleration_bounds_stop_at_the_margin(talos) -> None:
+    """a_hi held for the look-ahead h brings the joint exactly to q_max - margin; velocity bounds hold v_max."""
+    spec, model, robot = talos
+    wbc = make(talos)
+    s = wbc.settings
+    q, v = np.asarray(robot.q_ref).copy(), np.zeros(model.nv)
+    iq, iv = _joint(model, "arm_left_2_joint")  # shoulder roll, q_min = 0
+    q[iq] = 0.05
+    v[iv] = -0.8  # moving towards its lower stop
+    idx, lo, hi = wbc.acceleration_bounds(q, v)
+    k = int(np.nonzero(idx == iv)[0][0])
+    h = s.limit_horizon_s
+    assert q[iq] + v[iv] * h + 0.5 * lo[k] * h * h == pytest.approx(model.lowerPositionLimit[iq] + s.limit_margin_rad)
+    assert lo[k] > 0.0  # it must brake
+    # velocity: a joint beyond its velocity limit is decelerated
+    v2 = np.zeros(model.nv)
+    v2[iv] = 1.5 * model.velocityLimit[iv]
+    q2 = np.asarray(robot.q_ref).copy()
+    q2[iq] = 1.0  # mid-range
+    _, lo2, hi2 = wbc.acceleration_bounds(q2, v2)
+    assert hi2[k] < 0.0
+    assert hi2[k] == pytest.approx((model.velocityLimit[iv] - v2[iv]) / s.velocity_horizon_s)
+
+
+def test_a_joint_moving_into_its_stop_is_braked(talos) -> None:
+    """With the limits, the QP's acceleration keeps the joint inside; without them the posture PD alone does not."""
+    spec, model, robot = talos
+    q, v = np.asarray(robot.q_ref).copy(), np.zeros(model.nv)
+    iq, iv = _joint(model, "arm_left_2_joint")
+    q[iq] = 0.03
+    v[iv] = -1.0
+    cmd = standing_command(robot)
+    cmd.com = np.asarray(pin.centerOfMass(model, model.createData(), q))
+    ctrl = {}
+    for on in (True, False):
+        ctrl[on] = make(talos, joint_limits=on)
+        ctrl[on].q_posture = ctrl[on].q_posture.copy()
+        ctrl[on].q_posture[iq] = -0.5  # a posture target past the stop drives the joint into it
+    with_limits = ctrl[True].compute(q, v, cmd)
+    without = ctrl[False].compute(q, v, cmd)
+    assert with_limits.status == "solved" and without.status == "solved"
+    h = WbcSettings().limit_horizon_s
+    reach = lambda a: q[iq] + v[iv] * h + 0.5 * a * h * h  # noqa: E731
+    assert reach(with_limits.v_dot[iv]) >= model.lowerPositionLimit[iq] + WbcSettings().limit_margin_rad - 1e-6
+    assert reach(without.v_dot[iv]) < model.lowerPositionLimit[iq]
+    assert with_limits.at_limit[iv - 6]
+
+
+def test_limits_that_cannot_be_met_are_dropped_not_fatal(talos) -> None:
+    """A joint far past its stop, the arm's torque limits too small to bring it back: solved without the limits."""
+    spec, model, robot = talos
+    q, v = np.asarray(robot.q_ref).copy(), np.zeros(model.nv)
+    iq, iv = _joint(model, "arm_left_2_joint")
+    q[iq] = -1.0  # 57 deg past the stop
+    v[iv] = -3.0
+    wbc = make(talos)
+    wbc.tau_max = wbc.tau_max.copy()
+    for name in model.names[2:]:
+        if name.startswith("arm_left") or name.startswith("torso"):
+            wbc.tau_max[_joint(model, name)[1] - 6] = 0.01
+    cmd = standing_command(robot)
+    cmd.com = np.asarray(pin.centerOfMass(model, model.createData(), q))
+    out = wbc.compute(q, v, cmd)
+    assert out.status == "solved"
+    assert out.limits_relaxed
+    assert np.all(np.abs(out.tau) <= wbc.tau_max * (1 + 1e-6))

@@ -64,7 +64,7 @@ FRONT_OFFSET = (0.35, 0.0, 0.0)
 QUIET = ["output.plots=false", "output.progress=false", "output.video=false"]
 PUSH_DURATION_S = 0.2
 SUMMARY_KEYS = ("fell", "com_height_err_final_m", "distance_m", "theta_rel_err", "qp_failures", "duration_s", "wall_time_s",
-                "adaptation_held_ticks", "wbc_failures")
+                "adaptation_held_ticks", "wbc_failures", "wbc_limits_relaxed")
 
 
 @dataclass
@@ -252,9 +252,16 @@ def _run_local(specs: list[dict], workers: int, on_result, deadline: float | Non
                 while queue and len(inflight) < (1 if strikes.get(queue[0]) or any(strikes.get(j) for j in inflight.values()) else workers) \
                         and (deadline is None or time.time() < deadline):  # a suspect runs alone
                     i = queue.pop(0)
-                    fut = pool.submit(run_trial, specs[i])
+                    try:
+                        fut = pool.submit(run_trial, specs[i])
+                    except BrokenProcessPool:  # a worker died between two submissions: not this trial's fault
+                        queue.insert(0, i)
+                        broken = True
+                        break
                     inflight[fut] = i
                     started[fut] = time.time()
+                if broken:
+                    break
                 if not inflight:
                     queue.clear()  # past the deadline
                     break

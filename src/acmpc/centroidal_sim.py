@@ -74,6 +74,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         payload_offset=payload_offset(sc, robot),
         shift_com=sc.controller.com_shift,
         warm_start=sc.solver.warm_start,
+        yaw_inertia=float(robot.inertia[2, 2]),
     )
     duration = sc.duration_s if sc.duration_s > 0 else plan.duration
     c0, _, _ = reference.sample(0.0)

@@ -66,7 +66,7 @@ class TickInfo:
     lyapunov_rate: float  # V_dot with the applied u_s (should be <= 0)
     lyapunov_slack: float
     eta_slack: float
-    eta_margin: float  # max(|eta0|, alpha_bar) - |eta_pred(1)| (>= 0 satisfied)
+    eta_margin: float  # max(|eta0|, alpha_bar) - |eta_pred(1)| (>= 0 satisfied), eta = h_w - hw_ref
     eta_form: str
     sqp_iterations: int
     com_ref: np.ndarray  # [m] the CoM reference this tick tracked (plan + payload shift)
@@ -109,6 +109,7 @@ class AdaptiveMpcController:
         payload_offset: np.ndarray | None = None,
         shift_com: bool = True,
         warm_start: bool = True,
+        yaw_inertia: float = 0.0,
     ):
         self.mass = float(mass)
         self.corners = corners
@@ -133,6 +134,7 @@ class AdaptiveMpcController:
         self.warm_start = warm_start  # hand the backend the shifted previous solution as its initial guess
         self.recorder = None  # optional callable(t, tick, lin, problem, x, status, solve_ms), e.g. acmpc.record.QPRecorder
         self.com_shift = np.zeros(3)  # [m] world, added to the CoM reference
+        self.yaw_inertia = float(yaw_inertia)  # [kg m^2] centroidal I_zz: the turn's angular-momentum reference
 
     # ----------------------------------------------------------- contacts
     def horizon_contacts(self, t: float) -> HorizonContacts:
@@ -208,6 +210,19 @@ class AdaptiveMpcController:
         self._corner_cache.pop((step.index, True), None)
 
     # ----------------------------------------------------------- tick
+    def angular_momentum_reference(self, times: np.ndarray) -> np.ndarray | None:
+        """hw_ref (len(times), 3) [kg m^2/s] world: (0, 0, I_zz d heading/dt), the momentum of the planned turn.
+
+        None with ``mpc.eta_reference = "zero"`` (the seed's eta = h_w) or no yaw inertia.
+        """
+        if self.settings.eta_reference != "turn" or self.yaw_inertia <= 0.0:
+            return None
+        eps = 1e-3  # [s] central difference of the planned heading (smooth: minimum-jerk swing yaws)
+        rate = (np.atleast_1d(self.reference.heading(times + eps)) - np.atleast_1d(self.reference.heading(times - eps))) / (2 * eps)
+        out = np.zeros((len(times), 3))
+        out[:, 2] = self.yaw_inertia * rate
+        return out
+
     def payload_arm(self, t: float, com: np.ndarray, payload_point: np.ndarray | None) -> np.ndarray:
         """p_theta - c at the knots [m] world: measured now, rotated with the planned heading."""
         N, dt = self.settings.horizon, self.settings.dt
@@ -260,6 +275,7 @@ class AdaptiveMpcController:
             payload_arm=arm,
             contacts=contacts,
             f_prev=self._f_applied,
+            hw_ref=self.angular_momentum_reference(times),
         )
         self._warm = None
         lin = self._shifted_linearization(t, tick)
@@ -303,14 +319,15 @@ class AdaptiveMpcController:
                     self.step_adjustments[int(idx)] = view.delta[sidx].copy()
         self._f_applied = forces.copy()
         u_s = forces.sum(axis=0) - u_t
-        hw0 = x[6:9]
+        href = tick.eta_ref()
+        eta0 = x[6:9] - href[0]
         if view is not None:
-            eta_margin = max(float(np.linalg.norm(hw0)), s.alpha_bar) - float(np.linalg.norm(view.states[1, 6:9]))
+            eta_margin = max(float(np.linalg.norm(eta0)), s.alpha_bar) - float(np.linalg.norm(view.states[1, 6:9] - href[1]))
             ls = float(view.slack_lyapunov.max()) if view.slack_lyapunov.size else 0.0
             es = float(view.slack_eta.max()) if view.slack_eta.size else 0.0
         else:
             eta_margin, ls, es = float("nan"), 0.0, 0.0
-        eta_form = "off" if s.eta == "off" else ("contraction" if np.linalg.norm(hw0) > s.alpha_bar else "alpha_bar")
+        eta_form = "off" if s.eta == "off" else ("contraction" if np.linalg.norm(eta0) > s.alpha_bar else "alpha_bar")
         info = TickInfo(
             t=t,
             status=status,

@@ -36,6 +36,7 @@ from .model import GRAVITY
 from .sparse import SparsePattern
 
 N_CORNERS = 8
+ETA_REFERENCES = ("turn", "zero")
 CORNERS_PER_FOOT = 4
 INF = np.inf
 
@@ -110,6 +111,7 @@ class MpcSettings:
     eta: str = "first"
     eta_form: str = "linearized"
     alpha_bar: float = 0.3
+    eta_reference: str = "turn"  # "turn": eta = h_w - (0, 0, I_zz heading_rate) (the commanded turn); "zero": eta = h_w
     step_lower: tuple[float, float] = (-0.05, -0.03)
     step_upper: tuple[float, float] = (0.05, 0.03)
     predict_with_theta_hat: bool = True
@@ -144,6 +146,8 @@ class MpcSettings:
         _enum(ConstraintScope, self.lyapunov, "lyapunov")
         _enum(ConstraintScope, self.eta, "eta")
         _enum(EtaForm, self.eta_form, "eta_form")
+        if self.eta_reference not in ETA_REFERENCES:
+            raise ConfigError("eta_reference", f"got {self.eta_reference!r}, allowed: {', '.join(ETA_REFERENCES)}")
         if not isinstance(self.sqp_iterations, int) or self.sqp_iterations < 1:
             raise ConfigError("sqp_iterations", f"must be an integer >= 1, got {self.sqp_iterations!r}")
         if not isinstance(self.step_slots, int) or self.step_slots < 1:
@@ -196,7 +200,9 @@ class TickInput:
 
     x0 (9,) measured state; com_ref/vel_ref/acc_ref (N+1, 3) the reference at
     the knots; theta_hat (3,) [N]; payload_arm (N, 3) [m], p_theta - c at each
-    knot; f_prev (8, 3) [N] the forces applied at the previous tick.
+    knot; f_prev (8, 3) [N] the forces applied at the previous tick;
+    hw_ref (N+1, 3) [kg m^2/s] the angular-momentum reference at the knots
+    (eta = h_w - hw_ref; None: zero, the seed's eta = h_w).
     """
 
     x0: np.ndarray
@@ -207,6 +213,13 @@ class TickInput:
     payload_arm: np.ndarray
     contacts: HorizonContacts
     f_prev: np.ndarray
+    hw_ref: np.ndarray | None = None
+
+    def eta_ref(self) -> np.ndarray:
+        """hw_ref as an (N+1, 3) array (zeros when not given)."""
+        if self.hw_ref is None:
+            return np.zeros_like(self.com_ref)
+        return np.asarray(self.hw_ref, float)
 
 
 @dataclass
@@ -391,6 +404,8 @@ class MpcQP:
         self._ix_com = L.x(np.arange(1, N + 1)[:, None], np.arange(3))  # (N, 3) columns of c(1..N)
         self._ix_f0 = L.f(0, np.arange(N_CORNERS)[:, None], np.arange(3))  # (8, 3) columns of f(0)
         self._w_z1 = np.asarray(settings.w_z1, float)
+        self._ix_hw = L.x(np.arange(1, N + 1)[:, None], 6 + np.arange(3))  # (N, 3) columns of h_w(1..N)
+        self._w_eta = np.asarray(settings.w_eta, float)
         self._q_const = np.zeros(L.n)
         self._q_const[L.off_sv : L.off_sv + L.n_lyap] = settings.w_slack_lyapunov
         self._q_const[L.off_se : L.off_se + L.n_eta_slack] = settings.w_slack_eta
@@ -657,29 +672,35 @@ class MpcQP:
                 G.set("lyap_hl", ghl)
                 G.set("lyap_u", gu)
                 h[L.off_lyap_row + 1 : L.off_lyap_row + N] = const
+        href = tick.eta_ref()
         if L.n_eta_rows:
-            r0 = max(float(np.linalg.norm(hw0)), s.alpha_bar)
+            eta0 = hw0 - href[0]
+            eta_lin = lin.h_ang - href  # (N+1, 3) eta at the linearisation point
+            r0 = max(float(np.linalg.norm(eta0)), s.alpha_bar)
             if s.eta_form_enum is EtaForm.POLYHEDRAL:
                 rows = np.vstack([np.eye(3), -np.eye(3)])
                 G.set("eta_first", rows)
-                h[L.off_eta_row : L.off_eta_row + 6] = r0 / np.sqrt(3.0)
+                h[L.off_eta_row : L.off_eta_row + 6] = r0 / np.sqrt(3.0) + rows @ href[1]
                 first_rows = 6
             else:
-                G.set("eta_first", _direction(lin.h_ang[1], hw0))
-                h[L.off_eta_row] = r0
+                d1 = _direction(eta_lin[1], eta0)
+                G.set("eta_first", d1)
+                h[L.off_eta_row] = r0 + d1 @ href[1]
                 first_rows = 1
             if L.n_eta_slack > 1:
-                nxt = np.array([_direction(lin.h_ang[k + 1], lin.h_ang[k]) for k in range(1, N)])
-                norms = np.linalg.norm(lin.h_ang[1:N], axis=1)
+                nxt = np.array([_direction(eta_lin[k + 1], eta_lin[k]) for k in range(1, N)])
+                norms = np.linalg.norm(eta_lin[1:N], axis=1)
                 outside = norms > s.alpha_bar
-                prev = np.array([_direction(lin.h_ang[k], lin.h_ang[k]) for k in range(1, N)]) * outside[:, None]
+                prev = np.array([_direction(eta_lin[k], eta_lin[k]) for k in range(1, N)]) * outside[:, None]
                 G.set("eta_next", nxt)
                 G.set("eta_prev", -prev)
-                h[L.off_eta_row + first_rows : L.off_eta_row + first_rows + N - 1] = np.where(outside, 0.0, s.alpha_bar)
+                rhs = np.where(outside, 0.0, s.alpha_bar) + np.sum(nxt * href[2 : N + 1], 1) - np.sum(prev * href[1:N], 1)
+                h[L.off_eta_row + first_rows : L.off_eta_row + first_rows + N - 1] = rhs
 
         # linear cost
         q = self._q_const.copy()
         q[self._ix_com] = -2.0 * self._w_z1 * tick.com_ref[1 : N + 1]
+        q[self._ix_hw] = -2.0 * self._w_eta * href[1 : N + 1]
         w_rate0 = self._hessian(con.active)
         q[self._ix_f0] += -2.0 * w_rate0[:, None] * tick.f_prev
 
@@ -754,7 +775,7 @@ class MpcQP:
         ``dynamics`` (9N,) and ``u_s`` (3N,): residuals of the Euler prediction
         and of the u_s definition (= 0 when satisfied); ``lyapunov`` (n_lyap,)
         and ``eta`` (N or 1,): values of the constraint functions before
-        slacks (<= 0 when satisfied; eta uses the exact norm).
+        slacks (<= 0 when satisfied; eta = h_w - hw_ref, exact norm).
         """
         s = self.settings
         L = self.layout
@@ -783,7 +804,7 @@ class MpcQP:
         u_t = m * (-(k1 + k2) * z2 + k1 * k1 * z1 - GRAVITY + tick.acc_ref[:N]) - tick.theta_hat
         us_res = view.u_s - (F.sum(1) - u_t)
         g = -np.sum(k1 * z1 * z1, 1) + np.sum(z1 * z2, 1) - np.sum(beta * k2 * z2 * z2, 1) + np.sum(beta * z2 * view.u_s, 1) / m
-        hw_norm = np.linalg.norm(X[:, 6:9], axis=1)
+        hw_norm = np.linalg.norm(X[:, 6:9] - tick.eta_ref(), axis=1)
         eta = hw_norm[1:] - np.maximum(hw_norm[:-1], s.alpha_bar)
         return {
             "dynamics": res.ravel(),

@@ -13,11 +13,23 @@ eliminated, ``tau = M_a v_dot + h_a - J_a' f`` (actuated rows), so::
          J_foot v_dot + Jdot_foot v = -Kd v_foot   (each stance sole: no slip)
          friction pyramids, f_z >= f_min per corner
          tau_min <= M_a v_dot + h_a - J_a' f <= tau_max
+         a_lo(q, v) <= v_dot_j <= a_hi(q, v)      (each joint: position and velocity limits)
+
+Joint limits.  PyBullet enforces the URDF position limits with constraint
+forces this model does not know, so the QP keeps every joint inside them:
+with look-ahead ``h`` (``limit_horizon_s``) and margin ``limit_margin_rad``,
+``q + v h + a h^2 / 2 <= q_max - margin`` (and the mirror image below), i.e.
+``a <= 2 (q_max - margin - q - v h) / h^2``; velocity limits as
+``|v + a h_v| <= v_max`` (``velocity_horizon_s``).  A joint already past its
+margin is driven back.  If the limits make the QP infeasible (they can
+conflict with the torque limits and the contacts), it is solved again
+without them and the tick is counted (`WbcOutput.limits_relaxed`).
 
 Tasks: CoM (PD to the reference), swing soles (PD on position and
-orientation), torso orientation (upright, planned heading), posture (PD to
-the reference configuration).  All vectors world frame (Pinocchio
-LOCAL_WORLD_ALIGNED); corner offsets in the sole frame.
+orientation), torso and pelvis orientation (upright, planned heading; the
+torso leans back against the payload moment), posture (PD to the reference
+configuration).  All vectors world frame (Pinocchio LOCAL_WORLD_ALIGNED);
+corner offsets in the sole frame.
 """
 
 from __future__ import annotations
@@ -35,6 +47,7 @@ try:  # the dense inverse-dynamics QP is small: quadprog's Goldfarb-Idnani is th
 except ImportError:  # pragma: no cover - then the backend layer's solver is used
     _quadprog = None
 
+from .exceptions import ConfigError
 from .qp import QPBackend, QPSettings, QPStatus, make_backend
 
 
@@ -46,6 +59,7 @@ class WbcSettings:
     w_com: float = 10.0
     w_swing: float = 1.0e3
     w_torso: float = 10.0
+    w_pelvis: float = 10.0  # pelvis (base link) orientation: planned heading, upright (0: no task)
     w_posture: float = 1.0e-1
     w_posture_arms: float = 1.0e-1  # the posture weight of the arm joints (names starting with "arm_")
     w_reg: float = 1.0e-5
@@ -64,7 +78,24 @@ class WbcSettings:
     torque_rows_above: float = 0.5  # torque-limit rows enter the QP for joints above this fraction of their limit (all if violated)
     torso_lean_per_Nm: float = 0.0025  # [rad/(N m)] backward torso lean per N m of estimated payload pitch moment
     torso_lean_max: float = 0.3  # [rad]
+    joint_limits: bool = True  # position and velocity limits of every joint as acceleration bounds
+    limit_horizon_s: float = 0.1  # [s] look-ahead of the position-limit bounds
+    limit_margin_rad: float = 0.0175  # [rad] (1 deg) kept from each position limit
+    velocity_horizon_s: float = 0.02  # [s] look-ahead of the velocity-limit bounds
+    limit_rows_below: float = 50.0  # [rad/s^2] a joint's bound rows enter the QP when a bound is within this of 0 (all if violated)
     solver: str = "quadprog"
+
+    def __post_init__(self) -> None:
+        for name in ("limit_horizon_s", "velocity_horizon_s", "limit_rows_below"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
+                raise ConfigError(f"wbc.{name}", f"must be a number > 0, got {v!r}")
+        if not isinstance(self.limit_margin_rad, (int, float)) or self.limit_margin_rad < 0:
+            raise ConfigError("wbc.limit_margin_rad", f"must be a number >= 0 [rad], got {self.limit_margin_rad!r}")
+        for name in ("w_force", "w_com", "w_swing", "w_torso", "w_pelvis", "w_posture", "w_posture_arms", "w_reg"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
+                raise ConfigError(f"wbc.{name}", f"must be a number >= 0, got {v!r}")
 
 
 @dataclass
@@ -102,6 +133,8 @@ class WbcOutput:
     v_dot: np.ndarray
     status: str
     solve_ms: float
+    limits_relaxed: bool = False  # the joint-limit bounds made the QP infeasible and were dropped this tick
+    at_limit: np.ndarray | None = None  # (nv - 6,) bool: joints whose position-limit bound is active (within 1e-6)
 
 
 def _rot_z(yaw: float) -> np.ndarray:
@@ -148,6 +181,27 @@ class WholeBodyController:
         self.mu_bar = settings.mu / np.sqrt(2.0)
         self._a0 = np.zeros(self.nv)
         self.last_tau = np.zeros(self.nv - 6)
+        self.base_id = model.getFrameId(model.frames[2].name) if model.nframes > 2 else 0
+        for fr in range(model.nframes):  # the frame of the free flyer's body (the pelvis)
+            if model.frames[fr].parentJoint == 1 and model.frames[fr].type == pin.FrameType.BODY:
+                self.base_id = fr
+                break
+        # joint limits of the 1-dof joints (q index, v index, bounds); unbounded entries are +-inf
+        iq, iv = [], []
+        for j in range(2, model.njoints):
+            jt = model.joints[j]
+            if jt.nq == 1 and jt.nv == 1:
+                iq.append(jt.idx_q)
+                iv.append(jt.idx_v)
+        self._lim_q = np.array(iq, int)
+        self._lim_v = np.array(iv, int)
+        lo = np.asarray(model.lowerPositionLimit, float)[self._lim_q]
+        hi = np.asarray(model.upperPositionLimit, float)[self._lim_q]
+        bounded = np.isfinite(lo) & np.isfinite(hi) & (hi > lo) & (np.abs(hi) < 1e10) & (np.abs(lo) < 1e10)
+        self.q_min = np.where(bounded, lo, -np.inf)
+        self.q_max = np.where(bounded, hi, np.inf)
+        vmax = np.asarray(model.velocityLimit, float)[self._lim_v]
+        self.v_max = np.where(vmax > 0, vmax, np.inf)
 
     def _kinematics(self, q: np.ndarray, v: np.ndarray) -> None:
         m, d = self.model, self.data
@@ -162,6 +216,29 @@ class WholeBodyController:
         J = pin.getFrameJacobian(m, d, fid, pin.LOCAL_WORLD_ALIGNED)
         acc = pin.getFrameClassicalAcceleration(m, d, fid, pin.LOCAL_WORLD_ALIGNED)
         return J, np.concatenate([acc.linear, acc.angular]), J @ v, d.oMf[fid]
+
+    def acceleration_bounds(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(v indices, a_lo, a_hi) [rad/s^2]: joint accelerations that keep position and velocity limits.
+
+        Position: q + v h + a h^2/2 stays inside [q_min + margin, q_max - margin]
+        over the look-ahead h; velocity: |v + a h_v| <= v_max.  Where the two
+        disagree (a joint moving fast towards a stop), the position bound wins.
+        """
+        s = self.settings
+        h, hv, mg = s.limit_horizon_s, s.velocity_horizon_s, s.limit_margin_rad
+        qj = q[self._lim_q]
+        vj = v[self._lim_v]
+        with np.errstate(invalid="ignore"):
+            a_hi_p = 2.0 * (self.q_max - mg - qj - vj * h) / h**2
+            a_lo_p = 2.0 * (self.q_min + mg - qj - vj * h) / h**2
+        a_hi_v = (self.v_max - vj) / hv
+        a_lo_v = (-self.v_max - vj) / hv
+        a_hi = np.minimum(a_hi_p, a_hi_v)
+        a_lo = np.maximum(a_lo_p, a_lo_v)
+        clash = a_lo > a_hi
+        a_hi = np.where(clash, a_hi_p, a_hi)
+        a_lo = np.where(clash, np.minimum(a_lo_p, a_hi_p), a_lo)
+        return self._lim_v, a_lo, a_hi
 
     def compute(self, q: np.ndarray, v: np.ndarray, cmd: WbcCommand) -> WbcOutput:
         """Joint torques for the command at state (q, v) (Pinocchio convention)."""
@@ -225,6 +302,11 @@ class WholeBodyController:
         R_des = _rot_z(cmd.heading) @ _rot_y(-lean)
         e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
         task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_torso)
+        if s.w_pelvis > 0:  # pelvis: upright, planned heading (without it the pelvis yaws off the feet in turns)
+            J, drift, vel, oMf = self._frame(self.base_id, v)
+            R_des = _rot_z(cmd.heading)
+            e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
+            task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_pelvis)
         # posture (joints only)
         dq = pin.difference(self.model, q, self.q_posture)[6:]
         wp = self.posture_weights
@@ -266,17 +348,46 @@ class WholeBodyController:
                 r0 = 20 * slot + 5 * c
                 c0 = nv + 12 * slot + 3 * c
                 G_pyr[r0 : r0 + 5, c0 : c0 + 3] = D
+        # joint-limit bounds on v_dot (position and velocity limits)
+        if s.joint_limits:
+            lim_v, a_lo, a_hi = self.acceleration_bounds(q, v)
+            fin_hi, fin_lo = np.isfinite(a_hi), np.isfinite(a_lo)
+        else:
+            lim_v, a_lo, a_hi = self._lim_v[:0], np.zeros(0), np.zeros(0)
+            fin_hi = fin_lo = np.zeros(0, bool)
+        E_hi = np.zeros((int(fin_hi.sum()), n))
+        E_hi[np.arange(E_hi.shape[0]), lim_v[fin_hi]] = 1.0
+        E_lo = np.zeros((int(fin_lo.sum()), n))
+        E_lo[np.arange(E_lo.shape[0]), lim_v[fin_lo]] = -1.0
+        near_hi = a_hi[fin_hi] <= s.limit_rows_below
+        near_lo = a_lo[fin_lo] >= -s.limit_rows_below
         # torque limits: first only the joints near their limit at the last tick (the others are
-        # far from it); if the solution breaks any limit, solve again with every joint's rows
+        # far from it), and the joint-limit rows of the joints near a bound; if the solution breaks
+        # any limit, solve again with every row.  If the joint limits make it infeasible, drop them.
         near = np.abs(self.last_tau) >= s.torque_rows_above * self.tau_max
-        for rows in (near, np.ones(nv - 6, bool)):
-            G = np.vstack([G_pyr, T[rows], -T[rows]])
-            hvec = np.concatenate([h_pyr, (self.tau_max - ha)[rows], (self.tau_max + ha)[rows]])
+        every = np.ones(nv - 6, bool)
+        relaxed = False
+        attempts = [(near, near_hi, near_lo), (every, np.ones_like(near_hi), np.ones_like(near_lo)), None]
+        for att in attempts:
+            if att is None:  # the limits were infeasible with the rest: without them
+                relaxed = True
+                rows, rh, rl = every, np.zeros_like(near_hi), np.zeros_like(near_lo)
+            else:
+                rows, rh, rl = att
+            G = np.vstack([G_pyr, T[rows], -T[rows], E_hi[rh], E_lo[rl]])
+            hvec = np.concatenate([h_pyr, (self.tau_max - ha)[rows], (self.tau_max + ha)[rows], a_hi[fin_hi][rh], -a_lo[fin_lo][rl]])
             x, status, solve_ms = self._solve(H, g, G, hvec, A, b)
-            if x is None or rows.all():
+            if x is None:
+                if att is None or not E_hi.shape[0] + E_lo.shape[0]:
+                    break
+                continue  # try without the limit rows
+            if att is None:
                 break
             tau_try = T @ x + ha
-            if np.all(np.abs(tau_try) <= self.tau_max * (1.0 + 1e-9)):
+            acc = x[lim_v]
+            ok = np.all(np.abs(tau_try) <= self.tau_max * (1.0 + 1e-9))
+            ok &= bool(np.all(acc[fin_hi] <= a_hi[fin_hi] + 1e-6) and np.all(acc[fin_lo] >= a_lo[fin_lo] - 1e-6))
+            if ok or rows.all():
                 break
         forces = np.zeros((8, 3))
         if x is not None:
@@ -289,7 +400,13 @@ class WholeBodyController:
         else:
             v_dot = np.zeros(nv)
             tau = self.last_tau  # hold the last torques: never take the loop down
-        return WbcOutput(tau=tau, forces=forces, v_dot=v_dot, status=status, solve_ms=solve_ms)
+        at_limit = np.zeros(nv - 6, bool)
+        if s.joint_limits and x is not None and not relaxed:
+            acc = v_dot[lim_v]
+            tight = (np.isfinite(a_hi) & (acc >= a_hi - 1e-6)) | (np.isfinite(a_lo) & (acc <= a_lo + 1e-6))
+            at_limit[lim_v[tight] - 6] = True
+        return WbcOutput(tau=tau, forces=forces, v_dot=v_dot, status=status, solve_ms=solve_ms,
+                         limits_relaxed=relaxed and x is not None, at_limit=at_limit)
 
     def _solve(self, H, g, G, h, A, b) -> tuple[np.ndarray | None, str, float]:
         """The dense QP: quadprog called directly (the small dense case it is fastest at), else the backend layer."""
