@@ -159,6 +159,18 @@ class PlacoWalker:
         self.robot.state.q = qp
         self.robot.state.qd = vp
 
+    def stepping_interval(self) -> tuple[float, float]:
+        """(first lift-off, last touchdown) [s] on the simulation clock: placo's walk adds long double supports at both ends."""
+        ts = np.arange(0.0, self.traj.t_end, 0.005)
+        single = np.array([not self.traj.support_is_both(float(t)) for t in ts])
+        if not single.any():
+            return self.t0, self.t0
+        return self.t0 + float(ts[single][0]), self.t0 + float(ts[single][-1])
+
+    def push_start_s(self) -> float:
+        """When the scenario's push starts on placo's clock (same gait phase as the MPC's with ``push.walk_phase``)."""
+        return self.sc.push.start_time(self.stepping_interval())
+
     def traj_time(self, t: float) -> float:
         return min(max(t - self.t0, 0.0), self.traj.t_end)
 
@@ -195,26 +207,16 @@ class PlacoWalker:
 
 def run_placo(sc, out_dir: Path | None = None) -> dict[str, Any]:
     """Run the placo baseline on scenario ``sc`` (PyBullet); the summary keys of the MPC runs."""
-    from acmpc.model import GRAVITY
     from acmpc.robot import load_robot, robot_preset
 
     from sims.pybullet_env import HumanoidEnv
+    from sims.pybullet_loop import add_disturbances
 
     params = load_robot(robot_preset(sc.robot.name))
     env = HumanoidEnv(params.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=params)
-    pl = sc.payload
-    if pl.mass > 0 or np.any(np.asarray(pl.force) != 0):
-        if pl.kind == "box":
-            env.add_box_payload(pl.mass, size=pl.box_size)
-        else:
-            weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
-            env.add_external_force(
-                weight, pl.link, com_offset_world=np.asarray(pl.offset, float), offset_in_heading=True, t_start=pl.start_s, ramp_s=pl.ramp_s
-            )
-    if sc.push.duration_s > 0:
-        env.push(sc.push.force, sc.push.link, t_start=sc.push.start_s, duration=sc.push.duration_s)
     wall0 = time.perf_counter()
     walker = PlacoWalker(sc, env, params)
+    add_disturbances(env, sc, push_start_s=walker.push_start_s())
     duration = sc.duration_s if sc.duration_s > 0 else walker.t0 + walker.traj.t_end + sc.walk.final_stand_s
     n = int(round(duration / env.dt))
     c0 = env.com().copy()

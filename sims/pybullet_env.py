@@ -125,11 +125,11 @@ class _ExternalForce:
     force: np.ndarray  # world [N]
     link: int  # PyBullet link index (-1 base)
     local_point: np.ndarray | None  # in the link's inertial frame, or None
-    com_offset: np.ndarray | None  # offset from the robot CoM (world axes, or the link's heading axes), or None
+    com_offset: np.ndarray | None  # offset from the robot CoM (world axes, or the robot's heading axes), or None
     t_start: float
     t_end: float
     ramp_s: float = 0.0  # [s] the force grows linearly from 0 over this time after t_start (a load picked up)
-    offset_in_heading: bool = False  # com_offset turns with the link's yaw (a load carried ahead of the robot)
+    offset_in_heading: bool = False  # com_offset turns with the root link's yaw (a load carried ahead of the robot)
 
     def scale(self, t: float) -> float:
         """Fraction of the force applied at time t [s]."""
@@ -495,6 +495,7 @@ class HumanoidEnv:
         point_world: Sequence[float] | None = None,
         com_offset_world: Sequence[float] | None = None,
         offset_in_heading: bool = False,
+        link_point: Sequence[float] | None = None,
         t_start: float = 0.0,
         duration: float = np.inf,
         ramp_s: float = 0.0,
@@ -505,17 +506,20 @@ class HumanoidEnv:
         link and moving with it), or ``com_offset_world`` (the robot's current
         CoM plus this world offset, recomputed every step: e.g. (0.35, 0, 0)
         for a load 0.35 m ahead of the CoM; with ``offset_in_heading`` the offset is
-        rotated by the link's current yaw, so the load stays ahead of a turning
-        robot), or neither (the link's CoM).
+        rotated by the robot's heading, the yaw of the root link's URDF frame, so
+        the load stays ahead of a turning robot), or ``link_point`` (a point
+        fixed in ``link``'s URDF frame, given in that frame), or none (the link's CoM).
         Returns a handle for `remove_external_force`.
         """
-        if point_world is not None and com_offset_world is not None:
-            raise ValueError("give point_world or com_offset_world, not both")
+        if sum(x is not None for x in (point_world, com_offset_world, link_point)) > 1:
+            raise ValueError("give at most one of point_world, com_offset_world, link_point")
         li = self.link_index(link)
         local = None
         if point_world is not None:
             pos, R = self._link_inertial_pose(li)
             local = R.T @ (np.asarray(point_world, dtype=float) - pos)
+        elif link_point is not None:
+            local = self._urdf_to_inertial(li, np.asarray(link_point, dtype=float).reshape(3))
         ef = _ExternalForce(
             force=np.array(force_world, dtype=float).reshape(3),
             link=li,
@@ -558,12 +562,25 @@ class HumanoidEnv:
             pos, orn = ls[0], ls[1]
         return np.array(pos, dtype=float), quat_to_matrix(orn)
 
+    def _urdf_to_inertial(self, li: int, point: np.ndarray) -> np.ndarray:
+        """A point given in link ``li``'s URDF frame, expressed in its inertial frame [m]."""
+        if li == -1:  # the base: PyBullet reports the inertial frame; its pose in the URDF frame is fixed
+            return quat_to_matrix(self.base_inertial_orn).T @ (point - self.base_inertial_pos)
+        ls = p.getLinkState(self.robot, li, computeForwardKinematics=1, physicsClientId=self.client)
+        R_in, R_fr = quat_to_matrix(ls[1]), quat_to_matrix(ls[5])
+        return R_in.T @ (np.asarray(ls[4]) + R_fr @ point - np.asarray(ls[0]))
+
+    def heading(self) -> float:
+        """The robot's heading [rad]: yaw of the root link's URDF frame (Pinocchio's base)."""
+        _, orn = p.getBasePositionAndOrientation(self.robot, physicsClientId=self.client)
+        R = quat_to_matrix(orn) @ quat_to_matrix(self.base_inertial_orn).T
+        return math.atan2(R[1, 0], R[0, 0])
+
     def _force_point(self, ef: _ExternalForce, com: np.ndarray | None) -> np.ndarray:
         if ef.com_offset is not None:
             offset = ef.com_offset
             if ef.offset_in_heading:
-                _, R = self._link_inertial_pose(ef.link)
-                offset = rot_z(math.atan2(R[1, 0], R[0, 0])) @ offset
+                offset = rot_z(self.heading()) @ offset
             return (self.com() if com is None else com) + offset
         pos, R = self._link_inertial_pose(ef.link)
         return pos if ef.local_point is None else pos + R @ ef.local_point

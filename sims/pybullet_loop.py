@@ -25,6 +25,7 @@ import pinocchio as pin
 from acmpc.centroidal_sim import Setup, build_setup, run_meta, true_disturbance
 from acmpc.config import Scenario
 from acmpc.controller import rot_z
+from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY
 from acmpc.robot import centroidal_state
 from acmpc.runlog import RunLog, friction_violation
@@ -84,33 +85,51 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         np.asarray(robot.q_ref, float),
         sc.wbc,
     )
+    if sc.payload.kind == "point" and not model.existFrame(sc.payload.link):
+        env.close()
+        raise ConfigError("payload.link", f"no link {sc.payload.link!r} in the {robot.name} model")
+    add_disturbances(env, sc, push_start_s=setup.push_start_s)
+    # the plan starts where the robot stands
+    return PybulletRun(setup=setup, env=env, wbc=wbc)
+
+
+def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> None:
+    """The scenario's payload and push in the PyBullet world (unknown to every controller).
+
+    A box is held by the hands; a point load acts at ``payload.offset`` from the CoM in the
+    heading frame (``offset_frame = "heading"``) or at a point fixed in ``payload.link``'s URDF
+    frame (``"link"``).  ``push_start_s`` [s]: when the push starts on this controller's clock.
+    """
     pl = sc.payload
     if pl.mass > 0 or np.any(np.asarray(pl.force) != 0):
         if pl.kind == "box":
             env.add_box_payload(pl.mass, size=pl.box_size)
             if np.any(np.asarray(pl.force) != 0):
-                env.add_external_force(pl.force, robot.spec.hand_frames[0], t_start=pl.start_s)
+                env.add_external_force(pl.force, env.spec.hand_frames[0], t_start=pl.start_s)
         else:
             weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
-            offset = np.asarray(pl.offset, float)  # heading frame; the robot starts facing +x
-            env.add_external_force(weight, pl.link, com_offset_world=offset, offset_in_heading=True, t_start=pl.start_s, ramp_s=pl.ramp_s)
+            offset = np.asarray(pl.offset, float)
+            if pl.offset_frame == "link":
+                env.add_external_force(weight, pl.link, link_point=offset, t_start=pl.start_s, ramp_s=pl.ramp_s)
+            else:
+                env.add_external_force(weight, pl.link, com_offset_world=offset, offset_in_heading=True, t_start=pl.start_s, ramp_s=pl.ramp_s)
     if sc.push.duration_s > 0:
-        env.push(sc.push.force, sc.push.link, t_start=sc.push.start_s, duration=sc.push.duration_s)
-    # the plan starts where the robot stands
-    return PybulletRun(setup=setup, env=env, wbc=wbc)
+        env.push(sc.push.force, sc.push.link, t_start=push_start_s, duration=sc.push.duration_s)
 
 
-def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray, heading: float) -> np.ndarray:
-    """p_theta [m] world, known from kinematics: the hands' midpoint for a box, else CoM + offset
-    turned by the carrying link's measured yaw (the planned heading if the link is unknown)."""
+def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray) -> np.ndarray:
+    """p_theta [m] world, known from kinematics (the same definition as the plant's): the hands'
+    midpoint for a box; CoM + offset turned by the measured heading (root link yaw); or the
+    point fixed in the carrying link's URDF frame (``payload.offset_frame = "link"``)."""
     d = run.wbc.data
     m = run.wbc.model
-    if sc.payload.kind == "box":
+    pl = sc.payload
+    if pl.kind == "box":
         pts = [d.oMf[m.getFrameId(f)].translation for f in run.setup.robot.spec.hand_frames]
         return np.mean(pts, axis=0)
-    if m.existFrame(sc.payload.link):
-        heading = _yaw(d.oMf[m.getFrameId(sc.payload.link)].rotation)
-    return com + rot_z(heading) @ np.asarray(sc.payload.offset, float)
+    if pl.offset_frame == "link":
+        return d.oMf[m.getFrameId(pl.link)].act(np.asarray(pl.offset, float))
+    return com + rot_z(_yaw(d.oMf[run.wbc.base_id].rotation)) @ np.asarray(pl.offset, float)
 
 
 def _external_estimate(run: PybulletRun, sc: Scenario, theta_hat: np.ndarray, p_theta: np.ndarray):
@@ -274,7 +293,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     wbc_fail = 0
     limits_relaxed = 0
     at_limit_ticks = np.zeros(model.nv - 6, int)  # MPC ticks with a joint's measured position within 0.5 deg of a URDF limit
-    saturated = False  # since the last MPC tick: a whole-body failure or a torque at its limit
+    saturated = False  # since the last MPC tick: a whole-body failure (or a torque at its limit, if asked)
+    deficit_sum, deficit_n = np.zeros(3), 0  # whole-body net contact force - MPC's [N] (world), summed since the last MPC tick
     held_axes = np.array([a in sc.pybullet.hold_adaptation_axes for a in "xyz"])
     held_ticks = 0
     wbc_ms: list[float] = []
@@ -293,22 +313,25 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             pin.framesForwardKinematics(model, data, q)
             if i % mpc_every == 0:
                 heading = float(ctrl.reference.heading(t))  # planned yaw, refreshed at the MPC rate
-            p_theta = _payload_point(run, sc, x[0:3], heading)
+            p_theta = _payload_point(run, sc, x[0:3])
             # contact switching: the plan, with early and late touchdowns from the measured contacts
             plan_stance = [st is not None for st in ctrl.plan.stance(t + 1e-9)]
             foot_f = env.foot_forces()
             for foot, side in enumerate(("left", "right")):
                 _switch_contact(run, foot, t, plan_stance[foot], foot_f[side][2] > TOUCHDOWN_FORCE_N, dt)
             if i % mpc_every == 0:
-                out = ctrl.step(t, x, payload_point=p_theta, adapt=~held_axes if saturated else True)
+                deficit = deficit_sum / deficit_n if deficit_n else np.zeros(3)
+                out = ctrl.step(t, x, payload_point=p_theta, adapt=~held_axes if saturated else True,
+                                force_deficit=deficit if sc.pybullet.adaptation_deficit else None)
                 held_ticks += int(saturated and ctrl.estimator.enabled)
                 saturated = False
+                deficit_sum, deficit_n = np.zeros(3), 0
                 forces = out.forces
                 theta_hat = out.info.theta_hat
                 com_ref, _, _ = ctrl.reference.sample(t)
                 yaw = ctrl.horizon_contacts(t).yaw[0]
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
-                log.record_tick(out, x, com_ref, true_disturbance(sc, t) + sc.push.force_at(t), viol)
+                log.record_tick(out, x, com_ref, true_disturbance(sc, t) + sc.push.force_at(t, setup.push_start_s), viol)
                 log.record(
                     foot_force_left=foot_f["left"],
                     foot_force_right=foot_f["right"],
@@ -319,6 +342,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                     torque_ratio_argmax=float(np.argmax(tau_ratio)),
                     wbc_force_left=wbc_forces[0:4].sum(0),
                     wbc_force_right=wbc_forces[4:8].sum(0),
+                    wbc_force_deficit=deficit,
                 )
                 if t >= SETTLE_S and all(run.feet[f].in_stance for f in (0, 1)) and all(plan_stance):
                     meas = foot_f["left"] + foot_f["right"]
@@ -359,6 +383,9 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             tau_ratio = np.abs(tau) / wbc.tau_max
             if res.status != "solved" or np.max(tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
                 saturated = True
+            if res.status == "solved":
+                deficit_sum += res.forces.sum(0) - f_cmd.sum(0)
+                deficit_n += 1
             wbc_forces = res.forces
             env.set_torques(tau)
             env.step()

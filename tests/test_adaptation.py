@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acmpc.adaptation import AdaptiveGains, ThetaEstimator, default_beta, lyapunov_rate, tracking_errors, tracking_force
+from acmpc.adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, default_beta, lyapunov_rate, tracking_errors, tracking_force
 from acmpc.exceptions import ConfigError
 from acmpc.model import ContactForces, centroidal_rate
 
@@ -80,3 +80,45 @@ def test_estimator_converges_and_stays_in_its_box() -> None:
     off = ThetaEstimator.from_gains(AdaptiveGains(enabled=False), MASS)
     off.update(np.ones(3), 1.0)
     np.testing.assert_array_equal(off.theta_hat, np.zeros(3))
+
+
+def test_deficit_filter_is_the_exact_response_of_z2() -> None:
+    """z2_dF_dot = -k2 z2_dF + dF/m: the step update equals a fine RK4 integration for dF held."""
+    k2 = np.array([4.0, 2.0, 6.0])
+    f = DeficitFilter(k2, MASS, np.array([0.01, -0.02, 0.0]))
+    dF = np.array([50.0, -20.0, 80.0])
+    z = f.state.copy()
+    h = 1e-4
+    for _ in range(200):  # 0.02 s
+        rate = lambda y: -k2 * y + dF / MASS  # noqa: E731
+        a1 = rate(z)
+        a2 = rate(z + 0.5 * h * a1)
+        a3 = rate(z + 0.5 * h * a2)
+        a4 = rate(z + h * a3)
+        z = z + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+    np.testing.assert_allclose(f.update(dF, 0.02), z, rtol=1e-10, atol=1e-14)
+
+
+def test_a_force_deficit_does_not_wind_the_estimate_up() -> None:
+    """No payload (theta = 0), the realised force falls short of the commanded one for 0.5 s (saturation):
+    the plain law integrates the resulting z2 into theta_hat; on z2 - z2_dF it stays at zero."""
+    gains = AdaptiveGains()
+    k2 = gains.k2_vec
+    dt = 0.02
+    plain = ThetaEstimator.from_gains(gains, MASS)
+    comp = ThetaEstimator.from_gains(gains, MASS)
+    filt = DeficitFilter(k2, MASS)
+    z2_plain = np.zeros(3)
+    z2_comp = np.zeros(3)
+    worst_plain = 0.0
+    for i in range(150):
+        dF = np.array([-60.0, 30.0, 0.0]) if 10 <= i < 35 else np.zeros(3)
+        # z2_dot = -k2 z2 + (theta - theta_hat + dF)/m, exact step for the held inputs
+        a = np.exp(-k2 * dt)
+        z2_plain = a * z2_plain + (1 - a) / k2 * (-plain.theta_hat + dF) / MASS
+        z2_comp = a * z2_comp + (1 - a) / k2 * (-comp.theta_hat + dF) / MASS
+        plain.update(z2_plain, dt)
+        comp.update(z2_comp - filt.update(dF, dt), dt)
+        worst_plain = max(worst_plain, float(np.abs(plain.theta_hat).max()))
+    assert worst_plain > 20.0  # the plain law took the deficit for a disturbance
+    np.testing.assert_allclose(comp.theta_hat, 0.0, atol=1e-9)

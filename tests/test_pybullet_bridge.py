@@ -357,8 +357,8 @@ def test_front_load_point_turns_with_the_robot(env):
     ahead = env.add_external_force([0.0, 0.0, -50.0], "base_link", com_offset_world=[0.35, 0.0, 0.0], offset_in_heading=True)
     fixed = env.add_external_force([0.0, 0.0, -50.0], "base_link", com_offset_world=[0.35, 0.0, 0.0])
     com = env.com()
-    # the yaw is the base's inertial frame's, a few mrad off the link frame on Talos: 1 mm at 0.35 m
-    assert np.allclose(env.external_force_point(ahead) - com, [0.0, 0.35, 0.0], atol=2e-3)
+    # the heading is the yaw of the root link's URDF frame (not of its inertial frame, 2 deg off on Talos)
+    assert np.allclose(env.external_force_point(ahead) - com, [0.0, 0.35, 0.0], atol=1e-9)
     assert np.allclose(env.external_force_point(fixed) - com, [0.35, 0.0, 0.0], atol=1e-12)
     env.remove_external_force(ahead)
     env.remove_external_force(fixed)

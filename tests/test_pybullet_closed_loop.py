@@ -39,33 +39,78 @@ def test_stand_then_two_steps_with_a_box(box_two_steps) -> None:
     assert s["com_height_err_final_m"] <= 0.005
 
 
-def test_held_adaptation_is_logged_and_counted(box_two_steps) -> None:
-    s, out = box_two_steps
+def test_held_adaptation_is_logged_and_counted(tmp_path: Path) -> None:
+    """With the optional torque rule on at a low ratio, theta_hat is held on many ticks: each is logged and keeps it."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "walk_payload.toml", [
+        "duration_s=1.0", "pybullet.hold_adaptation_torque_ratio=0.3", "output.plots=false"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    out = tmp_path
     log = np.load(out / "log.npz")
+    assert 5 <= s["adaptation_held_ticks"] < len(log["t"])
     assert s["adaptation_held_ticks"] == int(np.sum(log["adapted"] == 0.0))
     # held ticks keep theta_hat exactly
     held = np.flatnonzero(log["adapted"][1:] == 0.0) + 1
     assert np.array_equal(log["theta_hat"][held], log["theta_hat"][held - 1])
 
 
-@pytest.mark.slow
-def test_push_in_single_support_with_front_load_setup() -> None:
-    """Campaign seed 1 trial 8 (front-load set-up, 0 kg, a 70 N push at 5.2 s in single support):
-    the adaptive MPC fell when theta_hat kept integrating while the arms' torques were at their
-    limits (wind-up); with the adaptation held on saturated ticks it walks on."""
+def _campaign_trial(kind: str, fraction: float, trial: int, seed: int = 1, extra: tuple[str, ...] = ()):
+    """The scenario of one PyBullet campaign trial (walk.n_steps = 6, as in sims/CAMPAIGN.md)."""
     from acmpc.campaign import CampaignSpec, trial_overrides, trial_specs
 
     spec = next(
-        s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=9, sim="pybullet", seed=1,
-                                            kinds=("front",), fractions=(0.0,), controllers=("adaptive",), overrides=("walk.n_steps=6",),
+        s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=trial + 1, sim="pybullet", seed=seed,
+                                            kinds=(kind,), fractions=(fraction,), controllers=("adaptive",), overrides=("walk.n_steps=6",),
                                             body_mass_kg=90.27))
-        if s["trial"] == 8
+        if s["trial"] == trial
     )
-    sc = load_scenario(spec["config"], trial_overrides(spec))
+    return load_scenario(spec["config"], [*trial_overrides(spec), *extra])
+
+
+@pytest.mark.slow
+def test_push_in_single_support_with_front_load_setup(tmp_path: Path) -> None:
+    """Campaign seed 1 trial 8 (front-load set-up, 0 kg, a 70 N push at 5.2 s in single support).
+    Without anti wind-up theta_hat integrates the tracking error the arms' saturated torques cause
+    (the whole-body QP's forces leave the MPC's by up to 100 N) and winds up to (-61, 108, -100) N:
+    the robot falls.  With the deficit filter (the estimator adapts on z2 minus the response to the
+    whole-body QP's force deficit) it walks on and theta_hat stays near zero (no payload)."""
+    sc = _campaign_trial("front", 0.0, 8)
     assert abs(np.linalg.norm(sc.push.force) - 69.7) < 0.1
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"], s
+    assert np.linalg.norm(s["theta_hat_final"]) < 10.0, s["theta_hat_final"]
+    log = np.load(tmp_path / "log.npz")
+    assert np.abs(log["z2_deficit"]).max() > 0.05  # the filter did act
+    bare = run_pybullet(build_pybullet(_campaign_trial("front", 0.0, 8, extra=("pybullet.adaptation_deficit=false",))), None, video=False)
+    assert bare["fell"], "without the deficit filter this trial winds up and falls"
+
+
+@pytest.mark.slow
+def test_heavy_front_load_on_a_turning_walk() -> None:
+    """Campaign seed 1 trial 0, front load 22.57 kg, turning at 0.18 rad/s with a 37 N push: it fell
+    (arms and pelvis driven into their joint stops, the MPC pulling the yaw momentum of the turn to
+    zero).  With position limits in the whole-body QP and the turn's angular-momentum reference it
+    walks on and ends within 5 mm of the height reference."""
+    sc = _campaign_trial("front", 0.25, 0)
+    assert abs(sc.walk.yaw_rate - 0.18) < 0.01
     s = run_pybullet(build_pybullet(sc), None, video=False)
     assert not s["fell"], s
-    assert s["adaptation_held_ticks"] > 0
+    assert s["com_height_err_final_m"] <= 0.005, s["com_height_err_final_m"]
+    assert s["wbc_failures"] == 0
+
+
+@pytest.mark.slow
+def test_one_hand_load_is_estimated() -> None:
+    """8 kg at the right wrist (a point fixed in arm_right_7_link): the shoulder reaches its torque limit
+    under the load itself, which must not stop the estimate (the hold looks at whether the commanded
+    contact forces were realised, not at joint torques)."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "walk.toml", [
+        'payload.kind="point"', "payload.mass=8", 'payload.link="arm_right_7_link"', 'payload.offset_frame="link"',
+        "payload.offset=[0, 0, 0]", "walk.n_steps=6", "output.plots=false",
+    ])
+    s = run_pybullet(build_pybullet(sc), None, video=False)
+    assert not s["fell"], s
+    assert s["theta_rel_err"] <= 0.05, s["theta_rel_err"]
+    assert s["com_height_err_final_m"] <= 0.005, s["com_height_err_final_m"]
 
 
 def test_stance_contact_forces_match_the_mpc(box_two_steps) -> None:

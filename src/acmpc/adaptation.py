@@ -17,6 +17,15 @@ Gamma^-1 theta_tilde`` has
 
 whose first three terms are negative definite iff ``4 beta k1 k2 > 1`` on
 every axis.  All vectors are in the world frame.
+
+Actuation deficit (anti wind-up).  When the net contact force actually
+commanded to the robot differs from the MPC's by a known ``dF`` (the
+whole-body layer could not realise it: torque or joint limits), the tracking
+error contains the response to ``dF``, ``z2_dF`` with ``z2_dF_dot = -k2 z2_dF
++ dF/m``, which is not an estimation error.  `DeficitFilter` integrates it and
+the estimator adapts on ``z2 - z2_dF``: with ``dF = 0`` (forces realised) this
+is exactly the law above; a transient saturation does not wind theta_hat up,
+and a steady load that saturates a joint is still estimated.
 """
 
 from __future__ import annotations
@@ -126,6 +135,24 @@ def lyapunov_rate(
 ) -> float:
     """V_dot of the (z, theta_tilde) subsystem given the MPC's correction u_s [N]."""
     return float(-np.sum(k1 * z1 * z1) + np.sum(z1 * z2) - np.sum(beta * k2 * z2 * z2) + np.sum(beta * z2 * u_s) / mass)
+
+
+@dataclass
+class DeficitFilter:
+    """z2_dF [m/s] (world): the part of z2 caused by a known net-force deficit dF [N].
+
+    ``z2_dF_dot = -k2 z2_dF + dF/m``, integrated exactly for dF held over each step.
+    """
+
+    k2: np.ndarray
+    mass: float
+    state: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def update(self, deficit: np.ndarray, dt: float) -> np.ndarray:
+        """Advance by ``dt`` [s] with the deficit ``deficit`` [N] (world) held; returns the state."""
+        a = np.exp(-self.k2 * dt)
+        self.state = a * self.state + (1.0 - a) / self.k2 * np.asarray(deficit, float) / self.mass
+        return self.state
 
 
 @dataclass

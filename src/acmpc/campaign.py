@@ -114,6 +114,7 @@ def sample_params(seed: int, trial: int) -> dict[str, float]:
 def trial_overrides(spec: dict) -> list[str]:
     """The ``--set`` overrides of one trial (the scenario is loaded from ``spec['config']`` with them)."""
     from .config import load_scenario
+    from .planning import stepping_interval
 
     p = spec["params"]
     base = [*spec["overrides"], f"sim=\"{spec['sim']}\"", *KINDS[spec["kind"]], *CONTROLLERS.get(spec["controller"], []), *QUIET]
@@ -125,6 +126,9 @@ def trial_overrides(spec: dict) -> list[str]:
         out.append(f"payload.offset=[{off[0]:.6f}, {off[1]:.6f}, {off[2]:.6f}]")
     walk_s = walk.n_steps * (walk.single_support_s + walk.double_support_s)
     t_push = walk.initial_stand_s + p["push_phase"] * walk_s
+    # the same gait phase on every controller's clock (placo's walk starts later): push.walk_phase
+    t0, t1 = stepping_interval(walk)
+    phase = min(max((t_push - t0) / (t1 - t0), 0.0), 1.0) if t1 > t0 else -1.0
     mag = spec["push_max_N"] * p["push_scale"]
     fx, fy = mag * math.cos(p["push_angle"]), mag * math.sin(p["push_angle"])
     if spec["sim"] == "pybullet":
@@ -132,6 +136,7 @@ def trial_overrides(spec: dict) -> list[str]:
     out += [
         f"push.force=[{fx:.4f}, {fy:.4f}, 0.0]",
         f"push.start_s={t_push:.4f}",
+        f"push.walk_phase={phase:.6f}",
         f"push.duration_s={PUSH_DURATION_S if mag > 0 else 0.0}",
     ]
     return out

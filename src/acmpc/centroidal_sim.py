@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from .config import Scenario
+from .exceptions import ConfigError
 from .controller import AdaptiveMpcController, FootCorners, rot_z
 from .model import GRAVITY, ContactForces, Disturbance, rk4_step
 from .planning import FeetGeometry, plan_walk
@@ -32,6 +33,7 @@ class Setup:
     controller: AdaptiveMpcController
     duration_s: float
     x0: np.ndarray
+    push_start_s: float = 0.0  # [s] when the scenario's push starts on this plan's clock
 
 
 def foot_corners(robot: RobotParams) -> FootCorners:
@@ -79,14 +81,31 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
     duration = sc.duration_s if sc.duration_s > 0 else plan.duration
     c0, _, _ = reference.sample(0.0)
     x0 = np.concatenate([c0, np.zeros(6)])
-    return Setup(scenario=sc, robot=robot, controller=controller, duration_s=float(duration), x0=x0)
+    return Setup(scenario=sc, robot=robot, controller=controller, duration_s=float(duration), x0=x0,
+                 push_start_s=sc.push.start_time(plan.stepping_interval()))
 
 
 def payload_offset(sc: Scenario, robot: RobotParams) -> np.ndarray:
-    """Where theta acts relative to the CoM, heading frame [m]: the hands for a box, else `payload.offset`."""
-    if sc.payload.kind == "box":
+    """Where theta acts relative to the CoM, heading frame [m]: the hands for a box, `payload.offset`
+    for a point in the heading frame, and for a point on a link (``offset_frame = "link"``) where
+    that point is at the reference configuration (the centroidal plant has no joint motion)."""
+    pl = sc.payload
+    if pl.kind == "box":
         return np.asarray(robot.hands_offset, float)
-    return np.asarray(sc.payload.offset, float)
+    if pl.offset_frame == "link":
+        import pinocchio as pin
+
+        from .robot import load_pinocchio_model
+
+        model = load_pinocchio_model(robot.spec)
+        if not model.existFrame(pl.link):
+            raise ConfigError("payload.link", f"no frame {pl.link!r} in the {robot.name} model")
+        data = model.createData()
+        q = np.asarray(robot.q_ref, float)
+        pin.framesForwardKinematics(model, data, q)
+        com = pin.centerOfMass(model, data, q)
+        return np.asarray(data.oMf[model.getFrameId(pl.link)].act(np.asarray(pl.offset, float)) - com, float)
+    return np.asarray(pl.offset, float)
 
 
 def true_disturbance(sc: Scenario, t: float) -> np.ndarray:
@@ -162,11 +181,11 @@ def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = F
                 com_ref, _, _ = ctrl.reference.sample(t)
                 yaw = ctrl.horizon_contacts(t).yaw[0]
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
-                log.record_tick(out, x, com_ref, theta + sc.push.force_at(t), viol)
+                log.record_tick(out, x, com_ref, theta + sc.push.force_at(t, setup.push_start_s), viol)
                 if bar is not None:
                     bar.update(ticks_every)
             active, points = ctrl.current_contacts(t)
-            push = sc.push.force_at(t)
+            push = sc.push.force_at(t, setup.push_start_s)
             if np.any(push):  # at the CoM, held over the plant step like the contact forces
                 points, forces_all, active = np.vstack([points, x[0:3]]), np.vstack([forces, push]), np.append(active, True)
             else:

@@ -24,6 +24,7 @@ from .wbc import WbcSettings
 
 SIM_KINDS = ("centroidal", "pybullet")
 PAYLOAD_KINDS = ("point", "box")
+OFFSET_FRAMES = ("heading", "link")
 
 
 @dataclass(frozen=True)
@@ -48,9 +49,14 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class PayloadConfig:
-    """The unknown disturbance: a payload of ``mass`` [kg] whose weight acts at ``offset`` [m]
-    from the CoM (heading frame: x forward, y left, z up), plus an explicit constant
-    ``force`` [N] (world) at the same point, from ``start_s`` [s] on."""
+    """The unknown disturbance: a payload of ``mass`` [kg] whose weight acts at a point, plus an
+    explicit constant ``force`` [N] (world) at the same point, from ``start_s`` [s] on.
+
+    The point (kind = "point"): with ``offset_frame = "heading"``, ``offset`` [m] from the robot's
+    CoM in the heading frame (x forward, y left, z up; the heading is the yaw of the root link,
+    e.g. Talos' pelvis), whatever ``link`` carries it; with ``offset_frame = "link"``, ``offset``
+    [m] from the origin of ``link``'s URDF frame, in that frame (the point moves rigidly with the
+    link: a load in a gripper).  Plant and controller use the same definition."""
 
     mass: float = 0.0
     offset: tuple[float, float, float] = (0.35, 0.0, 0.0)
@@ -59,11 +65,14 @@ class PayloadConfig:
     ramp_s: float = 0.0  # [s] the disturbance grows linearly from 0 over this time (a load being picked up)
     kind: str = "point"  # PyBullet: "point" (a force at CoM + offset on `link`) or "box" (a rigid box held between the hands)
     link: str = "base_link"  # PyBullet, kind = "point": the link the force is applied to
+    offset_frame: str = "heading"  # "heading": offset from the CoM, heading frame; "link": in link's URDF frame
     box_size: tuple[float, float, float] = (0.2, 0.3, 0.2)  # [m] PyBullet box payload
 
     def __post_init__(self) -> None:
         if self.kind not in PAYLOAD_KINDS:
             raise ConfigError("kind", f"got {self.kind!r}, allowed: {', '.join(PAYLOAD_KINDS)}")
+        if self.offset_frame not in OFFSET_FRAMES:
+            raise ConfigError("offset_frame", f"got {self.offset_frame!r}, allowed: {', '.join(OFFSET_FRAMES)}")
         if not _is_number(self.mass) or self.mass < 0:
             raise ConfigError("mass", f"must be a number >= 0 [kg], got {self.mass!r}")
         if not _is_number(self.ramp_s) or self.ramp_s < 0:
@@ -114,9 +123,13 @@ class PybulletConfig:
     friction: float = 1.0
     gui: bool = False
     wbc_rate_hz: float = 500.0
-    # hold theta_hat on an MPC tick when, since the previous one, the whole-body QP failed or
-    # some joint torque reached this fraction of its URDF limit (> 1: never hold)
-    hold_adaptation_torque_ratio: float = 0.999
+    # anti wind-up: the estimator adapts on z2 minus the response to the whole-body QP's net-force
+    # deficit (its forces - the MPC's, when its limits made it deviate; acmpc.adaptation.DeficitFilter)
+    adaptation_deficit: bool = True
+    # theta_hat is held on an MPC tick when, since the previous one, the whole-body QP failed (the
+    # commanded forces were not realised at all), or (optional) some joint torque reached this
+    # fraction of its URDF limit (> 1: never; the shipped rule before the deficit filter was 0.999)
+    hold_adaptation_torque_ratio: float = 2.0
     hold_adaptation_axes: str = "xyz"  # which world components of theta_hat are held then
 
     def __post_init__(self) -> None:
@@ -131,6 +144,9 @@ class PybulletConfig:
 class PushConfig:
     """A timed push: ``force`` [N] (world) for ``duration_s`` from ``start_s`` [s].
 
+    With ``walk_phase`` >= 0 the push starts instead at that fraction of the walk's
+    stepping part (first lift-off to last touchdown) on the controller's own clock, so
+    controllers whose walks start at other times are pushed in the same gait phase.
     PyBullet applies it at the origin of ``link``; the centroidal simulator at the CoM
     (no moment).  It is part of the true disturbance, not of the payload the controller
     is told about."""
@@ -139,16 +155,28 @@ class PushConfig:
     start_s: float = 0.0
     duration_s: float = 0.0
     link: str = "torso_2_link"
+    walk_phase: float = -1.0  # < 0: use start_s; in [0, 1]: fraction of the stepping part of the walk
 
     def __post_init__(self) -> None:
         if not _is_number(self.start_s) or self.start_s < 0:
             raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
         if not _is_number(self.duration_s) or self.duration_s < 0:
             raise ConfigError("duration_s", f"must be a number >= 0 [s], got {self.duration_s!r}")
+        if not _is_number(self.walk_phase) or self.walk_phase > 1:
+            raise ConfigError("walk_phase", f"must be a number in [0, 1] (or < 0: use start_s), got {self.walk_phase!r}")
 
-    def force_at(self, t: float) -> np.ndarray:
-        """The push force [N] (world) at time t [s] (zero outside the window)."""
-        on = self.duration_s > 0 and self.start_s <= t < self.start_s + self.duration_s
+    def start_time(self, stepping: tuple[float, float]) -> float:
+        """When the push starts [s] on a clock whose walk steps during ``stepping`` = (t0, t1) [s]."""
+        if self.walk_phase < 0:
+            return float(self.start_s)
+        t0, t1 = stepping
+        return float(t0 + self.walk_phase * (t1 - t0))
+
+    def force_at(self, t: float, start_s: float | None = None) -> np.ndarray:
+        """The push force [N] (world) at time t [s] (zero outside the window starting at ``start_s``,
+        default the configured ``start_s``)."""
+        t0 = self.start_s if start_s is None else start_s
+        on = self.duration_s > 0 and t0 <= t < t0 + self.duration_s
         return np.asarray(self.force, float) if on else np.zeros(3)
 
 

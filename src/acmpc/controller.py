@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .adaptation import AdaptiveGains, ThetaEstimator, lyapunov_rate, tracking_errors, tracking_force
+from .adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, lyapunov_rate, tracking_errors, tracking_force
 from .mpc import N_CORNERS, HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
 from .planning import ComReference, ContactPlan, Footstep
 from .qp import QPBackend, QPStatus
@@ -71,6 +71,8 @@ class TickInfo:
     sqp_iterations: int
     com_ref: np.ndarray  # [m] the CoM reference this tick tracked (plan + payload shift)
     adapted: bool = True  # False: theta_hat was held this tick (``step(adapt=False)``, or an invalid state)
+    z2_deficit: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [m/s] part of z2 due to the actuation deficit
+    hw_ref: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [kg m^2/s] angular-momentum reference now
 
 
 @dataclass
@@ -120,6 +122,7 @@ class AdaptiveMpcController:
         self.backend = backend
         self.qp = MpcQP(settings, gains, mass)
         self.estimator = ThetaEstimator.from_gains(gains, mass)
+        self.deficit = DeficitFilter(gains.k2_vec, self.mass)
         self.footholds = Footholds()
         self._corner_cache: dict[tuple[int, bool], tuple[np.ndarray, float]] = {}
         self.payload_offset = None if payload_offset is None else np.asarray(payload_offset, float)
@@ -239,14 +242,21 @@ class AdaptiveMpcController:
         return np.column_stack([c * arm0[0] - s * arm0[1], s * arm0[0] + c * arm0[1], np.full(N, arm0[2])])
 
     def step(
-        self, t: float, x: np.ndarray, payload_point: np.ndarray | None = None, adapt: bool | np.ndarray = True
+        self,
+        t: float,
+        x: np.ndarray,
+        payload_point: np.ndarray | None = None,
+        adapt: bool | np.ndarray = True,
+        force_deficit: np.ndarray | None = None,
     ) -> TickOutput:
         """One MPC tick at time t [s] on the measured state x = (c, h_l, h_w) (world).
 
         ``adapt=False`` holds theta_hat this tick (conditional integration: the caller
-        knows the last commanded forces were not realised, e.g. joint torques at their
-        limits, so the tracking error says nothing about theta); a (3,) bool mask
-        holds only the world axes where it is False."""
+        knows the last commanded forces were not realised at all, e.g. the whole-body
+        QP failed); a (3,) bool mask holds only the world axes where it is False.
+        ``force_deficit`` [N] (world): how much the net contact force the robot was
+        commanded since the last tick differed from this controller's (mean); the
+        estimator then adapts on z2 minus the response to it (`DeficitFilter`)."""
         t_tick = time.perf_counter()
         s = self.settings
         N, dt = s.horizon, s.dt
@@ -261,7 +271,10 @@ class AdaptiveMpcController:
         com_ref = com_ref + self.com_shift  # shift chosen last tick (theta_hat changes slowly)
         z1, z2 = tracking_errors(x[0:3], x[3:6], m, com_ref[0], vel_ref[0], k1)
         mask = np.broadcast_to(np.asarray(adapt, dtype=bool), (3,))
-        theta_hat = self.estimator.update(np.where(mask, z2, 0.0), self.period).copy()
+        if force_deficit is not None:
+            self.deficit.update(np.where(mask, force_deficit, 0.0), self.period)
+        z2_def = self.deficit.state.copy()
+        theta_hat = self.estimator.update(np.where(mask, z2 - z2_def, 0.0), self.period).copy()
         if self.shift_com:
             self.com_shift = payload_com_shift(theta_hat, arm[0], m)
         u_t = tracking_force(z1, z2, acc_ref[0], theta_hat, m, k1, k2)
@@ -348,6 +361,8 @@ class AdaptiveMpcController:
             sqp_iterations=iterations,
             com_ref=com_ref[0].copy(),
             adapted=bool(mask.all() and self.estimator.enabled),
+            z2_deficit=z2_def,
+            hw_ref=href[0].copy(),
         )
         _, points = self.current_contacts(t)
         return TickOutput(forces=forces, active=active0.copy(), points=points, info=info)

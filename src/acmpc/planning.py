@@ -349,6 +349,14 @@ class ContactPlan:
         fs = self._per_foot[foot]
         return fs[i] if i < len(fs) else None
 
+    def stepping_interval(self) -> tuple[float, float]:
+        """(first lift-off, last touchdown) [s]: the part of the walk where feet move ((0, 0) for a stand)."""
+        lifts = [f.t_end for f in self.footsteps if np.isfinite(f.t_end) and f.t_end < self.duration]
+        lands = [f.t_start for f in self.footsteps if f.t_start > 0.0]
+        if not lifts or not lands:
+            return 0.0, 0.0
+        return float(min(lifts)), float(max(lands))
+
     def footsteps_between(self, t0: float, t1: float) -> list[Footstep]:
         """Footsteps whose t_start lies in (t0, t1] [s], in index order."""
         return [f for f in self.footsteps if t0 < f.t_start <= t1]
@@ -640,6 +648,14 @@ def plan_walk(
     acc[:, :2] = states[:, 2, :]
     com = ComReference(times, pos, vel, acc, zmp_t, zmp_xy, feet.com_height, plan)
     return plan, com
+
+
+def stepping_interval(cmd: WalkCommand) -> tuple[float, float]:
+    """(first lift-off, last touchdown) [s] of the walk ``cmd`` plans (timing only: no robot needed)."""
+    cmd.validate()
+    feet = FeetGeometry(foot_spacing=0.2, sole_half_extents=(0.1, 0.05), com_height=1.0)  # timing does not depend on it
+    footsteps, duration, _, _ = _footsteps_and_zmp(cmd, feet, np.zeros(2), 0.0)
+    return ContactPlan(footsteps, duration).stepping_interval()
 
 
 def _footsteps_and_zmp(
