@@ -1,8 +1,9 @@
 """Payload sweep in PyBullet: the largest payload each controller carries over 10 steps.
 
 For each payload kind (a box in the hands, a front load on the pelvis 0.35 m
-ahead of the CoM) and each controller (adaptive stable MPC, nominal MPC),
-masses 0, 5, 10, ... kg are walked until the first fall.  Runs go to worker
+ahead of the CoM) and each controller (adaptive stable MPC, nominal MPC,
+placo's LIPM walk as shipped or with its joint limits on), masses 0, 5,
+10, ... kg are walked until the first fall.  Runs go to worker
 processes (default 2: this machine has 2 cores).
 
     python sims/payload_sweep.py [--masses 0,5,...] [--workers 2] [--out out/sweep]
@@ -27,6 +28,8 @@ KINDS = {
 CONTROLLERS = {
     "adaptive": ["controller.adaptive=true", "controller.stability_constraints=true"],
     "nominal": ["controller.adaptive=false", "controller.stability_constraints=false"],
+    "placo": [],  # placo's LIPM walk + DynamicsSolver (sims/placo_baseline.py), the same payload
+    "placo_limits": ["placo.joint_limits=true"],
 }
 
 
@@ -35,11 +38,17 @@ def one_run(kind: str, controller: str, mass: float) -> dict:
     from sims.pybullet_loop import build_pybullet, run_pybullet
 
     sc = load_scenario(KINDS[kind], [*CONTROLLERS[controller], f"payload.mass={mass}", "output.plots=false", "output.progress=false", "output.video=false"])
-    s = run_pybullet(build_pybullet(sc), None, video=False)
+    if controller.startswith("placo"):
+        from sims.placo_baseline import run_placo
+
+        s = run_placo(sc)
+    else:
+        s = run_pybullet(build_pybullet(sc), None, video=False)
     return dict(
         kind=kind, controller=controller, mass_kg=mass, fell=s["fell"], duration_s=s["duration_s"], distance_m=s["distance_m"],
         com_height_err_final_m=s["com_height_err_final_m"], theta_rel_err=s["theta_rel_err"], qp_failures=s["qp_failures"],
-        saturated=s["torque_saturated_ticks"], real_time_factor=s["real_time_factor"],
+        saturated=s.get("torque_saturated_ticks", {}), at_position_limit=s.get("position_limit_ticks", {}),
+        real_time_factor=s["real_time_factor"],
     )
 
 
@@ -47,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--masses", default="0,5,10,15,20,25,30,35,40,45,50")
     ap.add_argument("--kinds", default="box,front")
-    ap.add_argument("--controllers", default="adaptive,nominal")
+    ap.add_argument("--controllers", default="adaptive,nominal,placo")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "out" / "sweep"))
     args = ap.parse_args(argv)
@@ -78,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         for r in rows:
-            w.writerow({**r, "saturated": json.dumps(r["saturated"])})
+            w.writerow({**r, "saturated": json.dumps(r["saturated"]), "at_position_limit": json.dumps(r["at_position_limit"])})
     print("\n| payload | controller | largest carried [kg] | first fall [kg] |")
     print("|---|---|---|---|")
     for k, c in lines:

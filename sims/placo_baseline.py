@@ -123,6 +123,11 @@ class PlacoWalker:
         s.torque_cost = 1e-6
         s.mask_fbase(False)
         s.enable_torque_limits(True)
+        if sc.placo.joint_limits:  # off in placo by default (and in the baseline as first shipped)
+            s.enable_joint_limits(True)
+            s.enable_velocity_limits(True)
+            for name in self.robot.joint_names():
+                s.set_qdd_safe(name, float(sc.placo.qdd_safe))
         self.solver = s
         self.left = s.add_frame_task("left_foot", self.robot.get_T_world_left())
         self.left.configure("left_foot", "soft", 1.0, 1.0)
@@ -148,6 +153,7 @@ class PlacoWalker:
         for t in (self.left.orientation(), self.right.orientation(), self.trunk):
             t.kp, t.kd = 400.0, 40.0
         self.failures = 0
+        self.last_tau = np.zeros(self.robot.model.nv - 6)
 
     def _set_state(self, q, v):
         qp = np.zeros(self.robot.model.nq)
@@ -199,10 +205,12 @@ class PlacoWalker:
         self.com.ddtarget_world = np.asarray(tr.get_a_world_CoM(tt), float) if 0 < t - self.t0 < tr.t_end else np.zeros(3)
         self.trunk.R_world_frame = np.asarray(tr.get_R_world_trunk(tt), float)
         res = self.solver.solve(False)
-        if not res.success:
-            self.failures += 1
-        tau = np.asarray(res.tau, float)[6:]
-        return tau[self.tau_to_env]
+        tau = np.asarray(res.tau, float)
+        if not res.success or tau.size != self.robot.model.nv:
+            self.failures += 1  # hold the last torques (as acmpc's whole-body layer does)
+            return self.last_tau
+        self.last_tau = tau[6:][self.tau_to_env]
+        return self.last_tau
 
 
 def run_placo(sc, out_dir: Path | None = None) -> dict[str, Any]:

@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from acmpc import campaign as camp
@@ -121,3 +122,41 @@ def test_resume_runs_only_the_missing_trials(tmp_path, monkeypatch):
     recs = camp.run_campaign(c2, tmp_path, progress=False, resume=True)
     assert len(recs) == 8 and len(camp.load_records(tmp_path / "trials.jsonl")) == 8
     assert sorted(r["trial"] for r in recs) == [0] * 4 + [1] * 4
+
+
+def test_push_sweep_cells_push_relative_to_the_heading():
+    """push_lateral / push_forward / push_backward: a 10 kg box, one cell per magnitude, the force at the
+    cell's magnitude perpendicular to (or along) the planned heading at the push, in the same gait phase
+    on every controller's clock (push.walk_phase)."""
+    import math
+
+    from acmpc.config import load_scenario
+    from acmpc.planning import planned_heading
+
+    c = camp.CampaignSpec(config=CONFIG, trials=4, body_mass_kg=90.0, kinds=("push_lateral", "push_forward", "push_backward"),
+                          push_levels=(100.0, 175.0), controllers=("nominal", "adaptive"))
+    specs = camp.trial_specs(c)
+    assert len(specs) == 4 * 3 * 2 * 2
+    assert {s["mass_kg"] for s in specs} == {camp.PUSH_PAYLOAD_KG} and {s["push_N"] for s in specs} == {100.0, 175.0}
+    sides = set()
+    for s in specs:
+        sc = load_scenario(CONFIG, camp.trial_overrides(s))
+        assert sc.payload.kind == "box" and sc.payload.mass == camp.PUSH_PAYLOAD_KG
+        f = np.asarray(sc.push.force)
+        assert np.linalg.norm(f) == pytest.approx(s["push_N"], rel=1e-4) and f[2] == 0.0
+        h = planned_heading(sc.walk, sc.push.start_s)
+        along = f[0] * math.cos(h) + f[1] * math.sin(h)
+        across = -f[0] * math.sin(h) + f[1] * math.cos(h)
+        if s["kind"] == "push_lateral":
+            assert abs(along) < 1e-3 * s["push_N"]
+            sides.add(np.sign(across))
+        else:
+            assert abs(across) < 1e-3 * s["push_N"]
+            assert np.sign(along) == (1.0 if s["kind"] == "push_forward" else -1.0)
+        assert 0.0 <= sc.push.walk_phase <= 1.0 and sc.push.duration_s == pytest.approx(0.2)
+    assert sides == {-1.0, 1.0}  # left and right pushes among the trials
+
+
+def test_push_limits_read_the_sweep():
+    rows = [dict(kind="push_lateral", controller="adaptive", push_N=n, success_pct=p) for n, p in ((50, 100), (100, 100), (150, 95), (175, 100))]
+    assert camp.push_limits(rows, ["adaptive"]) == {"push_lateral": {"adaptive": "100 (150 N: 95 %)"}}

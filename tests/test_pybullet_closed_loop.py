@@ -69,7 +69,7 @@ def _campaign_trial(kind: str, fraction: float, trial: int, seed: int = 1, extra
 @pytest.mark.slow
 def test_push_in_single_support_with_front_load_setup(tmp_path: Path) -> None:
     """Campaign seed 1 trial 8 (front-load set-up, 0 kg, a 70 N push at 5.2 s in single support).
-    Without anti wind-up theta_hat integrates the tracking error the arms' saturated torques cause
+    With gamma_over_mass = 16 on every axis and without anti wind-up, theta_hat integrates the tracking error the arms' saturated torques cause
     (the whole-body QP's forces leave the MPC's by up to 100 N) and winds up to (-61, 108, -100) N:
     the robot falls.  With the deficit filter (the estimator adapts on z2 minus the response to the
     whole-body QP's force deficit) it walks on and theta_hat stays near zero (no payload)."""
@@ -80,8 +80,13 @@ def test_push_in_single_support_with_front_load_setup(tmp_path: Path) -> None:
     assert np.linalg.norm(s["theta_hat_final"]) < 10.0, s["theta_hat_final"]
     log = np.load(tmp_path / "log.npz")
     assert np.abs(log["z2_deficit"]).max() > 0.05  # the filter did act
-    bare = run_pybullet(build_pybullet(_campaign_trial("front", 0.0, 8, extra=("pybullet.adaptation_deficit=false",))), None, video=False)
+    # the mechanism, with the horizontal adaptation as fast as the vertical one (the gains before
+    # gamma_over_mass became (8, 8, 64)): without the filter it winds up and falls, with it, it does not
+    fast = ("adaptation.gamma_over_mass=[16, 16, 16]",)
+    bare = run_pybullet(build_pybullet(_campaign_trial("front", 0.0, 8, extra=(*fast, "pybullet.adaptation_deficit=false"))), None, video=False)
     assert bare["fell"], "without the deficit filter this trial winds up and falls"
+    filtered = run_pybullet(build_pybullet(_campaign_trial("front", 0.0, 8, extra=fast)), None, video=False)
+    assert not filtered["fell"]
 
 
 @pytest.mark.slow

@@ -59,7 +59,7 @@ class AdaptiveGains:
 
     k1: tuple[float, float, float] = (4.0, 4.0, 4.0)
     k2: tuple[float, float, float] = (4.0, 4.0, 4.0)
-    gamma_over_mass: tuple[float, float, float] = (16.0, 16.0, 16.0)
+    gamma_over_mass: tuple[float, float, float] = (8.0, 8.0, 64.0)  # horizontal slow (pushes, a swinging load), vertical fast (the weight)
     beta: tuple[float, float, float] | None = None
     theta_min: tuple[float, float, float] = (-300.0, -300.0, -600.0)
     theta_max: tuple[float, float, float] = (300.0, 300.0, 300.0)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -47,6 +48,7 @@ import numpy as np
 
 CONTROLLERS: dict[str, list[str]] = {
     "placo": [],
+    "placo_limits": ["placo.joint_limits=true"],  # placo with its DynamicsSolver's joint and velocity limits on
     "nominal": ["controller.adaptive=false", "controller.stability_constraints=false"],
     "adaptive": ["controller.adaptive=true", "controller.stability_constraints=true"],
 }
@@ -60,6 +62,9 @@ KINDS: dict[str, list[str]] = {
         "walk.initial_stand_s=2.0",
     ],
 }
+# push-sweep kinds: a 10 kg box in the hands, a push of a given magnitude relative to the heading
+PUSH_KINDS: dict[str, float] = {"push_lateral": 0.5 * math.pi, "push_forward": 0.0, "push_backward": math.pi}
+PUSH_PAYLOAD_KG = 10.0
 FRONT_OFFSET = (0.35, 0.0, 0.0)
 QUIET = ["output.plots=false", "output.progress=false", "output.video=false"]
 PUSH_DURATION_S = 0.2
@@ -81,6 +86,7 @@ class CampaignSpec:
     overrides: tuple[str, ...] = ()
     jitter_m: float = 0.03
     push_max_N: float = 80.0
+    push_levels: tuple[float, ...] = (50.0, 100.0, 150.0, 175.0, 200.0)  # [N] cells of the push kinds
     body_mass_kg: float | None = None
     timeout_s: float | None = 180.0  # [s] wall clock per trial (a stalled simulation is a failed trial)
     extra: dict = field(default_factory=dict)
@@ -108,17 +114,19 @@ def sample_params(seed: int, trial: int) -> dict[str, float]:
         push_angle=float(rng.uniform(0.0, 2.0 * math.pi)),
         push_scale=float(rng.uniform(0.0, 1.0)),
         friction=float(rng.uniform(0.6, 1.0)),
+        push_side=float(rng.choice([-1.0, 1.0])),  # push kinds: to the left (+1) or right (-1) of the heading
     )
 
 
 def trial_overrides(spec: dict) -> list[str]:
     """The ``--set`` overrides of one trial (the scenario is loaded from ``spec['config']`` with them)."""
     from .config import load_scenario
-    from .planning import stepping_interval
+    from .planning import planned_heading, stepping_interval
 
     p = spec["params"]
-    base = [*spec["overrides"], f"sim=\"{spec['sim']}\"", *KINDS[spec["kind"]], *CONTROLLERS.get(spec["controller"], []), *QUIET]
-    walk = load_scenario(spec["config"], base).walk
+    kind = "box" if spec["kind"] in PUSH_KINDS else spec["kind"]
+    base = [*spec["overrides"], f"sim=\"{spec['sim']}\"", *KINDS[kind], *CONTROLLERS.get(spec["controller"], []), *QUIET]
+    walk = dataclasses.replace(load_scenario(spec["config"], base).walk, forward_speed=p["forward_speed"], yaw_rate=p["yaw_rate"])
     out = [*base, f"payload.mass={spec['mass_kg']}", f"walk.forward_speed={p['forward_speed']}", f"walk.yaw_rate={p['yaw_rate']}"]
     if spec["kind"] == "front":
         j = spec["jitter_m"]
@@ -129,8 +137,14 @@ def trial_overrides(spec: dict) -> list[str]:
     # the same gait phase on every controller's clock (placo's walk starts later): push.walk_phase
     t0, t1 = stepping_interval(walk)
     phase = min(max((t_push - t0) / (t1 - t0), 0.0), 1.0) if t1 > t0 else -1.0
-    mag = spec["push_max_N"] * p["push_scale"]
-    fx, fy = mag * math.cos(p["push_angle"]), mag * math.sin(p["push_angle"])
+    if spec["kind"] in PUSH_KINDS:  # the cell's magnitude, relative to the planned heading at the push
+        mag = float(spec["push_N"])
+        rel = PUSH_KINDS[spec["kind"]] * (p.get("push_side", 1.0) if spec["kind"] == "push_lateral" else 1.0)
+        angle = planned_heading(walk, t_push) + rel
+    else:
+        mag = spec["push_max_N"] * p["push_scale"]
+        angle = p["push_angle"]
+    fx, fy = mag * math.cos(angle), mag * math.sin(angle)
     if spec["sim"] == "pybullet":
         out.append(f"pybullet.friction={p['friction']}")
     out += [
@@ -144,11 +158,11 @@ def trial_overrides(spec: dict) -> list[str]:
 
 def trial_specs(c: CampaignSpec) -> list[dict]:
     """One dict per trial, ordered trial index first so a campaign cut short stays balanced across cells."""
-    if c.sim != "pybullet" and "placo" in c.controllers:
+    if c.sim != "pybullet" and any(ctl.startswith("placo") for ctl in c.controllers):
         raise ValueError("the placo baseline runs in PyBullet only (--sim pybullet)")
     for k in c.kinds:
-        if k not in KINDS:
-            raise ValueError(f"unknown payload kind {k!r}, allowed: {', '.join(KINDS)}")
+        if k not in KINDS and k not in PUSH_KINDS:
+            raise ValueError(f"unknown kind {k!r}, allowed: {', '.join([*KINDS, *PUSH_KINDS])}")
     for ctl in c.controllers:
         if ctl not in CONTROLLERS:
             raise ValueError(f"unknown controller {ctl!r}, allowed: {', '.join(CONTROLLERS)}")
@@ -157,11 +171,14 @@ def trial_specs(c: CampaignSpec) -> list[dict]:
     for i in range(c.trials):
         params = sample_params(c.seed, i)
         for kind in c.kinds:
-            for frac in c.fractions:
+            # payload kinds: one cell per payload fraction; push kinds: a 10 kg box, one cell per push magnitude
+            cells = [(float(f), round(float(f) * m_body, 2), None) for f in c.fractions] if kind in KINDS else \
+                [(PUSH_PAYLOAD_KG / m_body, PUSH_PAYLOAD_KG, float(level)) for level in c.push_levels]
+            for frac, mass, push_n in cells:
                 for ctl in c.controllers:
                     specs.append(dict(
-                        config=str(c.config), sim=c.sim, kind=kind, fraction=float(frac),
-                        mass_kg=round(float(frac) * m_body, 2), controller=ctl, trial=i, seed=c.seed,
+                        config=str(c.config), sim=c.sim, kind=kind, fraction=frac, mass_kg=mass, push_N=push_n,
+                        controller=ctl, trial=i, seed=c.seed,
                         params=params, overrides=list(c.overrides), jitter_m=c.jitter_m, push_max_N=c.push_max_N, timeout_s=c.timeout_s,
                     ))
     return specs
@@ -182,7 +199,7 @@ def run_trial(spec: dict) -> dict:
     import threading
 
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    rec: dict[str, Any] = {k: spec[k] for k in ("sim", "kind", "fraction", "mass_kg", "controller", "trial", "seed", "params")}
+    rec: dict[str, Any] = {k: spec.get(k) for k in RECORD_KEYS}
     t0 = time.perf_counter()
     timeout = spec.get("timeout_s")
     use_alarm = bool(timeout) and threading.current_thread() is threading.main_thread()
@@ -193,7 +210,7 @@ def run_trial(spec: dict) -> dict:
         from .config import load_scenario
 
         sc = load_scenario(spec["config"], trial_overrides(spec))
-        if spec["controller"] == "placo":
+        if spec["controller"].startswith("placo"):
             from sims.placo_baseline import run_placo
 
             s = run_placo(sc)
@@ -220,8 +237,11 @@ def run_trial(spec: dict) -> dict:
     return rec
 
 
+RECORD_KEYS = ("sim", "kind", "fraction", "mass_kg", "push_N", "controller", "trial", "seed", "params")
+
+
 def _key(r: dict) -> tuple:
-    return (r["seed"], r["trial"], r["kind"], r["fraction"], r["controller"])
+    return (r["seed"], r["trial"], r["kind"], r["fraction"], r.get("push_N"), r["controller"])
 
 
 def _plain(v: Any) -> Any:
@@ -234,8 +254,7 @@ def _plain(v: Any) -> Any:
 
 
 def _failed(spec: dict, message: str) -> dict:
-    return {**{k: spec[k] for k in ("sim", "kind", "fraction", "mass_kg", "controller", "trial", "seed", "params")},
-            "error": message, "success": False, "fell": None}
+    return {**{k: spec.get(k) for k in RECORD_KEYS}, "error": message, "success": False, "fell": None}
 
 
 def _run_local(specs: list[dict], workers: int, on_result, deadline: float | None) -> None:
@@ -369,6 +388,7 @@ def run_campaign(c: CampaignSpec, out_dir: Path, workers: int = 1, backend: str 
     (out_dir / "campaign.json").write_text(json.dumps(dict(
         config=str(c.config), sim=c.sim, trials=c.trials, seed=c.seed, kinds=list(c.kinds), fractions=list(c.fractions),
         controllers=list(c.controllers), overrides=list(c.overrides), jitter_m=c.jitter_m, push_max_N=c.push_max_N,
+        push_levels=list(c.push_levels),
         body_mass_kg=next((s["mass_kg"] / s["fraction"] for s in specs if s["fraction"]), c.body_mass_kg),
         workers=workers, backend=backend, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     ), indent=1) + "\n")
@@ -427,15 +447,15 @@ def aggregate(records: list[dict], controllers: Iterable[str] | None = None, max
     kinematic limits: a nominal controller sags instead of falling)."""
     groups: dict[tuple, list[dict]] = {}
     for r in records:
-        groups.setdefault((r["kind"], r["fraction"], r["controller"]), []).append(r)
+        groups.setdefault((r["kind"], r["fraction"], r.get("push_N"), r["controller"]), []).append(r)
     order = {c: i for i, c in enumerate(controllers or CONTROLLERS)}
     rows = []
-    for (kind, frac, ctl), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], order.get(kv[0][2], 99))):
+    for (kind, frac, push_n, ctl), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2] or 0.0, order.get(kv[0][3], 99))):
         standing = [r for r in rs if r["success"]]
         ok = [r for r in rs if is_success(r, max_h_err_m)]
         h = np.array([r["com_height_err_final_m"] for r in standing if r.get("com_height_err_final_m") is not None], float)
         rows.append(dict(
-            kind=kind, fraction=frac, mass_kg=rs[0]["mass_kg"], controller=ctl, n=len(rs), n_success=len(ok),
+            kind=kind, fraction=frac, mass_kg=rs[0]["mass_kg"], push_N=push_n, controller=ctl, n=len(rs), n_success=len(ok),
             success_pct=100.0 * len(ok) / len(rs), no_fall_pct=100.0 * len(standing) / len(rs), h_err_mean_m=float(h.mean()) if h.size else None,
             h_err_std_m=float(h.std()) if h.size else None, n_errors=sum(1 for r in rs if r.get("error")),
         ))
@@ -451,17 +471,17 @@ def write_tables(records: list[dict], out_dir: Path, controllers: Iterable[str] 
         w.writeheader()
         w.writerows(rows)
     ctls = [c for c in (controllers or CONTROLLERS) if any(r["controller"] == c for r in rows)]
-    cells = sorted({(r["kind"], r["fraction"], r["mass_kg"]) for r in rows})
-    by = {(r["kind"], r["fraction"], r["controller"]): r for r in rows}
+    cells = sorted({(r["kind"], r["fraction"], r["mass_kg"], r["push_N"]) for r in rows}, key=lambda c: (c[0], c[1], c[3] or 0.0))
+    by = {(r["kind"], r["fraction"], r["push_N"], r["controller"]): r for r in rows}
     sim = records[0].get("sim", "")
     crit = "no fall" if max_h_err_m is None else f"no fall and final CoM height error <= {1e3 * max_h_err_m:g} mm"
     lines = [f"# Campaign ({sim}): success % ({crit}) and final CoM height error (mean +- std over the trials that did not fall) per cell", ""]
-    head = "| payload | mass [kg] (% body) | " + " | ".join(f"{c} success % (n)" for c in ctls) + " | " + " | ".join(f"{c} CoM h err [mm]" for c in ctls) + " |"
+    head = "| payload | mass [kg] (% body) [, push N] | " + " | ".join(f"{c} success % (n)" for c in ctls) + " | " + " | ".join(f"{c} CoM h err [mm]" for c in ctls) + " |"
     lines += [head, "|" + "---|" * (2 + 2 * len(ctls))]
-    for kind, frac, mass in cells:
+    for kind, frac, mass, push_n in cells:
         succ, herr = [], []
         for c in ctls:
-            r = by.get((kind, frac, c))
+            r = by.get((kind, frac, push_n, c))
             if r is None:
                 succ.append("-")
                 herr.append("-")
@@ -470,7 +490,14 @@ def write_tables(records: list[dict], out_dir: Path, controllers: Iterable[str] 
             nf = "" if max_h_err_m is None else f", no fall {r['no_fall_pct']:.0f} %"
             succ.append(f"{r['success_pct']:.0f} ({r['n']}{nf}{extra})")
             herr.append("-" if r["h_err_mean_m"] is None else f"{1e3 * r['h_err_mean_m']:.2f} +- {1e3 * r['h_err_std_m']:.2f}")
-        lines.append(f"| {kind} | {mass:g} ({100 * frac:.0f} %) | " + " | ".join(succ) + " | " + " | ".join(herr) + " |")
+        load = f"{mass:g} ({100 * frac:.0f} %)" + ("" if push_n is None else f", push {push_n:g} N")
+        lines.append(f"| {kind} | {load} | " + " | ".join(succ) + " | " + " | ".join(herr) + " |")
+    limits = push_limits(rows, ctls)
+    if limits:
+        lines += ["", "Push sweep: largest push magnitude [N] with every trial standing, at it and at every smaller level "
+                  "(and the first level below 100 %):", "", "| push | " + " | ".join(ctls) + " |", "|" + "---|" * (1 + len(ctls))]
+        for kind, per in limits.items():
+            lines.append(f"| {kind} | " + " | ".join(per.get(c, "-") for c in ctls) + " |")
     errs = [r for r in records if r.get("error")]
     if errs:
         lines += ["", f"{len(errs)} trials raised; first messages:"]
@@ -484,6 +511,28 @@ def write_tables(records: list[dict], out_dir: Path, controllers: Iterable[str] 
     return rows
 
 
+def push_limits(rows: list[dict], ctls: list[str]) -> dict[str, dict[str, str]]:
+    """Per push kind and controller: "L (falls at M)": L the largest level up to which every level had 100 % success."""
+    out: dict[str, dict[str, str]] = {}
+    for kind in sorted({r["kind"] for r in rows if r.get("push_N") is not None}):
+        for c in ctls:
+            rs = sorted((r for r in rows if r["kind"] == kind and r["controller"] == c), key=lambda r: r["push_N"])
+            if not rs:
+                continue
+            ok = None
+            first_bad = None
+            for r in rs:
+                if r["success_pct"] >= 100.0 and first_bad is None:
+                    ok = r["push_N"]
+                elif first_bad is None:
+                    first_bad = r
+            text = "none" if ok is None else f"{ok:g}"
+            if first_bad is not None:
+                text += f" ({first_bad['push_N']:g} N: {first_bad['success_pct']:.0f} %)"
+            out.setdefault(kind, {})[c] = text
+    return out
+
+
 def _plot(rows: list[dict], ctls: list[str], path: Path, sim: str) -> None:
     import matplotlib
 
@@ -493,14 +542,16 @@ def _plot(rows: list[dict], ctls: list[str], path: Path, sim: str) -> None:
     kinds = sorted({r["kind"] for r in rows})
     fig, axes = plt.subplots(1, len(kinds), figsize=(4.5 * len(kinds), 3.4), squeeze=False)
     for ax, kind in zip(axes[0], kinds):
+        push = kind in PUSH_KINDS
+        xkey = "push_N" if push else "mass_kg"
         for k, c in enumerate(ctls):
-            rs = sorted((r for r in rows if r["kind"] == kind and r["controller"] == c), key=lambda r: r["mass_kg"])
+            rs = sorted((r for r in rows if r["kind"] == kind and r["controller"] == c), key=lambda r: r[xkey])
             if rs:
-                dx = 0.25 * (k - 0.5 * (len(ctls) - 1))  # [kg] side by side, so equal values stay visible
-                ax.plot([r["mass_kg"] + dx for r in rs], [r["success_pct"] for r in rs], "os^dv"[k % 5] + "-",
+                dx = (2.0 if push else 0.25) * (k - 0.5 * (len(ctls) - 1))  # side by side, so equal values stay visible
+                ax.plot([r[xkey] + dx for r in rs], [r["success_pct"] for r in rs], "os^dv"[k % 5] + "-",
                         label=f"{c} (n={min(r['n'] for r in rs)}/cell)")
-        ax.set_title(f"{sim}: {kind} payload")
-        ax.set_xlabel("payload [kg]")
+        ax.set_title(f"{sim}: {kind} ({PUSH_PAYLOAD_KG:g} kg box)" if push else f"{sim}: {kind} payload")
+        ax.set_xlabel("push, 0.2 s [N]" if push else "payload [kg]")
         ax.set_ylabel("success [%]")
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
@@ -526,7 +577,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-address", default=None, help="connect to a running Ray cluster instead of starting a local one")
     p.add_argument("--sim", choices=("centroidal", "pybullet"), default=None, help="simulator (default: the config's)")
     p.add_argument("--out", default=None, help="output directory (default out/campaign_<sim>)")
-    p.add_argument("--kinds", default="box,front", help="payload kinds: box, front")
+    p.add_argument("--kinds", default="box,front", help="payload kinds: box, front; push sweeps (10 kg box): push_lateral, push_forward, push_backward")
+    p.add_argument("--push-levels", default="50,100,150,175,200", help="push magnitudes of the push kinds' cells [N] (0.2 s)")
     p.add_argument("--fractions", default="0,0.1,0.17,0.25", help="payload masses as fractions of the body mass")
     p.add_argument("--controllers", default=None, help="nominal,adaptive (+ placo with --sim pybullet, the default there)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override for every trial, e.g. walk.n_steps=4")
@@ -555,7 +607,7 @@ def main(args: argparse.Namespace) -> int:
         recs = load_records(out / "trials.jsonl")
         for extra in args.merge:  # campaigns run with other seeds (e.g. a second process started later)
             recs += load_records(Path(extra) / "trials.jsonl")
-        recs = list({(r["seed"], r["trial"], r["kind"], r["fraction"], r["controller"]): r for r in recs}.values())  # a trial once
+        recs = list({_key(r): r for r in recs}.values())  # a trial once
         write_tables(recs, out, None, args.max_h_err)
         print((out / "table.md").read_text())
         return 0
@@ -564,6 +616,7 @@ def main(args: argparse.Namespace) -> int:
         config=args.config, trials=args.trials, sim=sim, seed=args.seed, kinds=tuple(args.kinds.split(",")),
         fractions=tuple(float(x) for x in args.fractions.split(",")), controllers=tuple(ctls.split(",")),
         overrides=tuple(args.overrides), jitter_m=args.jitter, push_max_N=args.push_max,
+        push_levels=tuple(float(x) for x in args.push_levels.split(",")),
         timeout_s=args.trial_timeout or None,
     )
     try:

@@ -181,6 +181,20 @@ class PushConfig:
 
 
 @dataclass(frozen=True)
+class PlacoConfig:
+    """The placo LIPM baseline (`sims/placo_baseline.py`): its DynamicsSolver's joint-limit options.
+
+    placo 0.10.2 enables none of them by default; ``joint_limits`` turns on its position limits
+    (braking with ``qdd_safe`` [rad/s^2]) and velocity limits, as acmpc's whole-body QP has."""
+
+    joint_limits: bool = False
+    qdd_safe: float = 10.0  # placo's own default, 1, made its QP infeasible on Talos 2.6 s into a plain walk
+
+    def __post_init__(self) -> None:
+        _positive("qdd_safe", self.qdd_safe)
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole closed-loop run."""
 
@@ -198,6 +212,7 @@ class Scenario:
     output: OutputConfig = field(default_factory=OutputConfig)
     pybullet: PybulletConfig = field(default_factory=PybulletConfig)
     wbc: WbcSettings = field(default_factory=WbcSettings)
+    placo: PlacoConfig = field(default_factory=PlacoConfig)
 
     def __post_init__(self) -> None:
         if self.sim not in SIM_KINDS:

@@ -650,12 +650,23 @@ def plan_walk(
     return plan, com
 
 
+def _timing_plan(cmd: WalkCommand) -> ContactPlan:
+    """The footsteps of ``cmd`` for a generic robot: their timing and yaws do not depend on the geometry."""
+    cmd.validate()
+    feet = FeetGeometry(foot_spacing=0.2, sole_half_extents=(0.1, 0.05), com_height=1.0)
+    footsteps, duration, _, _ = _footsteps_and_zmp(cmd, feet, np.zeros(2), 0.0)
+    return ContactPlan(footsteps, duration)
+
+
 def stepping_interval(cmd: WalkCommand) -> tuple[float, float]:
     """(first lift-off, last touchdown) [s] of the walk ``cmd`` plans (timing only: no robot needed)."""
-    cmd.validate()
-    feet = FeetGeometry(foot_spacing=0.2, sole_half_extents=(0.1, 0.05), com_height=1.0)  # timing does not depend on it
-    footsteps, duration, _, _ = _footsteps_and_zmp(cmd, feet, np.zeros(2), 0.0)
-    return ContactPlan(footsteps, duration).stepping_interval()
+    return _timing_plan(cmd).stepping_interval()
+
+
+def planned_heading(cmd: WalkCommand, t: float) -> float:
+    """The planned heading [rad] of the walk ``cmd`` at time t [s] (mean of the feet's yaws; no robot needed)."""
+    plan = _timing_plan(cmd)
+    return 0.5 * float(plan.foot_yaw(LEFT, t) + plan.foot_yaw(RIGHT, t))
 
 
 def _footsteps_and_zmp(
