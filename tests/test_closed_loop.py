@@ -137,7 +137,7 @@ def test_second_humanoid_g1_walks_with_payload() -> None:
 def test_push_moves_the_com_and_is_rejected(tmp_path: Path) -> None:
     """A 150 N lateral push at the CoM for 0.2 s (centroidal sim): logged as part of theta_true,
     the CoM is pushed sideways (momentum 30 N s on 90 kg) and comes back."""
-    push = ["push.force=[0.0, 150.0, 0.0]", "push.start_s=1.0", "push.duration_s=0.2", "duration_s=3.0"]
+    push = ["push.force=[0.0, 150.0, 0.0]", "push.start_s=1.0", "push.duration_s=0.2", "duration_s=3.0", "controller.recovery=false"]
     s = run("stand.toml", *push, out=tmp_path)
     quiet = np.load(tmp_path / "log.npz")
     assert not s["fell"] and s["qp_failures"] == 0
@@ -162,3 +162,24 @@ def test_held_adaptation_keeps_theta_hat() -> None:
     assert not held.adapted and np.array_equal(held.theta_hat, first.theta_hat)
     again = ctrl.step(2 * ctrl.period, x).info
     assert again.adapted and not np.array_equal(again.theta_hat, first.theta_hat)
+
+
+def test_a_push_while_standing_is_caught_by_recovery_steps() -> None:
+    """The same push with capture-point recovery on: the walk is replanned from the measured CoM,
+    two steps are added (the stand had none), the first with the foot on the push side (+y: left),
+    the MPC places them (within its bounds), and the CoM ends balanced over the new feet."""
+    sc = load_scenario(ROOT / "configs" / "stand.toml", ["push.force=[0.0, 150.0, 0.0]", "push.start_s=1.0", "push.duration_s=0.2",
+                                                          "duration_s=5.0", "output.progress=false"])
+    setup = build_setup(sc)
+    s = run_centroidal(setup, None)
+    ctrl = setup.controller
+    assert not s["fell"] and s["qp_failures"] == 0
+    rec = [r for r in ctrl.replans if r["reason"] == "recovery"]
+    assert len(rec) >= 1 and 1.0 < rec[0]["t"] < 1.3
+    new = [f for f in ctrl.plan.footsteps if f.t_start > rec[0]["t"]]
+    assert len(new) >= 2 and new[0].foot == 0  # the left foot first: the push is towards +y
+    left, right = (max((f for f in ctrl.plan.footsteps if f.foot == ft), key=lambda f: f.t_start) for ft in (0, 1))
+    mid = 0.5 * (np.asarray(left.position[:2]) + ctrl.step_adjustments.get(left.index, np.zeros(2))
+                 + np.asarray(right.position[:2]) + ctrl.step_adjustments.get(right.index, np.zeros(2)))
+    c_end = ctrl.reference.sample(5.0)[0][:2]
+    assert np.linalg.norm(c_end - mid) < 0.02, (c_end, mid)

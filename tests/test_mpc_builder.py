@@ -201,3 +201,19 @@ def test_angular_momentum_reference_moves_the_optimum() -> None:
     np.testing.assert_allclose(turn.q[cols] - base.q[cols], -2.0 * settings.w_eta[2] * 0.6)
     other = np.setdiff1d(np.arange(L.n), cols)
     np.testing.assert_array_equal(turn.q[other], base.q[other])
+
+
+def test_footstep_bounds_open_outwards_for_each_foot() -> None:
+    """step_lower/upper are the left foot's (y: - inwards, + outwards); the right foot's are mirrored."""
+    rng = np.random.default_rng(11)
+    N, S = 4, 2
+    settings = MpcSettings(horizon=N, step_slots=S, step_lower=(-0.1, -0.05), step_upper=(0.1, 0.12))
+    qp = MpcQP(settings, AdaptiveGains(), MASS)
+    tick = random_tick(rng, N, S)
+    tick.contacts.slot_foot = np.array([0, 1])
+    z = random_point(qp, tick, rng)
+    prob = qp.build_full(tick, lin_at(qp, z, tick))
+    L = qp.layout
+    cols = L.d(np.arange(S)[:, None], np.arange(2))
+    np.testing.assert_allclose(prob.lb[cols], [[-0.1, -0.05], [-0.1, -0.12]])
+    np.testing.assert_allclose(prob.ub[cols], [[0.1, 0.12], [0.1, 0.05]])

@@ -16,6 +16,7 @@ from acmpc.planning import (
     FeetGeometry,
     WalkCommand,
     plan_walk,
+    replan_walk,
 )
 
 G = 9.81
@@ -354,3 +355,70 @@ def test_plan_walk_is_fast() -> None:
     elapsed = time.perf_counter() - t0
     print(f"\nplan_walk(10 steps, cold gains): {elapsed * 1e3:.1f} ms")
     assert elapsed < 0.5
+
+
+# ---------------------------------------------------------------- online replanning
+
+
+@pytest.mark.parametrize("t", [1.3, 2.1, 2.5, 4.45])
+def test_replanning_with_the_same_command_changes_nothing(t: float) -> None:
+    """Mid-walk, the rest of the same command replans to the same footsteps and CoM reference."""
+    cmd = WalkCommand(n_steps=7, forward_speed=0.25, lateral_speed=0.05, yaw_rate=0.15)
+    plan, ref = plan_walk(cmd, FEET, start_xy=(0.5, -0.3), start_yaw=0.4)
+    swinging = any(plan.contact(f, t) is None for f in (0, 1))
+    rest = sum(1 for f in plan.footsteps if f.t_start > t) - int(swinging)
+    # both feet down: the first lift-off comes initial_stand_s after t
+    wait = 1.0 if swinging else min(f.t_end for f in plan.footsteps if f.t_end > t) - t
+    p2, r2 = replan_walk(plan, ref, t, WalkCommand(n_steps=rest, forward_speed=0.25, lateral_speed=0.05, yaw_rate=0.15,
+                                                   initial_stand_s=wait), FEET)
+    assert len(p2.footsteps) == len(plan.footsteps) and p2.duration == pytest.approx(plan.duration)
+    for a, b in zip(plan.footsteps, p2.footsteps):
+        assert (a.index, a.foot) == (b.index, b.foot)
+        assert a.t_start == pytest.approx(b.t_start) and a.t_end == pytest.approx(b.t_end) and a.yaw == pytest.approx(b.yaw)
+        np.testing.assert_allclose(a.position, b.position, atol=1e-12)
+    ts = np.linspace(0.0, plan.duration + 1.0, 400)
+    for x, y in zip(ref.sample(ts), r2.sample(ts)):
+        np.testing.assert_allclose(x, y, atol=1e-9)
+
+
+def test_a_command_change_mid_walk_keeps_the_past_and_the_swing() -> None:
+    """Walking forward, at t = 2.8 (a swing in progress) the command becomes a turn: what has started
+    is kept (footsteps, indices, the swing's target), the CoM reference is unchanged before t and
+    continuous at t, the new footsteps turn, and the new ZMP reference stays inside the soles."""
+    plan, ref = plan_walk(WalkCommand(n_steps=8), FEET)
+    t = 2.8
+    assert plan.contact(1, t) is None or plan.contact(0, t) is None
+    new_cmd = WalkCommand(n_steps=5, forward_speed=0.1, yaw_rate=0.4)
+    p2, r2 = replan_walk(plan, ref, t, new_cmd, FEET)
+    started = [f for f in plan.footsteps if f.t_start <= t]
+    swing_target = next(plan.next_footstep(f, t) for f in (0, 1) if plan.contact(f, t) is None)
+    for f in [*started, swing_target]:
+        g = p2.footsteps[f.index]
+        assert (g.foot, g.t_start) == (f.foot, f.t_start)
+        np.testing.assert_array_equal(g.position, f.position)
+    new = p2.footsteps[swing_target.index + 1:]
+    assert len(new) == 5
+    assert new[0].t_start == pytest.approx(swing_target.t_start + new_cmd.double_support_s + new_cmd.single_support_s)
+    assert new[-2].yaw - swing_target.yaw == pytest.approx(4 * 0.4 * new_cmd.step_period)  # the last step closes, same yaw
+    before = np.linspace(0.0, t - 0.01, 100)
+    for x, y in zip(ref.sample(before), r2.sample(before)):
+        np.testing.assert_allclose(x, y, atol=1e-12)
+    for k in (0, 1):  # position and velocity continuous across t
+        np.testing.assert_allclose(ref.sample(t - 0.005)[k], r2.sample(t - 0.005)[k], atol=1e-9)
+        np.testing.assert_allclose(r2.sample(t - 0.005)[k], r2.sample(t + 0.005)[k], atol=0.02)
+    for tt in np.arange(t + 0.3, p2.duration, 0.05):  # the LIPM ZMP of the new reference inside the support
+        assert _support_margin(p2, tt, r2.lipm_zmp(tt)) > -0.01, tt
+
+
+def test_replanning_after_the_walk_adds_steps_in_place() -> None:
+    """Standing after the walk, two steps in place (a recovery): the chosen foot first, the feet end side by side."""
+    plan, ref = plan_walk(WalkCommand(n_steps=4), FEET)
+    t = plan.duration - 1.0
+    p2, r2 = replan_walk(plan, ref, t, WalkCommand(n_steps=2, forward_speed=0.0, initial_stand_s=0.2), FEET, first_foot=0)
+    new = p2.footsteps[len(plan.footsteps):]
+    assert [f.foot for f in new] == [0, 1]
+    assert new[0].t_start == pytest.approx(t + 0.2 + 0.6)
+    last_l, last_r = new
+    np.testing.assert_allclose(np.linalg.norm(last_l.position - last_r.position), FEET.foot_spacing, atol=1e-12)
+    c_end = r2.sample(p2.duration + 1.0)[0][:2]
+    np.testing.assert_allclose(c_end, 0.5 * (last_l.position[:2] + last_r.position[:2]), atol=1e-3)

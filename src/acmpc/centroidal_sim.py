@@ -16,7 +16,7 @@ import numpy as np
 
 from .config import Scenario
 from .exceptions import ConfigError
-from .controller import AdaptiveMpcController, FootCorners, rot_z
+from .controller import AdaptiveMpcController, FootCorners, RecoverySettings, rot_z
 from .model import GRAVITY, ContactForces, Disturbance, rk4_step
 from .planning import FeetGeometry, plan_walk
 from .qp import QPSettings, make_backend
@@ -77,6 +77,9 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         shift_com=sc.controller.com_shift,
         warm_start=sc.solver.warm_start,
         yaw_inertia=float(robot.inertia[2, 2]),
+        feet=feet,
+        command=sc.walk,
+        recovery=RecoverySettings(sc.controller.recovery, sc.controller.recovery_threshold_m, sc.controller.recovery_min_steps),
     )
     duration = sc.duration_s if sc.duration_s > 0 else plan.duration
     c0, _, _ = reference.sample(0.0)

@@ -86,11 +86,22 @@ class ControllerConfig:
     """``adaptive``: estimate theta (off: theta_hat = 0, the nominal MPC);
     ``stability_constraints``: the Lyapunov and angular-momentum constraints;
     ``com_shift``: shift the CoM reference by the estimated payload's moment
-    (see `acmpc.controller.payload_com_shift`)."""
+    (see `acmpc.controller.payload_com_shift`); ``recovery``: replan the walk
+    from the measured CoM when a push moves the capture point more than
+    ``recovery_threshold_m`` [m] off the plan's, with at least
+    ``recovery_min_steps`` steps (`acmpc.controller.RecoverySettings`)."""
 
     adaptive: bool = True
     stability_constraints: bool = True
     com_shift: bool = True  # move the CoM reference so the estimated payload's moment is balanced
+    recovery: bool = True
+    recovery_threshold_m: float = 0.05
+    recovery_min_steps: int = 2
+
+    def __post_init__(self) -> None:
+        from .controller import RecoverySettings
+
+        RecoverySettings(self.recovery, self.recovery_threshold_m, self.recovery_min_steps)  # validates
 
 
 @dataclass(frozen=True)

@@ -8,15 +8,17 @@ spread over the active corners and clipped into their friction pyramids.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .exceptions import ConfigError
 from .adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, lyapunov_rate, tracking_errors, tracking_force
 from .mpc import N_CORNERS, HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
-from .planning import ComReference, ContactPlan, Footstep
+from .planning import ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk
 from .qp import QPBackend, QPStatus
 
 
@@ -83,6 +85,28 @@ class TickOutput:
     info: TickInfo
 
 
+@dataclass(frozen=True)
+class RecoverySettings:
+    """Capture-point recovery: replan from the measured CoM when a push throws it off the plan.
+
+    When the measured capture point c + c_dot / omega (omega = sqrt(g / com_height)) is more than
+    ``threshold_m`` [m] from the reference's, the walk is replanned from the measured CoM state
+    (`AdaptiveMpcController.replan`): the rest of the command continues from the current feet,
+    with at least ``min_steps`` steps (steps are added after the end of a walk), the first foot
+    to move on the side the capture point went to; the MPC's footstep adjustment (19) then places
+    them.  At most one replan until the first new step has landed."""
+
+    enabled: bool = True
+    threshold_m: float = 0.05
+    min_steps: int = 2
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.threshold_m, (int, float)) or isinstance(self.threshold_m, bool) or not self.threshold_m > 0:
+            raise ConfigError("recovery_threshold_m", f"must be a number > 0 [m], got {self.threshold_m!r}")
+        if isinstance(self.min_steps, bool) or not isinstance(self.min_steps, int) or self.min_steps < 1:
+            raise ConfigError("recovery_min_steps", f"must be an integer >= 1, got {self.min_steps!r}")
+
+
 def payload_com_shift(theta_hat: np.ndarray, arm: np.ndarray, mass: float) -> np.ndarray:
     """Horizontal CoM reference shift [m] that keeps the CoP of the plan under the estimated payload.
 
@@ -112,6 +136,9 @@ class AdaptiveMpcController:
         shift_com: bool = True,
         warm_start: bool = True,
         yaw_inertia: float = 0.0,
+        feet: FeetGeometry | None = None,
+        command: WalkCommand | None = None,
+        recovery: RecoverySettings | None = None,
     ):
         self.mass = float(mass)
         self.corners = corners
@@ -138,6 +165,11 @@ class AdaptiveMpcController:
         self.recorder = None  # optional callable(t, tick, lin, problem, x, status, solve_ms), e.g. acmpc.record.QPRecorder
         self.com_shift = np.zeros(3)  # [m] world, added to the CoM reference
         self.yaw_inertia = float(yaw_inertia)  # [kg m^2] centroidal I_zz: the turn's angular-momentum reference
+        self.feet = feet  # what the planner needs of the robot (replanning)
+        self.command = command  # the walking command the plan follows
+        self.recovery = recovery if recovery is not None else RecoverySettings(enabled=False)
+        self._recovering_until = -math.inf  # [s] no new recovery before the first recovery step has landed
+        self.replans: list[dict] = []  # what each replan did (time, reason, command, first new footstep)
 
     # ----------------------------------------------------------- contacts
     def horizon_contacts(self, t: float) -> HorizonContacts:
@@ -151,6 +183,7 @@ class AdaptiveMpcController:
         slot_of: dict[int, int] = {}
         slot_yaw = np.zeros(S)
         slot_footstep = np.full(S, -1, int)
+        slot_foot = np.zeros(S, int)
         for k in range(N):
             tk = t + k * s.dt + 1e-9
             for foot, step in enumerate(self.plan.stance(tk)):
@@ -164,6 +197,7 @@ class AdaptiveMpcController:
                         slot_of[step.index] = sidx
                         slot_yaw[sidx] = float(step.yaw)
                         slot_footstep[sidx] = step.index
+                        slot_foot[sidx] = step.foot
                     slot[k, cols] = slot_of.get(step.index, -1)
                 active[k, cols] = True
                 points[k, cols], yaw[k, cols] = self._corner_points(step, planned=adjustable)
@@ -175,6 +209,7 @@ class AdaptiveMpcController:
             slot_yaw=slot_yaw,
             slot_used=slot_footstep >= 0,
             slot_footstep=slot_footstep,
+            slot_foot=slot_foot,
         )
 
     def _corner_points(self, step: Footstep, planned: bool) -> tuple[np.ndarray, float]:
@@ -211,6 +246,77 @@ class AdaptiveMpcController:
         """Record where ``step`` touched down (centre [m] world, yaw [rad])."""
         self.footholds.landed[step.index] = (np.asarray(centre, float).copy(), float(yaw))
         self._corner_cache.pop((step.index, True), None)
+
+    # ----------------------------------------------------------- replanning
+    def replan(
+        self,
+        t: float,
+        command: WalkCommand,
+        com_state: tuple[np.ndarray, np.ndarray] | None = None,
+        first_foot: int | None = None,
+        reason: str = "command",
+    ) -> None:
+        """Continue the walk from time t [s] with ``command`` (`acmpc.planning.replan_walk`).
+
+        Footsteps that have started (and a swing in progress) stay; their measured footholds
+        stay; the adjustments of footsteps that are replaced are dropped.  ``com_state`` =
+        (position, velocity) [m, m/s] world restarts the CoM reference from there (the payload
+        shift of the reference is taken out), else it continues from the old reference.
+        """
+        if self.feet is None:
+            raise RuntimeError("replanning needs the controller's FeetGeometry (build it with feet=...)")
+        if com_state is not None:
+            com_state = (np.asarray(com_state[0], float) - self.com_shift, np.asarray(com_state[1], float))
+        # what replan_walk keeps: the footsteps started by t and a swing in progress (a prefix of the plan)
+        n_kept = sum(1 for f in self.plan.footsteps if f.t_start <= t + 1e-9) + \
+            sum(1 for ft in (0, 1) if self.plan.contact(ft, t + 1e-9) is None and self.plan.next_footstep(ft, t + 1e-9) is not None)
+        self.plan, self.reference = replan_walk(self.plan, self.reference, t, command, self.feet,
+                                                com_state=com_state, first_foot=first_foot)
+        for idx in [i for i in self.step_adjustments if i >= n_kept]:
+            del self.step_adjustments[idx]
+        self._corner_cache = {k: v for k, v in self._corner_cache.items() if k[0] < n_kept}
+        self._prev = None  # the previous solution belongs to the old schedule
+        self.command = command
+        nxt = [f for f in self.plan.footsteps if f.t_start > t + 1e-9]
+        self.replans.append(dict(t=float(t), reason=reason, n_steps=int(command.n_steps),
+                                 forward_speed=float(command.forward_speed), lateral_speed=float(command.lateral_speed),
+                                 yaw_rate=float(command.yaw_rate),
+                                 next_footsteps=[(int(f.index), int(f.foot), float(f.t_start), f.position[:2].tolist()) for f in nxt[:4]]))
+
+    def remaining_steps(self, t: float) -> int:
+        """Footsteps of the plan that start after t [s], the swing in progress not counted."""
+        swinging = any(self.plan.contact(ft, t + 1e-9) is None for ft in (0, 1))
+        return sum(1 for f in self.plan.footsteps if f.t_start > t + 1e-9) - int(swinging)
+
+    def _recover_if_pushed(self, t: float, x: np.ndarray) -> None:
+        """Capture-point recovery (`RecoverySettings`): replan from the measured CoM when the capture point left the plan's."""
+        r = self.recovery
+        if not r.enabled or self.feet is None or self.command is None or t < self._recovering_until:
+            return
+        omega = math.sqrt(9.81 / self.reference.com_height)
+        c_ref, v_ref, _ = self.reference.sample(t)
+        xi = x[0:2] + x[3:5] / self.mass / omega
+        xi_ref = (c_ref + self.com_shift)[:2] + v_ref[:2] / omega
+        err = xi - xi_ref
+        if float(np.hypot(*err)) <= r.threshold_m:
+            return
+        cmd = self.command
+        if self.remaining_steps(t) >= r.min_steps:
+            return  # the MPC adjusts the footsteps still to come (19)
+        n = r.min_steps
+        new = dataclasses.replace(cmd, n_steps=n, initial_stand_s=float(cmd.double_support_s))
+        heading = float(self.reference.heading(t))
+        lateral = -math.sin(heading) * err[0] + math.cos(heading) * err[1]  # + = to the left
+        # both feet down: the foot on the side the capture point went to moves first, unless a foot has
+        # just landed (then the other one: feet alternate)
+        latest = max((f for f in self.plan.footsteps if f.t_start <= t + 1e-9), key=lambda f: (f.t_start, f.index))
+        just_landed = latest.t_start > 0.0 and t - latest.t_start < cmd.step_period
+        first_foot = 1 - latest.foot if just_landed else (0 if lateral > 0 else 1)
+        n_before = len([f for f in self.plan.footsteps if f.t_start <= t + 1e-9 or
+                        any(self.plan.contact(ft, t + 1e-9) is None and f is self.plan.next_footstep(ft, t + 1e-9) for ft in (0, 1))])
+        self.replan(t, new, first_foot=first_foot, reason="recovery")
+        first = next((f for f in self.plan.footsteps if f.index >= n_before), None)  # the first new step
+        self._recovering_until = first.t_start if first is not None else t
 
     # ----------------------------------------------------------- tick
     def angular_momentum_reference(self, times: np.ndarray) -> np.ndarray | None:
@@ -258,6 +364,8 @@ class AdaptiveMpcController:
         commanded since the last tick differed from this controller's (mean); the
         estimator then adapts on z2 minus the response to it (`DeficitFilter`)."""
         t_tick = time.perf_counter()
+        if np.all(np.isfinite(x)):
+            self._recover_if_pushed(t, x)
         s = self.settings
         N, dt = s.horizon, s.dt
         m = self.mass

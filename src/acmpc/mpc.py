@@ -112,8 +112,8 @@ class MpcSettings:
     eta_form: str = "linearized"
     alpha_bar: float = 0.3
     eta_reference: str = "turn"  # "turn": eta = h_w - (0, 0, I_zz heading_rate) (the commanded turn); "zero": eta = h_w
-    step_lower: tuple[float, float] = (-0.05, -0.03)
-    step_upper: tuple[float, float] = (0.05, 0.03)
+    step_lower: tuple[float, float] = (-0.1, -0.05)  # (x, y) [m]: y for the left foot (- = inwards), mirrored for the right
+    step_upper: tuple[float, float] = (0.1, 0.1)
     predict_with_theta_hat: bool = True
     sqp_iterations: int = 1
     step_slots: int = 3
@@ -182,7 +182,8 @@ class HorizonContacts:
     each corner's sole; ``slot`` (N, 8) int, the adjustable-footstep slot of the
     corner's footstep (-1: the foot is fixed on the ground or swinging);
     ``slot_yaw`` (S,) [rad]; ``slot_used`` (S,) bool; ``slot_footstep`` (S,)
-    global footstep index (-1 if unused).
+    global footstep index (-1 if unused); ``slot_foot`` (S,) 0 left / 1 right
+    (None: all left), which side the footstep-adjustment bounds open outwards.
     """
 
     active: np.ndarray
@@ -192,6 +193,7 @@ class HorizonContacts:
     slot_yaw: np.ndarray
     slot_used: np.ndarray
     slot_footstep: np.ndarray
+    slot_foot: np.ndarray | None = None
 
 
 @dataclass
@@ -720,6 +722,10 @@ class MpcQP:
         du = ub[L.off_d : L.off_sv].reshape(S, 2)
         dl[:] = np.asarray(s.step_lower, float)
         du[:] = np.asarray(s.step_upper, float)
+        if con.slot_foot is not None:  # the bounds are the left foot's: mirrored laterally for the right foot
+            right = np.asarray(con.slot_foot) == 1
+            dl[right, 1] = -s.step_upper[1]
+            du[right, 1] = -s.step_lower[1]
         lb[L.off_sv :] = 0.0
         return q, h, b, lb, ub
 

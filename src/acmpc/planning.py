@@ -650,6 +650,153 @@ def plan_walk(
     return plan, com
 
 
+def replan_walk(
+    plan: ContactPlan,
+    reference: ComReference,
+    t: float,
+    cmd: WalkCommand,
+    feet: FeetGeometry,
+    com_state: tuple[np.ndarray, np.ndarray] | None = None,
+    step_offset: np.ndarray | None = None,
+    first_foot: int | None = None,
+    preview_s: float = PREVIEW_S,
+) -> tuple[ContactPlan, ComReference]:
+    """Continue a walk from time t [s] with a new command (online replanning).
+
+    What has started by t stays: footsteps in contact or landed, and a swing in
+    progress (it lands where and when it was planned); their indices are kept,
+    so the new plan's footsteps begin with the old ones.  Then ``cmd.n_steps``
+    new steps follow the command from the current feet (the virtual body pose
+    starts at the most recent footstep's, as if it had been placed by this
+    command: a constant command replans to the same footsteps), the first lift-off
+    ``double_support_s`` after the swing in progress lands, or
+    ``cmd.initial_stand_s`` after t if both feet are down (time to move the
+    ZMP onto the stance foot).  ``first_foot`` (0 left, 1 right) picks the
+    first swing foot when both are down (default: the one that moved least
+    recently).  ``step_offset`` [m] (world xy) shifts the new footsteps (a
+    recovery step towards the capture point).  The ZMP reference follows
+    the module's scheme from t on; the CoM reference is re-run by preview
+    control from the old reference's state at t, or from ``com_state`` =
+    (position, velocity) [m, m/s] world (the measured CoM), and is unchanged
+    before t.  The final stand lasts ``cmd.final_stand_s``.
+    """
+    cmd.validate()
+    feet.validate()
+    eps = 1e-9
+    kept = [f for f in plan.footsteps if f.t_start <= t + eps]
+    for foot in (LEFT, RIGHT):  # a swing in progress is committed
+        if plan.contact(foot, t + eps) is None:
+            nxt = plan.next_footstep(foot, t + eps)
+            if nxt is not None:
+                kept.append(nxt)
+    kept.sort(key=lambda f: f.index)
+    if [f.index for f in kept] != list(range(len(kept))):  # pragma: no cover - footsteps are sorted by start time
+        raise RuntimeError("the footsteps started by t are not a prefix of the plan")
+    latest = {foot: max((f for f in kept if f.foot == foot), key=lambda f: f.t_start) for foot in (LEFT, RIGHT)}
+    ss, ds = Fraction(cmd.single_support_s), Fraction(cmd.double_support_s)
+    tq = Fraction(t).limit_denominator(10**6)
+    swinging = [foot for foot in (LEFT, RIGHT) if latest[foot].t_start > t + eps]
+    if swinging:
+        t_land = Fraction(latest[swinging[0]].t_start).limit_denominator(10**6)
+        first_lift = t_land + ds
+        swing = 1 - swinging[0]
+    else:
+        t_land = None
+        first_lift = tq + Fraction(cmd.initial_stand_s)
+        swing = first_foot if first_foot in (LEFT, RIGHT) else min((LEFT, RIGHT), key=lambda f: (latest[f].t_start, f))
+    # the virtual body pose of the most recent footstep (the one it was placed from: the module's scheme)
+    last = max(latest.values(), key=lambda f: (f.t_start, f.index))
+    half = feet.foot_spacing / 2.0
+    body = np.asarray(last.position[:2], float) - _rot(last.yaw) @ np.array([0.0, half if last.foot == LEFT else -half])
+    body_yaw = float(last.yaw)
+    placed: list = [(f.foot, np.asarray(f.position[:2], float), f.yaw, Fraction(f.t_start).limit_denominator(10**6)) for f in kept]
+    n_old = len(placed)
+    lift_offs = _advance_steps(cmd, feet, body, body_yaw, swing, placed, first_lift, step_offset)
+
+    # contact ends: a kept footstep keeps its own, except the latest of each foot, which ends at that foot's next lift-off
+    ends: list[float] = [f.t_end for f in kept] + [math.inf] * (len(placed) - n_old)
+    for foot in (LEFT, RIGHT):
+        ends[latest[foot].index] = math.inf
+    last_of_foot = {foot: latest[foot].index for foot in (LEFT, RIGHT)}
+    for j, lift in zip(range(n_old, len(placed)), lift_offs):
+        foot = placed[j][0]
+        ends[last_of_foot[foot]] = float(lift)
+        last_of_foot[foot] = j
+    footsteps = tuple(
+        kept[j] if j < n_old and ends[j] == kept[j].t_end else
+        Footstep(foot=f, position=_frozen3(xy), yaw=float(yaw), t_start=float(ts), t_end=ends[j], index=j)
+        for j, (f, xy, yaw, ts) in enumerate(placed)
+    )
+    n_new = len(placed) - n_old
+    if n_new:
+        t_last_touch = placed[-1][3]
+    else:
+        t_last_touch = t_land if t_land is not None else tq
+    duration = t_last_touch + Fraction(cmd.final_stand_s)
+    new_plan = ContactPlan(footsteps, float(duration))
+
+    # ZMP knots from t
+    def centre(fs_entry) -> np.ndarray:
+        return np.asarray(fs_entry[1], float)
+
+    p_now = np.asarray(reference.zmp(t), float)
+    knots: list[tuple[Fraction, np.ndarray]] = []
+    if swinging:
+        stance = placed[latest[1 - swinging[0]].index]
+        knots.append((tq, centre(stance)))
+        landed = placed[latest[swinging[0]].index]
+        knots.append((t_land, centre(stance)))
+        if n_new:
+            knots.append((t_land + ds, centre(landed)))
+        stance = landed
+    else:
+        stance = placed[latest[1 - swing].index]
+        knots.append((tq, p_now))
+        if n_new:
+            shift = min(ds, first_lift - tq)
+            if first_lift - shift > tq:
+                knots.append((first_lift - shift, p_now))
+            knots.append((first_lift, centre(stance)))
+    for j in range(n_old, len(placed)):
+        landed = placed[j]
+        knots.append((landed[3], centre(stance)))
+        if j < len(placed) - 1:
+            knots.append((landed[3] + ds, centre(landed)))
+            stance = landed
+    mid = 0.5 * (np.asarray(footsteps[last_of_foot[LEFT]].position[:2]) + np.asarray(footsteps[last_of_foot[RIGHT]].position[:2]))
+    knots.append((t_last_touch + ds, mid))
+    new_t = np.array([float(k[0]) for k in knots])
+    new_xy = np.array([k[1] for k in knots], dtype=float)
+
+    # CoM reference: old samples before t0, preview control from t0 on (the same grid)
+    dt = reference.dt
+    k0 = int(math.ceil((t - reference.times[0]) / dt - 1e-9))
+    t0 = reference.times[0] + k0 * dt
+    if com_state is None:
+        c, v, a = reference.sample(t0)
+        x0 = np.stack([c[:2], v[:2], a[:2]])
+    else:
+        x0 = np.stack([np.asarray(com_state[0], float)[:2], np.asarray(com_state[1], float)[:2], np.zeros(2)])
+    t_last = float(duration) + preview_s
+    n_samples = max(int(math.ceil((t_last - t0) / dt - 1e-9)) + 1, 2)
+    n_prev = int(math.ceil(preview_s / dt - 1e-9))
+    t_ref = t0 + np.arange(n_samples + n_prev) * dt
+    ref = np.stack([np.interp(t_ref, new_t, new_xy[:, i]) for i in (0, 1)], axis=-1)
+    origin = x0[0].copy()
+    x0[0] -= origin
+    states = _preview_control(ref - origin, x0, n_samples, dt, float(feet.com_height), preview_s, Q_ZMP, R_JERK)
+    states[:, 0, :] += origin
+    keep = min(k0, len(reference.times))
+    times = np.concatenate([reference.times[:keep], t0 + np.arange(n_samples) * dt])
+    pos = np.concatenate([reference.position[:keep], np.column_stack([states[:, 0, :], np.full(n_samples, feet.com_height)])])
+    vel = np.concatenate([reference.velocity[:keep], np.column_stack([states[:, 1, :], np.zeros(n_samples)])])
+    acc = np.concatenate([reference.acceleration[:keep], np.column_stack([states[:, 2, :], np.zeros(n_samples)])])
+    before = reference.zmp_knot_times < new_t[0] - 1e-12
+    zmp_t = np.concatenate([reference.zmp_knot_times[before], new_t])
+    zmp_xy = np.concatenate([reference.zmp_knots[before], new_xy])
+    return new_plan, ComReference(times, pos, vel, acc, zmp_t, zmp_xy, feet.com_height, new_plan)
+
+
 def _timing_plan(cmd: WalkCommand) -> ContactPlan:
     """The footsteps of ``cmd`` for a generic robot: their timing and yaws do not depend on the geometry."""
     cmd.validate()
@@ -679,38 +826,15 @@ def _footsteps_and_zmp(
     t_init = Fraction(cmd.initial_stand_s)
     period = ss + ds
     half = feet.foot_spacing / 2.0
-    side = (half, -half)  # lateral offset of the left / right sole in the body frame
 
     # ---- footstep poses ----------------------------------------------------
-    Tf = float(period)
-    body = start.copy()
-    body_yaw = yaw0
     # (foot, xy, yaw, t_start) of each placed footstep, initial stance first
     placed: list[tuple[int, np.ndarray, float, Fraction]] = [
         (LEFT, start + _rot(yaw0) @ np.array([0.0, half]), yaw0, Fraction(0)),
         (RIGHT, start + _rot(yaw0) @ np.array([0.0, -half]), yaw0, Fraction(0)),
     ]
-    lift_offs: list[Fraction] = []
     swing = LEFT if cmd.first_foot == "left" else RIGHT
-    leading = LEFT if cmd.lateral_speed > 0 else RIGHT
-    for k in range(1, n + 1):
-        t_lift = t_init + (k - 1) * period
-        lift_offs.append(t_lift)
-        t_touch = t_lift + ss
-        if k < n:
-            dyaw = cmd.yaw_rate * Tf
-            dy = 2.0 * cmd.lateral_speed * Tf if swing == leading else 0.0
-            step = np.array([cmd.forward_speed * Tf, dy])
-            body = body + _rot(body_yaw + 0.5 * dyaw) @ step
-            body_yaw = body_yaw + dyaw
-            xy = body + _rot(body_yaw) @ np.array([0.0, side[swing]])
-            yaw = body_yaw
-        else:  # last step: next to the stance foot, side by side
-            stance = next(p for p in reversed(placed) if p[0] != swing)
-            yaw = stance[2]
-            xy = stance[1] + _rot(yaw) @ np.array([0.0, side[swing] - side[1 - swing]])
-        placed.append((swing, xy, yaw, t_touch))
-        swing = 1 - swing
+    lift_offs = _advance_steps(cmd, feet, start.copy(), yaw0, swing, placed, t_init)
 
     if n > 0:
         t_last_touch = t_init + (n - 1) * period + ss
@@ -765,6 +889,48 @@ def _footsteps_and_zmp(
     zmp_t = np.array([float(t) for t, _ in knots])
     zmp_xy = np.array([xy for _, xy in knots], dtype=float)
     return footsteps, float(duration), zmp_t, zmp_xy
+
+
+def _advance_steps(
+    cmd: WalkCommand, feet: FeetGeometry, body: np.ndarray, body_yaw: float, swing: int,
+    placed: list, t_first_lift: Fraction, offset: np.ndarray | None = None,
+) -> list[Fraction]:
+    """Append ``cmd.n_steps`` footsteps (foot, xy, yaw, t_start) to ``placed``; return their lift-off times.
+
+    The virtual body pose (``body`` [m] world xy, ``body_yaw`` [rad]) advances by the command at
+    every step (module docstring); ``swing`` is the first foot to move, lifting off at
+    ``t_first_lift`` [s]; ``offset`` [m] (world xy) shifts every new footstep (a recovery step).
+    """
+    ss = Fraction(cmd.single_support_s)
+    period = ss + Fraction(cmd.double_support_s)
+    Tf = float(period)
+    half = feet.foot_spacing / 2.0
+    side = (half, -half)  # lateral offset of the left / right sole in the body frame
+    leading = LEFT if cmd.lateral_speed > 0 else RIGHT
+    shift = np.zeros(2) if offset is None else np.asarray(offset, float)
+    lift_offs: list[Fraction] = []
+    n = int(cmd.n_steps)
+    for k in range(1, n + 1):
+        t_lift = t_first_lift + (k - 1) * period
+        lift_offs.append(t_lift)
+        t_touch = t_lift + ss
+        if k < n:
+            dyaw = cmd.yaw_rate * Tf
+            dy = 2.0 * cmd.lateral_speed * Tf if swing == leading else 0.0
+            step = np.array([cmd.forward_speed * Tf, dy])
+            body = body + _rot(body_yaw + 0.5 * dyaw) @ step
+            body_yaw = body_yaw + dyaw
+            xy = body + _rot(body_yaw) @ np.array([0.0, side[swing]]) + shift
+            yaw = body_yaw
+        else:  # last step: next to the stance foot, side by side
+            stance = next(p for p in reversed(placed) if p[0] != swing)
+            yaw = stance[2]
+            xy = stance[1] + _rot(yaw) @ np.array([0.0, side[swing] - side[1 - swing]])
+            if k == 1:
+                xy = xy + shift
+        placed.append((swing, xy, yaw, t_touch))
+        swing = 1 - swing
+    return lift_offs
 
 
 def _frozen3(xy: np.ndarray) -> np.ndarray:
