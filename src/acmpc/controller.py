@@ -87,14 +87,15 @@ class TickOutput:
 
 @dataclass(frozen=True)
 class RecoverySettings:
-    """Capture-point recovery: replan from the measured CoM when a push throws it off the plan.
+    """Capture-point recovery: steps are added when a push comes with too few left to catch it.
 
     When the measured capture point c + c_dot / omega (omega = sqrt(g / com_height)) is more than
-    ``threshold_m`` [m] from the reference's, the walk is replanned from the measured CoM state
-    (`AdaptiveMpcController.replan`): the rest of the command continues from the current feet,
-    with at least ``min_steps`` steps (steps are added after the end of a walk), the first foot
-    to move on the side the capture point went to; the MPC's footstep adjustment (19) then places
-    them.  At most one replan until the first new step has landed."""
+    ``threshold_m`` [m] from the reference's and fewer than ``min_steps`` steps are left (a push
+    near or after the end of the walk), the walk is replanned (`AdaptiveMpcController.replan`)
+    with ``min_steps`` steps in place, the first lift-off one double support later, the foot on
+    the side the capture point went to first (unless a foot has just landed: feet alternate);
+    the MPC's footstep adjustment (19) places them.  With steps left the MPC adjusts those.  At
+    most one replan until the first new step has landed."""
 
     enabled: bool = True
     threshold_m: float = 0.05
@@ -255,8 +256,9 @@ class AdaptiveMpcController:
         com_state: tuple[np.ndarray, np.ndarray] | None = None,
         first_foot: int | None = None,
         reason: str = "command",
-    ) -> None:
-        """Continue the walk from time t [s] with ``command`` (`acmpc.planning.replan_walk`).
+    ) -> int:
+        """Continue the walk from time t [s] with ``command`` (`acmpc.planning.replan_walk`); returns
+        the index of the first new footstep.
 
         Footsteps that have started (and a swing in progress) stay; their measured footholds
         stay; the adjustments of footsteps that are replaced are dropped.  ``com_state`` =
@@ -282,6 +284,7 @@ class AdaptiveMpcController:
                                  forward_speed=float(command.forward_speed), lateral_speed=float(command.lateral_speed),
                                  yaw_rate=float(command.yaw_rate),
                                  next_footsteps=[(int(f.index), int(f.foot), float(f.t_start), f.position[:2].tolist()) for f in nxt[:4]]))
+        return n_kept
 
     def remaining_steps(self, t: float) -> int:
         """Footsteps of the plan that start after t [s], the swing in progress not counted."""
@@ -289,7 +292,7 @@ class AdaptiveMpcController:
         return sum(1 for f in self.plan.footsteps if f.t_start > t + 1e-9) - int(swinging)
 
     def _recover_if_pushed(self, t: float, x: np.ndarray) -> None:
-        """Capture-point recovery (`RecoverySettings`): replan from the measured CoM when the capture point left the plan's."""
+        """Capture-point recovery (`RecoverySettings`): add steps when the capture point left the plan's near the walk's end."""
         r = self.recovery
         if not r.enabled or self.feet is None or self.command is None or t < self._recovering_until:
             return
@@ -303,8 +306,8 @@ class AdaptiveMpcController:
         cmd = self.command
         if self.remaining_steps(t) >= r.min_steps:
             return  # the MPC adjusts the footsteps still to come (19)
-        n = r.min_steps
-        new = dataclasses.replace(cmd, n_steps=n, initial_stand_s=float(cmd.double_support_s))
+        new = dataclasses.replace(cmd, n_steps=r.min_steps, forward_speed=0.0, lateral_speed=0.0, yaw_rate=0.0,
+                                  initial_stand_s=float(cmd.double_support_s))  # in place: the MPC places them
         heading = float(self.reference.heading(t))
         lateral = -math.sin(heading) * err[0] + math.cos(heading) * err[1]  # + = to the left
         # both feet down: the foot on the side the capture point went to moves first, unless a foot has
@@ -312,10 +315,8 @@ class AdaptiveMpcController:
         latest = max((f for f in self.plan.footsteps if f.t_start <= t + 1e-9), key=lambda f: (f.t_start, f.index))
         just_landed = latest.t_start > 0.0 and t - latest.t_start < cmd.step_period
         first_foot = 1 - latest.foot if just_landed else (0 if lateral > 0 else 1)
-        n_before = len([f for f in self.plan.footsteps if f.t_start <= t + 1e-9 or
-                        any(self.plan.contact(ft, t + 1e-9) is None and f is self.plan.next_footstep(ft, t + 1e-9) for ft in (0, 1))])
-        self.replan(t, new, first_foot=first_foot, reason="recovery")
-        first = next((f for f in self.plan.footsteps if f.index >= n_before), None)  # the first new step
+        first_new = self.replan(t, new, first_foot=first_foot, reason="recovery")
+        first = next((f for f in self.plan.footsteps if f.index >= first_new), None)
         self._recovering_until = first.t_start if first is not None else t
 
     # ----------------------------------------------------------- tick
