@@ -50,7 +50,6 @@ import numpy as np  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
 from acmpc.mpc import (  # noqa: E402
-    N_CORNERS,
     EtaForm,
     HorizonContacts,
     Linearization,
@@ -225,7 +224,7 @@ def _dummy_lin(qp: MpcQP, tick: TickInput) -> Linearization:
     com = np.repeat(tick.x0[None, 0:3], N, 0)
     return Linearization(
         com=com,
-        forces=np.zeros((N, N_CORNERS, 3)),
+        forces=np.zeros((N, qp.layout.P, 3)),
         delta=np.zeros((S, 2)),
         h_ang=np.zeros((N + 1, 3)),
         h_lin=np.zeros((N, 3)),
@@ -246,7 +245,7 @@ def nonlinear_violation(qp: MpcQP, tick: TickInput, z: np.ndarray, full=None) ->
         ineq = max(ineq, float(np.max(need_l - z[L.off_sv : L.off_se])))
     if need_e.size:
         ineq = max(ineq, float(np.max(need_e - z[L.off_se : L.n])))
-    npyr = 4 * N_CORNERS * L.N
+    npyr = 4 * L.P * L.N
     Gp = full.G[:npyr]
     ineq = max(ineq, float(np.max(Gp @ z - full.h[:npyr])))
     with np.errstate(invalid="ignore"):
@@ -302,7 +301,7 @@ class TickNlp:
         eq_keep = np.ones(L.n_eq, bool)
         eq_keep[hw_rows] = False
         in_keep = np.zeros(L.n_in, bool)
-        npyr = 4 * N_CORNERS * N
+        npyr = 4 * L.P * N
         in_keep[:npyr] = np.repeat(tick.contacts.active.ravel(), 4)  # inactive corners: 0 z <= 1
         poly = s.eta_form_enum is EtaForm.POLYHEDRAL
         if L.n_lyap:
@@ -341,7 +340,7 @@ class TickNlp:
         for k in range(N):
             c_k = X[k][0:3]
             torque = ca.DM(np.cross(tick.payload_arm[k], theta_p))
-            for j in range(N_CORNERS):
+            for j in range(L.P):
                 if not act[k, j]:
                     continue
                 f = z[int(L.f(k, j, 0)) : int(L.f(k, j, 0)) + 3]

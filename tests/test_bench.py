@@ -214,7 +214,7 @@ def test_cost_constant_makes_the_cost_a_sum_of_squares(walking_tick):
     import scipy.sparse.linalg as spla
     from acmpc.mpc import MpcQP
 
-    qp0 = MpcQP(dataclasses.replace(qp.settings, w_symmetry=(0.0, 0.0, 0.0), hessian_floor=1e-12), qp.gains, qp.mass)
+    qp0 = MpcQP(dataclasses.replace(qp.settings, w_symmetry=(0.0, 0.0, 0.0), hessian_floor=1e-12), qp.gains, qp.mass, qp.groups)
     full0 = qp0.build_full(tick, lin)
     keep = np.arange(qp0.layout.off_sv)
     P = sp.csc_matrix(full0.P)[keep][:, keep]

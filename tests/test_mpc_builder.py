@@ -9,6 +9,7 @@ from acmpc.adaptation import AdaptiveGains
 from acmpc.mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, TickInput
 
 MASS = 90.27
+SOLES = ((0, 1, 2, 3), (4, 5, 6, 7))  # two soles of 4 corners (Talos)
 
 
 def random_tick(rng: np.random.Generator, N: int, S: int) -> TickInput:
@@ -86,7 +87,7 @@ def test_linearisations_match_finite_differences(seed: int, turning: bool) -> No
     rng = np.random.default_rng(seed)
     N, S = 5, 2
     settings = MpcSettings(horizon=N, step_slots=S, lyapunov="horizon", eta="horizon", eta_form="linearized", alpha_bar=0.05)
-    qp = MpcQP(settings, AdaptiveGains(), MASS)
+    qp = MpcQP(settings, AdaptiveGains(), MASS, SOLES)
     tick = random_tick(rng, N, S)
     if turning:
         tick.hw_ref = np.zeros((N + 1, 3))
@@ -132,7 +133,7 @@ def test_first_knot_constraints_are_exact_away_from_linearisation_point() -> Non
     """At k = 0 the state is measured: the Lyapunov row is exactly linear in the QP variables."""
     rng = np.random.default_rng(5)
     N, S = 4, 2
-    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS)
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS, SOLES)
     tick = random_tick(rng, N, S)
     z_lin = random_point(qp, tick, rng)
     prob = qp.build_full(tick, lin_at(qp, z_lin, tick))
@@ -148,7 +149,7 @@ def test_first_knot_constraints_are_exact_away_from_linearisation_point() -> Non
 def test_pattern_is_fixed_across_ticks() -> None:
     rng = np.random.default_rng(3)
     N, S = 6, 3
-    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS)
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS, SOLES)
     patterns = set()
     for _ in range(4):
         tick = random_tick(rng, N, S)
@@ -165,7 +166,7 @@ def test_reduced_problem_solves_the_full_one() -> None:
 
     rng = np.random.default_rng(11)
     N, S = 6, 2
-    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS)
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS, SOLES)
     tick = random_tick(rng, N, S)
     tick.contacts.points[..., 2] = 0.0
     tick.contacts.slot_used[1] = False
@@ -188,7 +189,7 @@ def test_angular_momentum_reference_moves_the_optimum() -> None:
     rng = np.random.default_rng(7)
     N, S = 6, 2
     settings = MpcSettings(horizon=N, step_slots=S, lyapunov="off", eta="off")
-    qp = MpcQP(settings, AdaptiveGains(), MASS)
+    qp = MpcQP(settings, AdaptiveGains(), MASS, SOLES)
     tick = random_tick(rng, N, S)
     z = random_point(qp, tick, rng)
     lin = lin_at(qp, z, tick)
@@ -208,7 +209,7 @@ def test_footstep_bounds_open_outwards_for_each_foot() -> None:
     rng = np.random.default_rng(11)
     N, S = 4, 2
     settings = MpcSettings(horizon=N, step_slots=S, step_lower=(-0.1, -0.05), step_upper=(0.1, 0.12))
-    qp = MpcQP(settings, AdaptiveGains(), MASS)
+    qp = MpcQP(settings, AdaptiveGains(), MASS, SOLES)
     tick = random_tick(rng, N, S)
     tick.contacts.slot_foot = np.array([0, 1])
     z = random_point(qp, tick, rng)

@@ -12,8 +12,9 @@ from acmpc.mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, TickIn
 from acmpc.qp import QPSettings, QPStatus, make_backend
 
 MASS = 90.27
+SOLES = ((0, 1, 2, 3), (4, 5, 6, 7))  # two soles of 4 corners (Talos)
 N, S = 6, 2
-QP = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS)
+QP = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS, SOLES)
 CORNERS = np.array([[0.105, 0.065, 0], [0.105, -0.065, 0], [-0.105, -0.065, 0], [-0.105, 0.065, 0]], float)
 
 

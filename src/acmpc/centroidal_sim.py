@@ -16,7 +16,8 @@ import numpy as np
 
 from .config import Scenario
 from .exceptions import ConfigError
-from .controller import AdaptiveMpcController, FootCorners, RecoverySettings, rot_z
+from .contacts import ContactSet, ContactSurface
+from .controller import AdaptiveMpcController, RecoverySettings, rot_z
 from .model import GRAVITY, ContactForces, Disturbance, rk4_step
 from .planning import FeetGeometry, plan_walk
 from .qp import QPSettings, make_backend
@@ -36,13 +37,13 @@ class Setup:
     push_start_s: float = 0.0  # [s] when the scenario's push starts on this plan's clock
 
 
-def foot_corners(robot: RobotParams) -> FootCorners:
-    """Sole corner offsets about each sole centre (sole frame) [m]."""
-    out = []
+def robot_contacts(robot: RobotParams) -> ContactSet:
+    """The robot's contact surfaces in the planner's foot order: each sole's corners about its centre (sole frame) [m]."""
+    surfaces = []
     for sole in (robot.left, robot.right):
         centre = sole.corners.mean(axis=0)
-        out.append(np.asarray(sole.corners, float) - centre)
-    return FootCorners(left=out[0], right=out[1])
+        surfaces.append(ContactSurface(sole.frame, np.asarray(sole.corners, float) - centre))
+    return ContactSet(tuple(surfaces))
 
 
 def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
@@ -67,7 +68,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
     mpc = sc.effective_mpc()
     controller = AdaptiveMpcController(
         mass=robot.mass,
-        corners=foot_corners(robot),
+        contacts=robot_contacts(robot),
         plan=plan,
         reference=reference,
         settings=mpc,
@@ -169,7 +170,7 @@ def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = F
         from tqdm import tqdm
 
         bar = tqdm(total=n_steps, unit="ms", desc="centroidal", leave=False)
-    forces = np.zeros((8, 3))
+    forces = np.zeros((ctrl.contacts.n_points, 3))
     t = 0.0
     try:
         for i in range(n_steps):

@@ -17,7 +17,8 @@ import numpy as np
 
 from .exceptions import ConfigError
 from .adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, lyapunov_rate, tracking_errors, tracking_force
-from .mpc import N_CORNERS, HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
+from .contacts import ContactSet
+from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
 from .planning import ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk
 from .qp import QPBackend, QPStatus
 
@@ -26,17 +27,6 @@ def rot_z(yaw: float) -> np.ndarray:
     """Rotation about the world z axis by ``yaw`` [rad]."""
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-@dataclass(frozen=True)
-class FootCorners:
-    """Corner offsets [m] of each sole about its centre, sole frame, (4, 3) each (left, right)."""
-
-    left: np.ndarray
-    right: np.ndarray
-
-    def of(self, foot: int) -> np.ndarray:
-        return self.left if foot == 0 else self.right
 
 
 @dataclass
@@ -79,9 +69,9 @@ class TickInfo:
 
 @dataclass
 class TickOutput:
-    forces: np.ndarray  # (8, 3) [N] world, zero on inactive corners
-    active: np.ndarray  # (8,) bool
-    points: np.ndarray  # (8, 3) [m] world corner positions at this tick
+    forces: np.ndarray  # (P, 3) [N] world, zero on inactive contact points
+    active: np.ndarray  # (P,) bool
+    points: np.ndarray  # (P, 3) [m] world contact-point positions at this tick
     info: TickInfo
 
 
@@ -127,7 +117,7 @@ class AdaptiveMpcController:
     def __init__(
         self,
         mass: float,
-        corners: FootCorners,
+        contacts: ContactSet,
         plan: ContactPlan,
         reference: ComReference,
         settings: MpcSettings,
@@ -142,13 +132,13 @@ class AdaptiveMpcController:
         recovery: RecoverySettings | None = None,
     ):
         self.mass = float(mass)
-        self.corners = corners
+        self.contacts = contacts  # surface i is the plan's foot i
         self.plan = plan
         self.reference = reference
         self.settings = settings
         self.gains = gains
         self.backend = backend
-        self.qp = MpcQP(settings, gains, mass)
+        self.qp = MpcQP(settings, gains, mass, contacts.groups)
         self.estimator = ThetaEstimator.from_gains(gains, mass)
         self.deficit = DeficitFilter(gains.k2_vec, self.mass)
         self.footholds = Footholds()
@@ -158,7 +148,7 @@ class AdaptiveMpcController:
         self._prev: QPSolutionView | None = None
         self._prev_t: float | None = None
         self._warm: np.ndarray | None = None
-        self._f_applied = np.zeros((N_CORNERS, 3))
+        self._f_applied = np.zeros((contacts.n_points, 3))
         self.period = 1.0 / settings.rate_hz
         self.failures = 0
         self.shift_com = shift_com
@@ -177,10 +167,11 @@ class AdaptiveMpcController:
         """Contact schedule and geometry at the knots t + k dt, k = 0..N-1."""
         s = self.settings
         N, S = s.horizon, s.step_slots
-        active = np.zeros((N, N_CORNERS), bool)
-        points = np.zeros((N, N_CORNERS, 3))
-        yaw = np.zeros((N, N_CORNERS))
-        slot = np.full((N, N_CORNERS), -1, int)
+        P = self.contacts.n_points
+        active = np.zeros((N, P), bool)
+        points = np.zeros((N, P, 3))
+        yaw = np.zeros((N, P))
+        slot = np.full((N, P), -1, int)
         slot_of: dict[int, int] = {}
         slot_yaw = np.zeros(S)
         slot_footstep = np.full(S, -1, int)
@@ -190,7 +181,7 @@ class AdaptiveMpcController:
             for foot, step in enumerate(self.plan.stance(tk)):
                 if step is None:
                     continue
-                cols = slice(4 * foot, 4 * foot + 4)
+                cols = self.contacts.slice(foot)
                 adjustable = step.t_start > t + 1e-9 and step.index not in self.footholds.landed
                 if adjustable:
                     if step.index not in slot_of and len(slot_of) < S:
@@ -214,25 +205,26 @@ class AdaptiveMpcController:
         )
 
     def _corner_points(self, step: Footstep, planned: bool) -> tuple[np.ndarray, float]:
-        """World corners (4, 3) [m] and yaw [rad] of a footstep, planned or as landed (cached)."""
+        """World contact points (k, 3) [m] and yaw [rad] of a footstep, planned or as landed (cached)."""
         landed = not planned and step.index in self.footholds.landed
         key = (step.index, landed)
         hit = self._corner_cache.get(key)
         if hit is None:
             centre, fyaw = self.footholds.place(step) if landed else (np.asarray(step.position, float), float(step.yaw))
-            hit = (centre + self.corners.of(step.foot) @ rot_z(fyaw).T, fyaw)
+            hit = (centre + self.contacts.surfaces[step.foot].points @ rot_z(fyaw).T, fyaw)
             self._corner_cache[key] = hit
         return hit
 
     def current_contacts(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(active (8,), corner points (8, 3)) at time t from the plan and the footholds."""
-        active = np.zeros(N_CORNERS, bool)
-        points = np.zeros((N_CORNERS, 3))
+        """(active (P,), contact points (P, 3) [m]) at time t from the plan and the footholds."""
+        active = np.zeros(self.contacts.n_points, bool)
+        points = np.zeros((self.contacts.n_points, 3))
         for foot, step in enumerate(self.plan.stance(t + 1e-9)):
             if step is None:
                 continue
-            active[4 * foot : 4 * foot + 4] = True
-            points[4 * foot : 4 * foot + 4] = self._corner_points(step, planned=False)[0]
+            cols = self.contacts.slice(foot)
+            active[cols] = True
+            points[cols] = self._corner_points(step, planned=False)[0]
         return active, points
 
     def commit_touchdowns(self, t: float) -> None:
@@ -271,7 +263,7 @@ class AdaptiveMpcController:
             com_state = (np.asarray(com_state[0], float) - self.com_shift, np.asarray(com_state[1], float))
         # what replan_walk keeps: the footsteps started by t and a swing in progress (a prefix of the plan)
         n_kept = sum(1 for f in self.plan.footsteps if f.t_start <= t + 1e-9) + \
-            sum(1 for ft in (0, 1) if self.plan.contact(ft, t + 1e-9) is None and self.plan.next_footstep(ft, t + 1e-9) is not None)
+            sum(1 for ft in range(self.plan.n_feet) if self.plan.contact(ft, t + 1e-9) is None and self.plan.next_footstep(ft, t + 1e-9) is not None)
         self.plan, self.reference = replan_walk(self.plan, self.reference, t, command, self.feet,
                                                 com_state=com_state, first_foot=first_foot)
         for idx in [i for i in self.step_adjustments if i >= n_kept]:
@@ -287,9 +279,9 @@ class AdaptiveMpcController:
         return n_kept
 
     def remaining_steps(self, t: float) -> int:
-        """Footsteps of the plan that start after t [s], the swing in progress not counted."""
-        swinging = any(self.plan.contact(ft, t + 1e-9) is None for ft in (0, 1))
-        return sum(1 for f in self.plan.footsteps if f.t_start > t + 1e-9) - int(swinging)
+        """Footsteps of the plan that start after t [s], the swings in progress not counted."""
+        swinging = sum(1 for ft in range(self.plan.n_feet) if self.plan.contact(ft, t + 1e-9) is None)
+        return sum(1 for f in self.plan.footsteps if f.t_start > t + 1e-9) - swinging
 
     def _recover_if_pushed(self, t: float, x: np.ndarray) -> None:
         """Capture-point recovery (`RecoverySettings`): add steps when the capture point left the plan's near the walk's end."""
@@ -308,13 +300,14 @@ class AdaptiveMpcController:
             return  # the MPC adjusts the footsteps still to come (19)
         new = dataclasses.replace(cmd, n_steps=r.min_steps, forward_speed=0.0, lateral_speed=0.0, yaw_rate=0.0,
                                   initial_stand_s=float(cmd.double_support_s))  # in place: the MPC places them
-        heading = float(self.reference.heading(t))
-        lateral = -math.sin(heading) * err[0] + math.cos(heading) * err[1]  # + = to the left
-        # both feet down: the foot on the side the capture point went to moves first, unless a foot has
-        # just landed (then the other one: feet alternate)
-        latest = max((f for f in self.plan.footsteps if f.t_start <= t + 1e-9), key=lambda f: (f.t_start, f.index))
+        # feet down: the foot furthest towards where the capture point went moves first, unless a foot
+        # has just landed (then another one: feet alternate)
+        started = [f for f in self.plan.footsteps if f.t_start <= t + 1e-9]
+        latest = max(started, key=lambda f: (f.t_start, f.index))
         just_landed = latest.t_start > 0.0 and t - latest.t_start < cmd.step_period
-        first_foot = 1 - latest.foot if just_landed else (0 if lateral > 0 else 1)
+        feet = [ft for ft in range(self.plan.n_feet) if not (just_landed and ft == latest.foot)]
+        last_of = {ft: max((f for f in started if f.foot == ft), key=lambda f: f.t_start) for ft in feet}
+        first_foot = max(feet, key=lambda ft: float(np.dot(np.asarray(last_of[ft].position[:2]) - x[0:2], err)))
         first_new = self.replan(t, new, first_foot=first_foot, reason="recovery")
         first = next((f for f in self.plan.footsteps if f.index >= first_new), None)
         self._recovering_until = first.t_start if first is not None else t
@@ -551,19 +544,19 @@ class AdaptiveMpcController:
         return Linearization(com=com, forces=forces, delta=delta, h_ang=h_ang, h_lin=h_lin, u_s=u_s)
 
     def _fallback_forces(self, t: float, u_t: np.ndarray, active: np.ndarray) -> np.ndarray:
-        """Forces when the QP gave nothing usable (world, (8, 3) [N]).
+        """Forces when the QP gave nothing usable (world, (P, 3) [N]).
 
         The previous plan shifted to time t while it still covers t and carries
         the weight on the corners active now; otherwise u_t spread evenly over
         the active corners.  Either way clipped into the friction pyramids.
         """
         s = self.settings
-        forces = np.zeros((N_CORNERS, 3))
+        forces = np.zeros((self.contacts.n_points, 3))
         if self._prev is not None and t - self._prev_t < s.horizon * s.dt:
             k = int(min(math.floor((t - self._prev_t) / s.dt + 1e-9), s.horizon - 1))
             forces = self._prev.forces[k] * active[:, None]
         if forces[:, 2].sum() < 0.5 * max(u_t[2], 0.0) and np.any(active):
-            forces = np.zeros((N_CORNERS, 3))
+            forces = np.zeros((self.contacts.n_points, 3))
             forces[active] = u_t / active.sum()
         fz = np.clip(forces[:, 2], s.f_min, s.f_max)
         forces[:, 2] = fz

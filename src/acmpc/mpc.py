@@ -3,7 +3,8 @@
 Decision vector (fixed layout for a run, world frame unless stated):
 
 - ``x(k) = (c, h_l, h_w)`` for k = 1..N (x(0) is the measurement),
-- ``f(k, j)`` [N], 8 sole corners (left 0-3, right 4-7), k = 0..N-1,
+- ``f(k, j)`` [N], the P contact points (`acmpc.contacts`: e.g. the 4 corners of
+  each of two soles, or one point per foot of a quadruped), k = 0..N-1,
 - ``u_s(k)`` [N], the MPC's correction to the adaptive law, k = 0..N-1,
 - ``delta(s)`` [m], adjustment of the s-th upcoming footstep in its own
   (yawed) frame, s = 0..S-1,
@@ -35,9 +36,7 @@ from .exceptions import ConfigError
 from .model import GRAVITY
 from .sparse import SparsePattern
 
-N_CORNERS = 8
 ETA_REFERENCES = ("turn", "zero")
-CORNERS_PER_FOOT = 4
 INF = np.inf
 
 
@@ -177,9 +176,9 @@ class MpcSettings:
 class HorizonContacts:
     """Contact data over the horizon, world frame.
 
-    active (N, 8) bool; nominal corner positions ``points`` (N, 8, 3) [m] with
-    every adjustable footstep at its desired location; ``yaw`` (N, 8) [rad] of
-    each corner's sole; ``slot`` (N, 8) int, the adjustable-footstep slot of the
+    active (N, P) bool; nominal contact-point positions ``points`` (N, P, 3) [m] with
+    every adjustable footstep at its desired location; ``yaw`` (N, P) [rad] of
+    each point's surface; ``slot`` (N, P) int, the adjustable-footstep slot of the
     corner's footstep (-1: the foot is fixed on the ground or swinging);
     ``slot_yaw`` (S,) [rad]; ``slot_used`` (S,) bool; ``slot_footstep`` (S,)
     global footstep index (-1 if unused); ``slot_foot`` (S,) 0 left / 1 right
@@ -202,7 +201,7 @@ class TickInput:
 
     x0 (9,) measured state; com_ref/vel_ref/acc_ref (N+1, 3) the reference at
     the knots; theta_hat (3,) [N]; payload_arm (N, 3) [m], p_theta - c at each
-    knot; f_prev (8, 3) [N] the forces applied at the previous tick;
+    knot; f_prev (P, 3) [N] the forces applied at the previous tick;
     hw_ref (N+1, 3) [kg m^2/s] the angular-momentum reference at the knots
     (eta = h_w - hw_ref; None: zero, the seed's eta = h_w).
     """
@@ -228,7 +227,7 @@ class TickInput:
 class Linearization:
     """Point around which the bilinear terms are linearised.
 
-    com (N, 3) [m] (com[0] must be the measured CoM), forces (N, 8, 3) [N],
+    com (N, 3) [m] (com[0] must be the measured CoM), forces (N, P, 3) [N],
     delta (S, 2) [m], h_ang (N+1, 3), h_lin (N, 3) and u_s (N, 3) (for the
     whole-horizon Lyapunov constraint).
     """
@@ -287,6 +286,7 @@ class Layout:
     n_lyap: int
     n_eta_slack: int
     n_eta_rows: int
+    P: int  # contact points
 
     @property
     def off_f(self) -> int:
@@ -294,7 +294,7 @@ class Layout:
 
     @property
     def off_u(self) -> int:
-        return self.off_f + 3 * N_CORNERS * self.N
+        return self.off_f + 3 * self.P * self.N
 
     @property
     def off_d(self) -> int:
@@ -317,7 +317,7 @@ class Layout:
         return 9 * (np.asarray(k) - 1) + np.asarray(i)
 
     def f(self, k, j, a) -> np.ndarray:
-        return self.off_f + (np.asarray(k) * N_CORNERS + np.asarray(j)) * 3 + np.asarray(a)
+        return self.off_f + (np.asarray(k) * self.P + np.asarray(j)) * 3 + np.asarray(a)
 
     def u(self, k, a) -> np.ndarray:
         return self.off_u + 3 * np.asarray(k) + np.asarray(a)
@@ -336,10 +336,10 @@ class Layout:
     def us_row(self, k, a) -> np.ndarray:
         return 9 * self.N + 3 * np.asarray(k) + np.asarray(a)
 
-    # inequality rows: pyramids 32N, Lyapunov n_lyap, eta n_eta_rows
+    # inequality rows: pyramids 4PN, Lyapunov n_lyap, eta n_eta_rows
     @property
     def off_lyap_row(self) -> int:
-        return 4 * N_CORNERS * self.N
+        return 4 * self.P * self.N
 
     @property
     def off_eta_row(self) -> int:
@@ -373,7 +373,7 @@ class QPSolutionView:
     """A QP solution unpacked into named arrays (world frame)."""
 
     states: np.ndarray  # (N+1, 9), states[0] = x0
-    forces: np.ndarray  # (N, 8, 3)
+    forces: np.ndarray  # (N, P, 3)
     u_s: np.ndarray  # (N, 3)
     delta: np.ndarray  # (S, 2)
     slack_lyapunov: np.ndarray
@@ -383,10 +383,17 @@ class QPSolutionView:
 class MpcQP:
     """Builds the tick's QP with a fixed sparsity pattern (no solver inside)."""
 
-    def __init__(self, settings: MpcSettings, gains: AdaptiveGains, mass: float):
+    def __init__(self, settings: MpcSettings, gains: AdaptiveGains, mass: float, groups: tuple[tuple[int, ...], ...]):
+        """``groups``: the contact-point indices of each surface (`acmpc.contacts.ContactSet.groups`),
+        numbered 0..P-1 surface after surface; the corner-symmetry cost acts within a surface."""
         self.settings = settings
         self.gains = gains
         self.mass = float(mass)
+        self.groups = tuple(tuple(int(j) for j in g) for g in groups)
+        P = sum(len(g) for g in self.groups)
+        if sorted(j for g in self.groups for j in g) != list(range(P)) or not P:
+            raise ConfigError("contacts", f"groups must number the points 0..P-1 once each, got {groups!r}")
+        self.n_points = P
         N, S = settings.horizon, settings.step_slots
         ly = settings.lyapunov_scope
         et = settings.eta_scope
@@ -394,17 +401,17 @@ class MpcQP:
         n_eta = {ConstraintScope.OFF: 0, ConstraintScope.FIRST: 1, ConstraintScope.HORIZON: N}[et]
         eta_rows_first = 6 if settings.eta_form_enum is EtaForm.POLYHEDRAL else 1
         n_eta_rows = 0 if n_eta == 0 else eta_rows_first + (N - 1 if et is ConstraintScope.HORIZON else 0)
-        self.layout = L = Layout(N=N, S=S, n_lyap=n_lyap, n_eta_slack=n_eta, n_eta_rows=n_eta_rows)
+        self.layout = L = Layout(N=N, S=S, n_lyap=n_lyap, n_eta_slack=n_eta, n_eta_rows=n_eta_rows, P=P)
         self.k1 = gains.k1_vec
         self.k2 = gains.k2_vec
         self.beta = gains.beta_vec
         self._build_patterns()
         self._hessian_pattern()
         diag = np.eye(3, dtype=bool)
-        self._skew_diag_mask = np.broadcast_to(diag, (N, N_CORNERS, 3, 3)).copy()  # structural zeros of S(a)
+        self._skew_diag_mask = np.broadcast_to(diag, (N, P, 3, 3)).copy()  # structural zeros of S(a)
         self._all_eq_rows = np.ones(L.n_eq, bool)
         self._ix_com = L.x(np.arange(1, N + 1)[:, None], np.arange(3))  # (N, 3) columns of c(1..N)
-        self._ix_f0 = L.f(0, np.arange(N_CORNERS)[:, None], np.arange(3))  # (8, 3) columns of f(0)
+        self._ix_f0 = L.f(0, np.arange(P)[:, None], np.arange(3))  # (P, 3) columns of f(0)
         self._w_z1 = np.asarray(settings.w_z1, float)
         self._ix_hw = L.x(np.arange(1, N + 1)[:, None], 6 + np.arange(3))  # (N, 3) columns of h_w(1..N)
         self._w_eta = np.asarray(settings.w_eta, float)
@@ -421,7 +428,7 @@ class MpcQP:
         k_pos = np.arange(1, N)
         i9 = np.arange(9)
         a3 = np.arange(3)
-        j8 = np.arange(N_CORNERS)
+        j8 = np.arange(L.P)
         # x(k+1) - x(k) - ...
         A.add("x_next", L.dyn_row(k_all[:, None], i9), L.x(k_all[:, None] + 1, i9))
         A.add("x_prev", L.dyn_row(k_pos[:, None], i9), L.x(k_pos[:, None], i9))
@@ -457,7 +464,7 @@ class MpcQP:
         r4 = np.arange(4)
         G.add(
             "pyramid",
-            (4 * (k_all[:, None, None, None] * N_CORNERS + j8[None, :, None, None]) + r4[None, None, :, None]),
+            (4 * (k_all[:, None, None, None] * L.P + j8[None, :, None, None]) + r4[None, None, :, None]),
             L.f(k_all[:, None, None, None], j8[None, :, None, None], a3[None, None, None, :]),
         )
         if L.n_lyap:
@@ -506,11 +513,14 @@ class MpcQP:
         diag[L.u(np.arange(N)[:, None], a3)] += 2.0 * np.asarray(s.w_us, float)
         diag[L.d(np.arange(S)[:, None], np.arange(2))] += 2.0 * np.asarray(s.w_step, float)
         kk = np.arange(N)
-        j8 = np.arange(N_CORNERS)
-        self._fidx = fidx = L.f(kk[:, None, None], j8[None, :, None], a3[None, None, :])  # (N, 8, 3)
-        # corner symmetry: |1/4 sum f - f_v|^2 per foot -> 2 Q (I - 11'/4) per component
+        j8 = np.arange(L.P)
+        self._fidx = fidx = L.f(kk[:, None, None], j8[None, :, None], a3[None, None, :])  # (N, P, 3)
+        # corner symmetry: |1/g sum f - f_v|^2 per surface of g points -> 2 Q (I - 11'/g) per component
         wsym = np.asarray(s.w_symmetry, float)
-        diag[fidx] += 2.0 * wsym * 0.75
+        size = np.zeros(L.P)
+        for g in self.groups:
+            size[list(g)] = len(g)
+        diag[fidx] += 2.0 * wsym * (1.0 - 1.0 / size)[None, :, None]
         self._diag_const = diag
         P.add("diag", np.arange(L.n), np.arange(L.n))
         if N > 1:
@@ -518,15 +528,17 @@ class MpcQP:
             hi = fidx[:-1].ravel()
             P.add("rate_lo", lo, hi)
             P.add("rate_hi", hi, lo)
-        pairs = [(p, q) for p in range(CORNERS_PER_FOOT) for q in range(CORNERS_PER_FOOT) if p != q]
-        pp = np.array([p for p, _ in pairs])
-        qq = np.array([q for _, q in pairs])
-        foot = np.arange(2)
-        rows = L.f(kk[:, None, None, None], (foot[None, :, None, None] * 4 + pp[None, None, :, None]), a3)
-        cols = L.f(kk[:, None, None, None], (foot[None, :, None, None] * 4 + qq[None, None, :, None]), a3)
-        P.add("sym", rows, cols)
+        pairs = [(p, q, len(g)) for g in self.groups for p in g for q in g if p != q]  # within a surface
+        if pairs:
+            pp = np.array([p for p, _, _ in pairs])
+            qq = np.array([q for _, q, _ in pairs])
+            rows = L.f(kk[:, None, None], pp[None, :, None], a3)
+            cols = L.f(kk[:, None, None], qq[None, :, None], a3)
+            P.add("sym", rows, cols)
         P.finalize()
-        P.set("sym", np.broadcast_to(-2.0 * wsym / 4.0, (N, 2, len(pairs), 3)))
+        if pairs:
+            gsize = np.array([g for _, _, g in pairs], float)
+            P.set("sym", np.broadcast_to(-2.0 * wsym[None, None, :] / gsize[None, :, None], (N, len(pairs), 3)))
         self._Ppat = P
 
     def _hessian(self, active: np.ndarray) -> np.ndarray:
@@ -534,7 +546,7 @@ class MpcQP:
         wr = self.settings.w_force_rate
         N = self.layout.N
         act = active.astype(float)
-        w = np.empty((N, N_CORNERS))
+        w = np.empty((N, self.layout.P))
         w[0] = wr * act[0]
         w[1:] = wr * act[1:] * act[:-1]  # only between knots where the corner is active at both
         diag = self._diag_const.copy()
@@ -544,7 +556,7 @@ class MpcQP:
         P = self._Ppat
         P.set("diag", diag)
         if N > 1:
-            off = np.broadcast_to((-2.0 * w[1:])[:, :, None], (N - 1, N_CORNERS, 3))
+            off = np.broadcast_to((-2.0 * w[1:])[:, :, None], (N - 1, self.layout.P, 3))
             P.set("rate_lo", off)
             P.set("rate_hi", off)
         return w[0]
@@ -564,7 +576,7 @@ class MpcQP:
         keep[self._fidx] = con.active[:, :, None]
         keep[L.d(np.arange(L.S)[:, None], np.arange(2))] = con.slot_used[:, None]
         rows = np.ones(L.n_in, bool)
-        rows[: 4 * N_CORNERS * L.N] = np.repeat(con.active.ravel(), 4)
+        rows[: 4 * L.P * L.N] = np.repeat(con.active.ravel(), 4)
         on_slot = np.zeros((L.N, L.S), bool)
         kk, jj = np.nonzero(con.slot >= 0)
         on_slot[kk, con.slot[kk, jj]] = True
@@ -598,7 +610,7 @@ class MpcQP:
         m, dt = self.mass, s.dt
         k1, k2 = self.k1, self.k2
         con = tick.contacts
-        act = con.active.astype(float)  # (N, 8)
+        act = con.active.astype(float)  # (N, P)
         theta_p = tick.theta_hat if s.predict_with_theta_hat else np.zeros(3)
         x0 = tick.x0
         c0, hl0, hw0 = x0[0:3], x0[3:6], x0[6:9]
@@ -611,24 +623,24 @@ class MpcQP:
             planar = yaw_planar(con.slot_yaw)  # (S, 3, 2)
             shift = np.einsum("sab,sb->sa", planar, lin.delta)  # (S, 3)
             p_bar[has_slot] += shift[dslot[has_slot]]
-        a_bar = p_bar - lin.com[:, None, :]  # (N, 8, 3)
+        a_bar = p_bar - lin.com[:, None, :]  # (N, P, 3)
         f_bar = lin.forces * act[:, :, None]
-        S_a = skew(a_bar)  # (N, 8, 3, 3)
-        S_f = skew(f_bar)  # (N, 8, 3, 3)
+        S_a = skew(a_bar)  # (N, P, 3, 3)
+        S_f = skew(f_bar)  # (N, P, 3, 3)
 
         A = self._A
-        A.set("hl_f", np.broadcast_to((-dt * act)[:, :, None], (N, N_CORNERS, 3)))
+        A.set("hl_f", np.broadcast_to((-dt * act)[:, :, None], (N, L.P, 3)))
         A.set("hw_f", -dt * act[:, :, None, None] * S_a)
         sum_Sf = S_f.sum(axis=1)  # (N, 3, 3) (inactive already zero)
         A.set("hw_c", -dt * sum_Sf[1:])
         # delta coupling: + dt * sum_{j on slot s} S(f_bar_j) R_s E
         if np.any(has_slot):
-            contrib = np.einsum("kjab,kjbc->kjac", S_f, planar[np.where(has_slot, dslot, 0)])  # (N, 8, 3, 2)
-            onehot = (dslot[:, :, None] == np.arange(S)).astype(float)  # (N, 8, S), zero where no slot
+            contrib = np.einsum("kjab,kjbc->kjac", S_f, planar[np.where(has_slot, dslot, 0)])  # (N, P, 3, 2)
+            onehot = (dslot[:, :, None] == np.arange(S)).astype(float)  # (N, P, S), zero where no slot
             A.set("hw_d", dt * np.einsum("kjac,kjs->ksac", contrib, onehot))
         else:
             A.set("hw_d", 0.0)
-        A.set("us_f", np.broadcast_to(-act[:, :, None], (N, N_CORNERS, 3)))
+        A.set("us_f", np.broadcast_to(-act[:, :, None], (N, L.P, 3)))
 
         b = np.zeros(L.n_eq)
         dyn = b[: 9 * N].reshape(N, 9)
@@ -662,7 +674,7 @@ class MpcQP:
         pyr *= act[:, :, None, None]  # inactive corner: row 0 z <= 1, never binding
         G.set("pyramid", pyr)
         h = np.zeros(L.n_in)
-        h[: 4 * N_CORNERS * N] = np.repeat((1.0 - act).ravel(), 4)
+        h[: 4 * L.P * N] = np.repeat((1.0 - act).ravel(), 4)
         z1_0 = c0 - tick.com_ref[0]
         z2_0 = k1 * z1_0 + hl0 / m - tick.vel_ref[0]
         if L.n_lyap:
@@ -710,8 +722,8 @@ class MpcQP:
         lb = np.full(L.n, -INF)
         ub = np.full(L.n, INF)
         fmax = s.f_max
-        fl = lb[L.off_f : L.off_u].reshape(N, N_CORNERS, 3)
-        fu = ub[L.off_f : L.off_u].reshape(N, N_CORNERS, 3)
+        fl = lb[L.off_f : L.off_u].reshape(N, L.P, 3)
+        fu = ub[L.off_f : L.off_u].reshape(N, L.P, 3)
         # inactive corners are decoupled (zero dynamics coefficients, no pyramid):
         # a wide box keeps them away from any degenerate vertex
         fl[..., 0:2] = -mu_bar * fmax
@@ -756,7 +768,7 @@ class MpcQP:
         states = np.vstack([x0[None, :], z[: 9 * N].reshape(N, 9)])
         return QPSolutionView(
             states=states,
-            forces=z[L.off_f : L.off_u].reshape(N, N_CORNERS, 3).copy(),
+            forces=z[L.off_f : L.off_u].reshape(N, L.P, 3).copy(),
             u_s=z[L.off_u : L.off_d].reshape(N, 3).copy(),
             delta=z[L.off_d : L.off_sv].reshape(S, 2).copy(),
             slack_lyapunov=z[L.off_sv : L.off_se].copy(),

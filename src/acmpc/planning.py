@@ -301,19 +301,20 @@ class ContactPlan:
     stand.
     """
 
-    def __init__(self, footsteps: tuple[Footstep, ...], duration: float):
+    def __init__(self, footsteps: tuple[Footstep, ...], duration: float, n_feet: int | None = None):
         self.footsteps: tuple[Footstep, ...] = tuple(footsteps)
         self.duration: float = float(duration)
-        self._per_foot: tuple[list[Footstep], list[Footstep]] = (
-            [f for f in self.footsteps if f.foot == LEFT],
-            [f for f in self.footsteps if f.foot == RIGHT],
+        self.n_feet: int = int(n_feet) if n_feet is not None else 1 + max(f.foot for f in self.footsteps)
+        self._per_foot: tuple[list[Footstep], ...] = tuple(
+            [f for f in self.footsteps if f.foot == foot] for foot in range(self.n_feet)
         )
+        if any(not fs for fs in self._per_foot):
+            raise ConfigError("plan", "every foot needs an initial footstep")
         self._starts = tuple([f.t_start for f in fs] for fs in self._per_foot)
 
-    @staticmethod
-    def _check_foot(foot: int) -> int:
-        if isinstance(foot, bool) or foot not in (LEFT, RIGHT):
-            raise ConfigError("foot", f"got {foot!r}; expected 0 (left) or 1 (right)")
+    def _check_foot(self, foot: int) -> int:
+        if isinstance(foot, bool) or not isinstance(foot, (int, np.integer)) or not 0 <= foot < self.n_feet:
+            raise ConfigError("foot", f"got {foot!r}; expected 0..{self.n_feet - 1} (biped: 0 left, 1 right)")
         return int(foot)
 
     def footsteps_of(self, foot: int) -> list[Footstep]:
@@ -335,12 +336,12 @@ class ContactPlan:
             return fs
         return None
 
-    def stance(self, t: float) -> tuple[Footstep | None, Footstep | None]:
-        """(left, right): the footstep in contact at time t [s], None while that foot swings.
+    def stance(self, t: float) -> tuple[Footstep | None, ...]:
+        """Per foot (biped: left, right): the footstep in contact at time t [s], None while that foot swings.
 
         Contact holds on [t_start, t_end).
         """
-        return self.contact(LEFT, t), self.contact(RIGHT, t)
+        return tuple(self.contact(foot, t) for foot in range(self.n_feet))
 
     def next_footstep(self, foot: int, t: float) -> Footstep | None:
         """First footstep of ``foot`` with t_start > t [s] (None if there is none)."""
@@ -504,14 +505,13 @@ class ComReference:
         return c[..., :2] - a[..., :2] * self.com_height / GRAVITY_ACC
 
     def heading(self, t: np.ndarray | float) -> np.ndarray:
-        """Planned base yaw [rad] at times t [s]: mean of the two feet's yaws.
+        """Planned base yaw [rad] at times t [s]: mean of the feet's yaws.
 
         A swinging foot's yaw follows its minimum-jerk swing yaw, so the
         heading is smooth; yaws are not wrapped.
         """
-        yl = self._plan.foot_yaw(LEFT, t)
-        yr = self._plan.foot_yaw(RIGHT, t)
-        return 0.5 * (np.asarray(yl) + np.asarray(yr))
+        n = self._plan.n_feet
+        return sum(np.asarray(self._plan.foot_yaw(foot, t)) for foot in range(n)) / n
 
 
 # --------------------------------------------------------------------------

@@ -11,7 +11,6 @@ from typing import Any
 import numpy as np
 
 from .controller import TickOutput, rot_z
-from .mpc import N_CORNERS
 
 SLACK_TOL = 1e-6  # a slack above this counts as used [same units as the constraint]
 
@@ -171,4 +170,4 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-__all__ = ["RunLog", "friction_violation", "N_CORNERS"]
+__all__ = ["RunLog", "friction_violation"]
