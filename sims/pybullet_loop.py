@@ -3,7 +3,7 @@
 One tick of the loop (1 ms of simulation):
 
     PyBullet state -> Pinocchio (q, v) -> centroidal state x (c, h_l, h_w)
-    -> [every 1/mpc.rate_hz] MPC tick: corner forces f (8, 3), theta_hat
+    -> [every 1/mpc.rate_hz] MPC tick: contact-point forces f (P, 3) (the soles' corners), theta_hat
     -> contact switching (plan, with early / late touchdown from the measured contacts)
     -> whole-body QP (acmpc.wbc) -> joint torques -> PyBullet step
 
@@ -24,6 +24,7 @@ import pinocchio as pin
 
 from acmpc.centroidal_sim import Setup, build_setup, run_meta, true_disturbance
 from acmpc.config import Scenario
+from acmpc.contacts import ContactSet, ContactSurface
 from acmpc.controller import rot_z
 from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY
@@ -75,12 +76,12 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     robot = setup.robot
     env = HumanoidEnv(robot.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=robot)
     model = env.model
-    corners = tuple(np.asarray(s.corners, float) for s in (robot.left, robot.right))
+    # the whole-body QP's contacts: the same surfaces as the MPC's, their points in the sole frames
+    contacts = ContactSet(tuple(ContactSurface(sole.frame, np.asarray(sole.corners, float)) for sole in (robot.left, robot.right)))
     torso = "torso_2_link" if model.existFrame("torso_2_link") else model.frames[2].name
     wbc = WholeBodyController(
         model,
-        (robot.spec.left_sole_frame, robot.spec.right_sole_frame),
-        corners,
+        contacts,
         torso,
         np.asarray(robot.q_ref, float),
         sc.wbc,
@@ -281,9 +282,11 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
         from tqdm import tqdm
 
         bar = tqdm(total=n_steps, unit="ms", desc="pybullet", leave=False)
-    forces = np.zeros((8, 3))
+    contacts = wbc.contacts
+    feet = range(contacts.n_surfaces)
+    forces = np.zeros((contacts.n_points, 3))
     heading = 0.0
-    wbc_forces = np.zeros((8, 3))
+    wbc_forces = np.zeros((contacts.n_points, 3))
     theta_hat = np.zeros(3)
     tau = np.zeros(model.nv - 6)
     tau_ratio = np.zeros(model.nv - 6)  # |tau| / limit of the torques applied now
@@ -335,16 +338,16 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                 log.record(
                     foot_force_left=foot_f["left"],
                     foot_force_right=foot_f["right"],
-                    mpc_force_left=forces[0:4].sum(0),
-                    mpc_force_right=forces[4:8].sum(0),
+                    mpc_force_left=forces[contacts.slice(0)].sum(0),
+                    mpc_force_right=forces[contacts.slice(1)].sum(0),
                     torque_clipped=float(env.clipped.any()),
                     torque_ratio_max=float(np.max(tau_ratio)),
                     torque_ratio_argmax=float(np.argmax(tau_ratio)),
-                    wbc_force_left=wbc_forces[0:4].sum(0),
-                    wbc_force_right=wbc_forces[4:8].sum(0),
+                    wbc_force_left=wbc_forces[contacts.slice(0)].sum(0),
+                    wbc_force_right=wbc_forces[contacts.slice(1)].sum(0),
                     wbc_force_deficit=deficit,
                 )
-                if t >= SETTLE_S and all(run.feet[f].in_stance for f in (0, 1)) and all(plan_stance):
+                if t >= SETTLE_S and all(run.feet[f].in_stance for f in feet) and all(plan_stance):
                     meas = foot_f["left"] + foot_f["right"]
                     contact_err.append(float(np.linalg.norm(meas - forces.sum(0))))
                 qj = q[wbc._lim_q]
@@ -355,11 +358,11 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             # the whole-body tick
             c_ref, v_ref, _ = ctrl.reference.sample(t)
             c_ref = c_ref + ctrl.com_shift
-            stance = (run.feet[0].in_stance, run.feet[1].in_stance)
+            stance = tuple(run.feet[f].in_stance for f in feet)
             f_cmd = forces.copy()
-            for foot in (0, 1):
+            for foot in feet:
                 if not stance[foot]:
-                    f_cmd[4 * foot : 4 * foot + 4] = 0.0
+                    f_cmd[contacts.slice(foot)] = 0.0
             a_com = (forces.sum(0) + m * GRAVITY + theta_hat) / m
             cmd = WbcCommand(
                 stance=stance,
@@ -369,7 +372,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                 com_acc=a_com,
                 heading=heading,
                 swing=tuple(
-                    None if stance[f] else _swing_target(run, f, t, run.feet[f].late_since, sole_z) for f in (0, 1)
+                    None if stance[f] else _swing_target(run, f, t, run.feet[f].late_since, sole_z) for f in feet
                 ),
                 external=_external_estimate(run, sc, theta_hat, p_theta),
                 payload_moment=np.cross(p_theta - x[0:3], theta_hat),

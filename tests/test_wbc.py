@@ -8,6 +8,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from acmpc.contacts import ContactSet, ContactSurface
 from acmpc.robot import load_pinocchio_model, load_robot, robot_preset
 from acmpc.wbc import WbcCommand, WbcSettings, WholeBodyController
 
@@ -20,10 +21,8 @@ def talos():
 
 def make(talos, **kw) -> WholeBodyController:
     spec, model, robot = talos
-    return WholeBodyController(
-        model, (spec.left_sole_frame, spec.right_sole_frame), (robot.left.corners, robot.right.corners),
-        "torso_2_link", np.asarray(robot.q_ref), dataclasses.replace(WbcSettings(), **kw),
-    )
+    contacts = ContactSet(tuple(ContactSurface(sole.frame, sole.corners) for sole in (robot.left, robot.right)))
+    return WholeBodyController(model, contacts, "torso_2_link", np.asarray(robot.q_ref), dataclasses.replace(WbcSettings(), **kw))
 
 
 def standing_command(robot, extra_mass: float = 0.0) -> WbcCommand:

@@ -5,12 +5,14 @@ MPC's *corner* forces with the same corner parametrisation and friction
 pyramids as the MPC, which placo's contact models do not expose.
 
 Decision variables ``x = (v_dot, f)``: the generalised acceleration (nv) and
-3-D world forces at the 4 corners of each stance sole.  Torques are
-eliminated, ``tau = M_a v_dot + h_a - J_a' f`` (actuated rows), so::
+3-D world forces at the contact points of each stance surface
+(`acmpc.contacts`: the 4 corners of a sole, the one point of a point foot).
+Torques are eliminated, ``tau = M_a v_dot + h_a - J_a' f`` (actuated rows), so::
 
     min  w_f |f - f_mpc|^2 + sum_tasks w_i |J_i v_dot + Jdot_i v - a_i*|^2 + reg
     s.t. M_b v_dot + h_b = J_b' f              (floating-base rows: Newton-Euler)
-         J_foot v_dot + Jdot_foot v = -Kd v_foot   (each stance sole: no slip)
+         J_foot v_dot + Jdot_foot v = -Kd v_foot   (each stance surface: no slip;
+                                                    6 rows for a sole, 3 for a point foot)
          friction pyramids, f_z >= f_min per corner
          tau_min <= M_a v_dot + h_a - J_a' f <= tau_max
          a_lo(q, v) <= v_dot_j <= a_hi(q, v)      (each joint: position and velocity limits)
@@ -25,8 +27,8 @@ margin is driven back.  If the limits make the QP infeasible (they can
 conflict with the torque limits and the contacts), it is solved again
 without them and the tick is counted (`WbcOutput.limits_relaxed`).
 
-Tasks: CoM (PD to the reference), swing soles (PD on position and
-orientation), torso and pelvis orientation (upright, planned heading; the
+Tasks: CoM (PD to the reference), swing feet (PD on position, and on
+orientation for a sole), torso and pelvis orientation (upright, planned heading; the
 torso leans back against the payload moment), posture (PD to the reference
 configuration).  All vectors world frame (Pinocchio LOCAL_WORLD_ALIGNED);
 corner offsets in the sole frame.
@@ -47,6 +49,7 @@ try:  # the dense inverse-dynamics QP is small: quadprog's Goldfarb-Idnani is th
 except ImportError:  # pragma: no cover - then the backend layer's solver is used
     _quadprog = None
 
+from .contacts import ContactSet
 from .exceptions import ConfigError
 from .qp import QPBackend, QPSettings, QPStatus, make_backend
 
@@ -113,13 +116,13 @@ class SwingTarget:
 class WbcCommand:
     """What the WBC tracks at one instant (world frame)."""
 
-    stance: tuple[bool, bool]  # (left, right) soles in contact
-    forces: np.ndarray  # (8, 3) [N] desired corner forces (left 0-3, right 4-7)
+    stance: tuple[bool, ...]  # per contact surface (biped: left, right): in contact
+    forces: np.ndarray  # (P, 3) [N] desired contact-point forces, the surfaces' points in order
     com: np.ndarray  # (3,) [m]
     com_vel: np.ndarray
     com_acc: np.ndarray
     heading: float  # [rad] torso yaw
-    swing: tuple[SwingTarget | None, SwingTarget | None]
+    swing: tuple[SwingTarget | None, ...]  # per surface
     external: tuple[tuple[str, np.ndarray, np.ndarray], ...] = ()
     """Estimated external forces: (frame, world offset of the point from the frame [m], force [N] world)."""
     payload_moment: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -129,7 +132,7 @@ class WbcCommand:
 @dataclass
 class WbcOutput:
     tau: np.ndarray  # (nv - 6,) [N m] actuated joints, Pinocchio order
-    forces: np.ndarray  # (8, 3) corner forces the QP settled on (zero in swing)
+    forces: np.ndarray  # (P, 3) contact-point forces the QP settled on (zero in swing)
     v_dot: np.ndarray
     status: str
     solve_ms: float
@@ -148,13 +151,16 @@ def _rot_y(a: float) -> np.ndarray:
 
 
 class WholeBodyController:
-    """Inverse-dynamics QP for a free-flyer humanoid with two rectangular soles."""
+    """Inverse-dynamics QP for a free-flyer legged robot: any set of contact surfaces (soles, point feet).
+
+    ``contacts``: one surface per foot, named by its Pinocchio frame, its points given in that
+    frame [m] (a sole's corners, or the origin of a point foot).
+    """
 
     def __init__(
         self,
         model: "pin.Model",
-        sole_frames: tuple[str, str],
-        corners: tuple[np.ndarray, np.ndarray],
+        contacts: ContactSet,
         torso_frame: str,
         q_posture: np.ndarray,
         settings: WbcSettings = WbcSettings(),
@@ -163,9 +169,13 @@ class WholeBodyController:
         self.model = model
         self.data = model.createData()
         self.settings = settings
-        self.sole_ids = tuple(model.getFrameId(f) for f in sole_frames)
+        self.contacts = contacts
+        for surf in contacts.surfaces:
+            if not model.existFrame(surf.name):
+                raise ConfigError("robot.contacts", f"no frame {surf.name!r} in the model")
+        self.sole_ids = tuple(model.getFrameId(surf.name) for surf in contacts.surfaces)
         self.torso_id = model.getFrameId(torso_frame)
-        self.corners = tuple(np.asarray(c, float) for c in corners)  # (4, 3) sole-frame offsets
+        self.corners = tuple(surf.points for surf in contacts.surfaces)  # (k, 3) frame offsets per surface
         self.q_posture = np.asarray(q_posture, float).copy()
         self.nv = model.nv
         arm = np.zeros(model.nv - 6, dtype=bool)
@@ -249,8 +259,10 @@ class WholeBodyController:
         M = d.M.copy()
         M = np.triu(M) + np.triu(M, 1).T
         h = d.nle.copy()
-        stance_feet = [i for i in (0, 1) if cmd.stance[i]]
-        nf = 12 * len(stance_feet)
+        groups = self.contacts.groups
+        stance_feet = [i for i in range(self.contacts.n_surfaces) if cmd.stance[i]]
+        offs = np.cumsum([0] + [3 * len(groups[i]) for i in stance_feet])  # force columns of each stance surface
+        nf = int(offs[-1])
         n = nv + nf
         # contact Jacobians of the corners (world-aligned linear), stacked (nf x nv)
         Jc = np.zeros((nf, nv))
@@ -267,25 +279,29 @@ class WholeBodyController:
         for slot, foot in enumerate(stance_feet):
             J, drift, vel, oMf = self._frame(self.sole_ids[foot], v)
             R = oMf.rotation
-            for c in range(4):
-                r = R @ self.corners[foot][c]
-                Jp = J[:3] - pin.skew(r) @ J[3:]
-                Jc[12 * slot + 3 * c : 12 * slot + 3 * c + 3] = Jp
-            f_des[12 * slot : 12 * slot + 12] = cmd.forces[4 * foot : 4 * foot + 4].ravel()
-            row = np.zeros((6, n))
-            row[:, :nv] = J
+            o = offs[slot]
+            for c, point in enumerate(self.corners[foot]):
+                r = R @ point
+                Jc[o + 3 * c : o + 3 * c + 3] = J[:3] - pin.skew(r) @ J[3:]
+            f_des[o : offs[slot + 1]] = cmd.forces[list(groups[foot])].ravel()
+            rows = 6 if len(groups[foot]) > 1 else 3  # a point foot may roll about its contact
+            row = np.zeros((rows, n))
+            row[:, :nv] = J[:rows]
             eq_rows.append(row)
-            eq_rhs.append(-drift - s.kd_stance * vel)
-        # swing soles
-        for foot in (0, 1):
+            eq_rhs.append(-drift[:rows] - s.kd_stance * vel[:rows])
+        # swing feet
+        for foot in range(self.contacts.n_surfaces):
             tgt = cmd.swing[foot]
             if cmd.stance[foot] or tgt is None:
                 continue
             J, drift, vel, oMf = self._frame(self.sole_ids[foot], v)
             e_pos = tgt.position - oMf.translation
+            a_lin = tgt.acceleration + s.kp_swing * e_pos + s.kd_swing * (tgt.velocity - vel[:3])
+            if len(groups[foot]) == 1:  # a point foot: position only
+                task(J[:3], a_lin - drift[:3], s.w_swing)
+                continue
             R_des = _rot_z(tgt.yaw)
             e_rot = R_des @ pin.log3(R_des.T @ oMf.rotation) * -1.0
-            a_lin = tgt.acceleration + s.kp_swing * e_pos + s.kd_swing * (tgt.velocity - vel[:3])
             a_ang = s.kp_swing * e_rot + s.kd_swing * (np.array([0.0, 0.0, tgt.yaw_rate]) - vel[3:])
             task(J, np.concatenate([a_lin, a_ang]) - drift, s.w_swing)
         # CoM
@@ -329,25 +345,27 @@ class WholeBodyController:
         dyn[:, nv:] = -Jc[:, :6].T
         A = np.vstack([dyn] + eq_rows)
         b = np.concatenate([-h[:6] + tau_ext[:6]] + eq_rhs)
-        # inequalities: pyramids (world-aligned sole frame: yaw of the sole), torque limits
+        # inequalities: pyramids (a sole: its frame's axes; a point foot: the ground normal z, yawed
+        # with the foot's x axis), torque limits
         pyramid = []
         for slot, foot in enumerate(stance_feet):
             R = self.data.oMf[self.sole_ids[foot]].rotation
+            if len(groups[foot]) == 1:
+                R = _rot_z(float(np.arctan2(R[1, 0], R[0, 0])))
             tx, ty, nz = R[:, 0], R[:, 1], R[:, 2]
             pyramid.append(np.vstack([tx - self.mu_bar * nz, -tx - self.mu_bar * nz, ty - self.mu_bar * nz, -ty - self.mu_bar * nz, -nz]))
-        h_pyr = np.tile(np.array([0.0, 0.0, 0.0, 0.0, -s.f_min]), 4 * len(stance_feet))
+        n_pts = nf // 3
+        h_pyr = np.tile(np.array([0.0, 0.0, 0.0, 0.0, -s.f_min]), n_pts)
         Ma = M[6:]
         ha = h[6:] - tau_ext[6:]
         T = np.zeros((nv - 6, n))
         T[:, :nv] = Ma
         T[:, nv:] = -Jc[:, 6:].T
-        n_pyr = 20 * len(stance_feet)
-        G_pyr = np.zeros((n_pyr, n))
-        for slot, D in enumerate(pyramid):  # per corner: 4 pyramid faces + f_n >= f_min, (5, 3) blocks
-            for c in range(4):
-                r0 = 20 * slot + 5 * c
-                c0 = nv + 12 * slot + 3 * c
-                G_pyr[r0 : r0 + 5, c0 : c0 + 3] = D
+        G_pyr = np.zeros((5 * n_pts, n))
+        for slot, D in enumerate(pyramid):  # per point: 4 pyramid faces + f_n >= f_min, (5, 3) blocks
+            for c in range(len(groups[stance_feet[slot]])):
+                k = offs[slot] // 3 + c
+                G_pyr[5 * k : 5 * k + 5, nv + 3 * k : nv + 3 * k + 3] = D
         # joint-limit bounds on v_dot (position and velocity limits)
         if s.joint_limits:
             lim_v, a_lo, a_hi = self.acceleration_bounds(q, v)
@@ -389,13 +407,13 @@ class WholeBodyController:
             ok &= bool(np.all(acc[fin_hi] <= a_hi[fin_hi] + 1e-6) and np.all(acc[fin_lo] >= a_lo[fin_lo] - 1e-6))
             if ok or rows.all():
                 break
-        forces = np.zeros((8, 3))
+        forces = np.zeros((self.contacts.n_points, 3))
         if x is not None:
             v_dot = x[:nv]
             f = x[nv:]
             tau = Ma @ v_dot + ha - Jc[:, 6:].T @ f
             for slot, foot in enumerate(stance_feet):
-                forces[4 * foot : 4 * foot + 4] = f[12 * slot : 12 * slot + 12].reshape(4, 3)
+                forces[list(groups[foot])] = f[offs[slot] : offs[slot + 1]].reshape(-1, 3)
             self.last_tau = tau
         else:
             v_dot = np.zeros(nv)
