@@ -183,3 +183,20 @@ def test_a_push_while_standing_is_caught_by_recovery_steps() -> None:
                  + np.asarray(right.position[:2]) + ctrl.step_adjustments.get(right.index, np.zeros(2)))
     c_end = ctrl.reference.sample(5.0)[0][:2]
     assert np.linalg.norm(c_end - mid) < 0.02, (c_end, mid)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("config,mass_frac", [("laikago_trot_payload.toml", 18.0 / 25.43), ("go2_trot_payload.toml", 7.7 / 16.09)])
+def test_quadruped_trots_with_an_unknown_payload(config: str, mass_frac: float) -> None:
+    """Point feet, a trot, the same MPC: Laikago carries 71 % of its mass, Go2 48 %, on the exact
+    centroidal dynamics; the estimate converges, the final height error is under 5 mm, no friction
+    violation and no QP failure.  The nominal MPC sags by about theta / (m k1 k2)."""
+    s = run(config)
+    assert s["robot"] in ("laikago", "go2")
+    assert s["payload_mass_kg"] == pytest.approx(mass_frac * s["mass_kg"], rel=0.01)
+    assert not s["fell"] and s["qp_failures"] == 0
+    assert s["theta_rel_err"] < 0.01
+    assert s["com_height_err_final_m"] < 0.005
+    assert s["friction_violation_max_N"] < 1e-6
+    nominal = run(config, "controller.adaptive=false", "controller.stability_constraints=false")
+    assert nominal["com_height_err_final_m"] > 0.02

@@ -14,7 +14,7 @@ import pinocchio as pin
 import pytest
 
 from acmpc.model import GRAVITY, ContactForces, Disturbance, centroidal_rate
-from acmpc.robot import RobotParams, centroidal_state, load_pinocchio_model, load_robot, robot_preset
+from acmpc.robot import RobotParams, centroidal_state, load_pinocchio_model, load_robot, resolve_robot_path, robot_preset
 
 RTOL = 1e-8
 TALOS_SEEDS = list(range(8))
@@ -193,3 +193,40 @@ def test_centroidal_momentum_sum_of_bodies(name: str, talos: Setup, g1: Setup, c
         )
     with capsys.disabled():
         print(f"\n[{name}] h vs sum of body momenta: max rel err {worst:.1e}")
+
+
+@pytest.mark.parametrize("name", ["laikago", "go2"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_momentum_rate_quadruped_point_feet(name: str, seed: int):
+    """Four point feet (the foot spheres' lowest points at a random state) and a force on the trunk:
+    the model's momentum rate is Pinocchio's to 1e-8 relative."""
+    from acmpc.robot import load_quadruped, quadruped_preset
+
+    p = load_quadruped(quadruped_preset(name))
+    model = pin.buildModelFromUrdf(resolve_robot_path(p.spec.urdf), pin.JointModelFreeFlyer())
+    assert pin.computeTotalMass(model) == pytest.approx(p.mass, rel=1e-12)
+    rng = np.random.default_rng(seed)
+    data = model.createData()
+    q, v, tau = random_state(model, rng)
+    pin.framesForwardKinematics(model, data, q)
+    fids = [model.getFrameId(f) for f in p.spec.foot_frames]
+    points = np.array([data.oMf[f].translation - np.array([0.0, 0.0, p.spec.foot_radius]) for f in fids])
+    forces = rng.normal(scale=40.0, size=(4, 3))
+    forces[:, 2] += 60.0
+    active = np.array([True, rng.random() < 0.5, True, rng.random() < 0.5])
+    fext = [pin.Force.Zero() for _ in range(model.njoints)]
+    for pt, f, fid, on in zip(points, forces, fids, active):
+        if on:
+            j = model.frames[fid].parentJoint
+            fext[j] += world_to_joint_force(data, j, pt, f)
+    trunk = model.getFrameId(p.spec.trunk_frame)
+    point = data.oMf[trunk].act(rng.uniform(-0.1, 0.1, size=3))  # a payload on the trunk
+    force = np.array([0.0, 0.0, -9.81 * 10.0]) + rng.normal(scale=5.0, size=3)
+    j = model.frames[trunk].parentJoint
+    fext[j] += world_to_joint_force(data, j, point, force)
+    a = pin.aba(model, data, q, v, tau, fext)
+    dhg = pin.computeCentroidalMomentumTimeVariation(model, data, q, v, a)
+    x = centroidal_state(model, model.createData(), q, v)
+    rate = centroidal_rate(x, p.mass, ContactForces(points, forces, active), Disturbance(force, point))
+    assert_close("h_l dot", rate[3:6], dhg.linear, 1e-8)
+    assert_close("h_w dot", rate[6:9], dhg.angular, 1e-8)

@@ -211,7 +211,7 @@ def test_footstep_bounds_open_outwards_for_each_foot() -> None:
     settings = MpcSettings(horizon=N, step_slots=S, step_lower=(-0.1, -0.05), step_upper=(0.1, 0.12))
     qp = MpcQP(settings, AdaptiveGains(), MASS, SOLES)
     tick = random_tick(rng, N, S)
-    tick.contacts.slot_foot = np.array([0, 1])
+    tick.contacts.slot_side = np.array([1, -1])
     z = random_point(qp, tick, rng)
     prob = qp.build_full(tick, lin_at(qp, z, tick))
     L = qp.layout

@@ -16,6 +16,7 @@ from acmpc.planning import (
     FeetGeometry,
     WalkCommand,
     plan_walk,
+    plan_trot,
     replan_walk,
 )
 
@@ -422,3 +423,52 @@ def test_replanning_after_the_walk_adds_steps_in_place() -> None:
     np.testing.assert_allclose(np.linalg.norm(last_l.position - last_r.position), FEET.foot_spacing, atol=1e-12)
     c_end = r2.sample(p2.duration + 1.0)[0][:2]
     np.testing.assert_allclose(c_end, 0.5 * (last_l.position[:2] + last_r.position[:2]), atol=1e-3)
+
+
+# ---------------------------------------------------------------- trot
+
+
+QUAD_FEET = np.array([[0.22, 0.125], [0.22, -0.125], [-0.22, 0.125], [-0.22, -0.125]])  # FL, FR, RL, RR about the CoM
+
+
+def test_trot_alternates_the_diagonals_and_ends_in_the_nominal_stance() -> None:
+    cmd = WalkCommand(n_steps=6, forward_speed=0.3, yaw_rate=0.2, single_support_s=0.3, double_support_s=0.05,
+                      initial_stand_s=0.5, final_stand_s=1.0)
+    plan, ref = plan_trot(cmd, QUAD_FEET, 0.42, start_xy=(0.3, -0.1), start_yaw=0.3)
+    assert plan.n_feet == 4 and len(plan.footsteps) == 4 + 2 * cmd.n_steps
+    assert [f.index for f in plan.footsteps] == list(range(len(plan.footsteps)))
+    for k in range(1, cmd.n_steps + 1):
+        t_lift = 0.5 + (k - 1) * 0.35
+        mid = t_lift + 0.15
+        swinging = {f for f in range(4) if plan.contact(f, mid) is None}
+        assert swinging == ({0, 3} if k % 2 else {1, 2}), (k, swinging)  # FL+RR, then FR+RL
+        assert all(plan.contact(f, t_lift + 0.32) is not None for f in range(4))  # the four-foot stance
+    # the final stance: every foot at its nominal offset about the final body pose, the CoM over their centre
+    last = [max((f for f in plan.footsteps if f.foot == ft), key=lambda f: f.t_start) for ft in range(4)]
+    yaw = last[0].yaw
+    centre = np.mean([f.position[:2] for f in last], axis=0)
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    np.testing.assert_allclose([R.T @ (f.position[:2] - centre) for f in last], QUAD_FEET - QUAD_FEET.mean(0), atol=1e-12)
+    assert yaw - 0.3 == pytest.approx(0.2 * 0.35 * (cmd.n_steps - 1))
+    np.testing.assert_allclose(ref.sample(plan.duration + 1.5)[0][:2], centre, atol=1e-3)
+
+
+def test_trot_raibert_footholds_and_a_reference_over_the_support() -> None:
+    """Mid-walk a pair lands ahead of its nominal offset by half a step (the body's motion during its
+    stance), and the reference's LIPM ZMP stays close to the standing diagonal."""
+    cmd = WalkCommand(n_steps=10, forward_speed=0.4, single_support_s=0.3, double_support_s=0.05, initial_stand_s=0.5)
+    plan, ref = plan_trot(cmd, QUAD_FEET, 0.42)
+    step = 0.4 * 0.35
+    fs = [f for f in plan.footsteps if f.foot == 0]
+    np.testing.assert_allclose(fs[2].position[0] - fs[1].position[0], 2 * step, atol=1e-12)  # FL every other step
+    body_at_touch = 0.0 + step * 3  # the body pose after step 3 (the FL foot's second swing)
+    assert fs[2].position[0] == pytest.approx(body_at_touch + QUAD_FEET[0, 0] + 0.5 * step)
+    for t in np.arange(1.2, 3.6, 0.05):  # in full steps, away from the start and the stop
+        stance = [f for f in plan.stance(t) if f is not None]
+        if len(stance) != 2:
+            continue
+        a, b = (f.position[:2] for f in stance)
+        z = ref.lipm_zmp(t)
+        u, w = b - a, z - a
+        d = (u[0] * w[1] - u[1] * w[0]) / np.linalg.norm(u)  # signed distance to the diagonal
+        assert abs(d) < 0.03, (t, d)

@@ -16,12 +16,12 @@ import numpy as np
 
 from .config import Scenario
 from .exceptions import ConfigError
-from .contacts import ContactSet, ContactSurface
+from .contacts import ContactSet, ContactSurface, point_foot
 from .controller import AdaptiveMpcController, RecoverySettings, rot_z
 from .model import GRAVITY, ContactForces, Disturbance, rk4_step
-from .planning import FeetGeometry, plan_walk
+from .planning import FeetGeometry, plan_trot, plan_walk
 from .qp import QPSettings, make_backend
-from .robot import RobotParams, load_robot, robot_preset
+from .robot import QuadrupedParams, RobotParams, load_quadruped, load_robot, quadruped_names, quadruped_preset, robot_preset
 from .runlog import RunLog, friction_violation
 
 
@@ -47,15 +47,26 @@ def robot_contacts(robot: RobotParams) -> ContactSet:
 
 
 def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
-    """Robot, plan, backend and controller for a scenario (the simulator is separate)."""
-    robot = load_robot(robot_preset(sc.robot.name))
-    feet = FeetGeometry(
-        foot_spacing=robot.foot_spacing,
-        sole_half_extents=tuple(robot.left.half_extents),
-        com_height=robot.com_height,
-        com_offset=tuple(robot.com_offset),
-    )
-    plan, reference = plan_walk(sc.walk, feet)
+    """Robot, plan, backend and controller for a scenario (the simulator is separate).
+
+    A humanoid (two soles) walks (`plan_walk`, replanning and recovery steps available); a
+    quadruped (four point feet) trots (`plan_trot`)."""
+    feet: FeetGeometry | None
+    if sc.robot.name in quadruped_names():
+        robot = load_quadruped(quadruped_preset(sc.robot.name))
+        contacts = ContactSet(tuple(point_foot(f) for f in robot.spec.foot_frames))
+        plan, reference = plan_trot(sc.walk, robot.feet[:, :2], robot.com_height)
+        feet = None
+    else:
+        robot = load_robot(robot_preset(sc.robot.name))
+        contacts = robot_contacts(robot)
+        feet = FeetGeometry(
+            foot_spacing=robot.foot_spacing,
+            sole_half_extents=tuple(robot.left.half_extents),
+            com_height=robot.com_height,
+            com_offset=tuple(robot.com_offset),
+        )
+        plan, reference = plan_walk(sc.walk, feet)
     backend = make_backend(
         solver or sc.solver.name,
         QPSettings(
@@ -68,7 +79,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
     mpc = sc.effective_mpc()
     controller = AdaptiveMpcController(
         mass=robot.mass,
-        contacts=robot_contacts(robot),
+        contacts=contacts,
         plan=plan,
         reference=reference,
         settings=mpc,
@@ -89,12 +100,13 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
                  push_start_s=sc.push.start_time(plan.stepping_interval()))
 
 
-def payload_offset(sc: Scenario, robot: RobotParams) -> np.ndarray:
-    """Where theta acts relative to the CoM, heading frame [m]: the hands for a box, `payload.offset`
-    for a point in the heading frame, and for a point on a link (``offset_frame = "link"``) where
-    that point is at the reference configuration (the centroidal plant has no joint motion)."""
+def payload_offset(sc: Scenario, robot: RobotParams | QuadrupedParams) -> np.ndarray:
+    """Where theta acts relative to the CoM, heading frame [m]: the hands for a humanoid's box (a
+    quadruped's box sits on its trunk at `payload.offset`), `payload.offset` for a point in the
+    heading frame, and for a point on a link (``offset_frame = "link"``) where that point is at
+    the reference configuration (the centroidal plant has no joint motion)."""
     pl = sc.payload
-    if pl.kind == "box":
+    if pl.kind == "box" and isinstance(robot, RobotParams):
         return np.asarray(robot.hands_offset, float)
     if pl.offset_frame == "link":
         import pinocchio as pin

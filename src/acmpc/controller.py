@@ -133,6 +133,12 @@ class AdaptiveMpcController:
     ):
         self.mass = float(mass)
         self.contacts = contacts  # surface i is the plan's foot i
+        # which side of the robot each foot is on (+1 left, -1 right), from the initial stance
+        first = [next(f for f in plan.footsteps if f.foot == ft) for ft in range(plan.n_feet)]
+        mid = np.mean([f.position[:2] for f in first], axis=0)
+        self._foot_side = np.array([
+            1.0 if float(np.dot(f.position[:2] - mid, (-math.sin(f.yaw), math.cos(f.yaw)))) >= 0 else -1.0 for f in first
+        ])
         self.plan = plan
         self.reference = reference
         self.settings = settings
@@ -175,7 +181,7 @@ class AdaptiveMpcController:
         slot_of: dict[int, int] = {}
         slot_yaw = np.zeros(S)
         slot_footstep = np.full(S, -1, int)
-        slot_foot = np.zeros(S, int)
+        slot_side = np.ones(S)
         for k in range(N):
             tk = t + k * s.dt + 1e-9
             for foot, step in enumerate(self.plan.stance(tk)):
@@ -189,7 +195,7 @@ class AdaptiveMpcController:
                         slot_of[step.index] = sidx
                         slot_yaw[sidx] = float(step.yaw)
                         slot_footstep[sidx] = step.index
-                        slot_foot[sidx] = step.foot
+                        slot_side[sidx] = self._foot_side[step.foot]
                     slot[k, cols] = slot_of.get(step.index, -1)
                 active[k, cols] = True
                 points[k, cols], yaw[k, cols] = self._corner_points(step, planned=adjustable)
@@ -201,7 +207,7 @@ class AdaptiveMpcController:
             slot_yaw=slot_yaw,
             slot_used=slot_footstep >= 0,
             slot_footstep=slot_footstep,
-            slot_foot=slot_foot,
+            slot_side=slot_side,
         )
 
     def _corner_points(self, step: Footstep, planned: bool) -> tuple[np.ndarray, float]:

@@ -181,8 +181,9 @@ class HorizonContacts:
     each point's surface; ``slot`` (N, P) int, the adjustable-footstep slot of the
     corner's footstep (-1: the foot is fixed on the ground or swinging);
     ``slot_yaw`` (S,) [rad]; ``slot_used`` (S,) bool; ``slot_footstep`` (S,)
-    global footstep index (-1 if unused); ``slot_foot`` (S,) 0 left / 1 right
-    (None: all left), which side the footstep-adjustment bounds open outwards.
+    global footstep index (-1 if unused); ``slot_side`` (S,) +1 for a foot on the
+    robot's left, -1 on its right (None: all left): the side the footstep-adjustment
+    bounds open outwards.
     """
 
     active: np.ndarray
@@ -192,7 +193,7 @@ class HorizonContacts:
     slot_yaw: np.ndarray
     slot_used: np.ndarray
     slot_footstep: np.ndarray
-    slot_foot: np.ndarray | None = None
+    slot_side: np.ndarray | None = None
 
 
 @dataclass
@@ -734,8 +735,8 @@ class MpcQP:
         du = ub[L.off_d : L.off_sv].reshape(S, 2)
         dl[:] = np.asarray(s.step_lower, float)
         du[:] = np.asarray(s.step_upper, float)
-        if con.slot_foot is not None:  # the bounds are the left foot's: mirrored laterally for the right foot
-            right = np.asarray(con.slot_foot) == 1
+        if con.slot_side is not None:  # the bounds are a left foot's: mirrored laterally for a right foot
+            right = np.asarray(con.slot_side) < 0
             dl[right, 1] = -s.step_upper[1]
             du[right, 1] = -s.step_lower[1]
         lb[L.off_sv :] = 0.0

@@ -937,3 +937,122 @@ def _frozen3(xy: np.ndarray) -> np.ndarray:
     p = np.array([xy[0], xy[1], 0.0])
     p.setflags(write=False)
     return p
+
+
+# --------------------------------------------------------------------------
+# trot (point-foot quadrupeds)
+# --------------------------------------------------------------------------
+
+TROT_PAIRS = ((0, 3), (1, 2))  # (front-left, rear-right), (front-right, rear-left): the diagonals
+
+
+def plan_trot(
+    cmd: WalkCommand,
+    feet_offsets: np.ndarray,
+    com_height: float,
+    start_xy: tuple[float, float] | np.ndarray = (0.0, 0.0),
+    start_yaw: float = 0.0,
+    dt: float = 0.005,
+    preview_s: float = PREVIEW_S,
+) -> tuple[ContactPlan, ComReference]:
+    """Footholds and CoM reference of a trot for a point-foot quadruped.
+
+    feet_offsets (4, 2) [m]: the nominal feet (front-left, front-right, rear-left, rear-right)
+    about the CoM, heading frame.  Timing as `plan_walk` with ``n_steps`` trot steps: in each,
+    one diagonal pair (FL+RR first, then FR+RL) swings for ``single_support_s`` while the other
+    stands, then all four stand for ``double_support_s``.  The virtual body pose advances by the
+    command per step; a swinging pair lands at the new body pose plus its nominal offsets plus
+    half a step of the commanded motion (Raibert's heuristic: the feet land ahead of the hips by
+    half the distance the body covers while they stand); the last two steps bring every foot to
+    its nominal offset about the final body pose.  ZMP reference: the midpoint of the standing diagonal, moving linearly during
+    the four-foot stances; CoM by the same preview control as `plan_walk`, at ``com_height``.
+    """
+    cmd.validate()
+    off = np.asarray(feet_offsets, float)
+    if off.shape != (4, 2) or not np.all(np.isfinite(off)):
+        raise ConfigError("robot.feet", f"expected (4, 2) foot offsets, got shape {off.shape}")
+    start = _vec2("plan.start_xy", start_xy)
+    yaw0 = _real("plan.start_yaw", start_yaw)
+    com_height = _positive("robot.com_height", com_height)
+    n = int(cmd.n_steps)
+    ss, ds = Fraction(cmd.single_support_s), Fraction(cmd.double_support_s)
+    t_init = Fraction(cmd.initial_stand_s)
+    period = ss + ds
+    Tf = float(period)
+    # (foot, xy, yaw, t_start) per footstep; the initial stance first
+    placed: list[tuple[int, np.ndarray, float, Fraction]] = [
+        (f, start + _rot(yaw0) @ off[f], yaw0, Fraction(0)) for f in range(4)
+    ]
+    lift_offs: list[tuple[int, Fraction]] = []
+    body, body_yaw = start.copy(), yaw0
+    for k in range(1, n + 1):
+        t_lift = t_init + (k - 1) * period
+        t_touch = t_lift + ss
+        pair = TROT_PAIRS[(k - 1) % 2]
+        dyaw = cmd.yaw_rate * Tf
+        step = np.array([cmd.forward_speed * Tf, cmd.lateral_speed * Tf])
+        if k < n:
+            body = body + _rot(body_yaw + 0.5 * dyaw) @ step
+            body_yaw = body_yaw + dyaw
+        # Raibert: ahead by half the motion during the stance; the last two steps (one per pair)
+        # land at the nominal offsets, so the walk ends in the nominal stance
+        ahead = 0.5 * (_rot(body_yaw) @ step) if k < n - 1 else np.zeros(2)
+        for f in pair:
+            placed.append((f, body + _rot(body_yaw) @ off[f] + ahead, body_yaw, t_touch))
+            lift_offs.append((f, t_lift))
+    if n > 0:
+        t_last = t_init + (n - 1) * period + ss
+        duration = t_last + Fraction(cmd.final_stand_s)
+    else:
+        t_last = None
+        duration = t_init + Fraction(cmd.final_stand_s)
+    # contact ends: each lift-off ends the latest footstep of that foot
+    ends: list[Fraction | None] = [None] * len(placed)
+    last_of = {f: f for f in range(4)}
+    lifts = iter(lift_offs)
+    for j in range(4, len(placed)):
+        foot, t_lift = next(lifts)
+        ends[last_of[foot]] = t_lift
+        last_of[foot] = j
+    order = sorted(range(len(placed)), key=lambda j: (placed[j][3], placed[j][0]))
+    index_of = {j: i for i, j in enumerate(order)}
+    footsteps = tuple(
+        Footstep(foot=placed[j][0], position=_frozen3(placed[j][1]), yaw=float(placed[j][2]), t_start=float(placed[j][3]),
+                 t_end=math.inf if ends[j] is None else float(ends[j]), index=index_of[j])
+        for j in order
+    )
+    plan = ContactPlan(footsteps, float(duration), n_feet=4)
+
+    # ZMP knots: the standing diagonal's midpoint in each step, linear across the four-foot stances
+    latest = {f: placed[f][1] for f in range(4)}
+    centre = lambda feet: np.mean([latest[f] for f in feet], axis=0)  # noqa: E731
+    c0 = start.copy()
+    knots: list[tuple[Fraction, np.ndarray]] = [(Fraction(0), c0)]
+    j = 4
+    for k in range(1, n + 1):
+        pair = TROT_PAIRS[(k - 1) % 2]
+        stance = TROT_PAIRS[k % 2]
+        t_lift = t_init + (k - 1) * period
+        shift = min(ds, t_lift) if k == 1 else ds
+        if k == 1 and t_lift - shift > 0:
+            knots.append((t_lift - shift, c0))
+        knots.append((t_lift, centre(stance)))
+        knots.append((t_lift + ss, centre(stance)))
+        for f in pair:
+            latest[f] = placed[j][1]
+            j += 1
+    if n > 0:
+        knots.append((t_last + ds, centre(range(4))))
+    zmp_t = np.array([float(t) for t, _ in knots])
+    zmp_xy = np.array([xy for _, xy in knots], dtype=float)
+    t_end = float(duration) + preview_s
+    n_samples = int(math.ceil(t_end / dt - 1e-9)) + 1
+    n_prev = int(math.ceil(preview_s / dt - 1e-9))
+    t_ref = np.arange(n_samples + n_prev) * dt
+    ref = np.stack([np.interp(t_ref, zmp_t, zmp_xy[:, i]) for i in (0, 1)], axis=-1)
+    states = _preview_control(ref - c0, np.zeros((3, 2)), n_samples, dt, com_height, preview_s, Q_ZMP, R_JERK)
+    states[:, 0, :] += c0
+    pos = np.column_stack([states[:, 0, :], np.full(n_samples, com_height)])
+    vel = np.column_stack([states[:, 1, :], np.zeros(n_samples)])
+    acc = np.column_stack([states[:, 2, :], np.zeros(n_samples)])
+    return plan, ComReference(np.arange(n_samples) * dt, pos, vel, acc, zmp_t, zmp_xy, com_height, plan)

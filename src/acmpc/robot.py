@@ -36,6 +36,11 @@ __all__ = [
     "load_pinocchio_model",
     "load_robot",
     "centroidal_state",
+    "QuadrupedSpec",
+    "QuadrupedParams",
+    "quadruped_preset",
+    "quadruped_names",
+    "load_quadruped",
 ]
 
 _ERD = "example-robot-data"
@@ -424,3 +429,95 @@ def centroidal_state(model: pin.Model, data: pin.Data, q: np.ndarray, v: np.ndar
     x[3:6] = hg.linear
     x[6:9] = hg.angular
     return x
+
+
+# ---------------------------------------------------------------------------
+# Point-foot robots (quadrupeds)
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class QuadrupedSpec:
+    """A point-foot robot from its URDF (immutable).
+
+    foot_frames: the feet in the planner's order (front-left, front-right, rear-left, rear-right);
+    foot_radius [m]: the foot sphere's radius (the contact point is that far below the frame
+    origin when standing); stance: ((joint, angle [rad]), ...) of the standing configuration
+    (the base height is then set so the feet touch z = 0); trunk_frame: the body the payload sits on.
+    """
+
+    name: str
+    urdf: str
+    foot_frames: tuple[str, ...]
+    foot_radius: float
+    stance: tuple[tuple[str, float], ...]
+    trunk_frame: str
+
+
+def _stance(thigh: float, calf: float) -> tuple[tuple[str, float], ...]:
+    return tuple((f"{leg}_{j}_joint", a) for leg in ("FL", "FR", "RL", "RR") for j, a in (("hip", 0.0), ("thigh", thigh), ("calf", calf)))
+
+
+_QUADRUPEDS: dict[str, QuadrupedSpec] = {
+    # Unitree's predecessor of Aliengo (the paper's robot): 25.4 kg in the URDF
+    "laikago": QuadrupedSpec("laikago", "laikago_description/urdf/laikago.urdf", ("FL_foot", "FR_foot", "RL_foot", "RR_foot"),
+                             0.0265, _stance(0.67, -1.3), "trunk"),
+    # Go2: 16.1 kg; the feet are meshes in the URDF, radius of their contact sphere 0.022 m
+    "go2": QuadrupedSpec("go2", "go2_description/urdf/go2.urdf", ("FL_foot", "FR_foot", "RL_foot", "RR_foot"),
+                         0.022, _stance(0.9, -1.8), "base"),
+}
+
+
+def quadruped_names() -> tuple[str, ...]:
+    return tuple(_QUADRUPEDS)
+
+
+def quadruped_preset(name: str) -> QuadrupedSpec:
+    """The built-in `QuadrupedSpec` called ``name`` ("laikago", "go2")."""
+    try:
+        return _QUADRUPEDS[name]
+    except (KeyError, TypeError):
+        raise ConfigError("robot.name", f"unknown quadruped {name!r}; allowed: {', '.join(_QUADRUPEDS)}") from None
+
+
+@dataclass(frozen=True, eq=False)
+class QuadrupedParams:
+    """A quadruped at its standing configuration (feet on z = 0), world = heading frame.
+
+    mass [kg]; com_height [m]; inertia (3, 3) [kg m^2] centroidal, world axes; feet (4, 3) [m]
+    the contact points (sphere bottoms) minus the CoM at q_ref; q_ref the Pinocchio
+    configuration; contacts the point feet (named by their frames) for the MPC and the WBC.
+    """
+
+    name: str
+    mass: float
+    com_height: float
+    inertia: np.ndarray
+    feet: np.ndarray
+    q_ref: np.ndarray
+    spec: QuadrupedSpec
+
+
+def load_quadruped(spec: QuadrupedSpec) -> QuadrupedParams:
+    """`QuadrupedParams` of ``spec`` (Pinocchio): the standing configuration with the feet on z = 0."""
+    model = pin.buildModelFromUrdf(resolve_robot_path(spec.urdf), pin.JointModelFreeFlyer())
+    data = model.createData()
+    fids = [_frame_id(model, f, "robot.foot_frames") for f in spec.foot_frames]
+    q = pin.neutral(model)
+    for joint, angle in spec.stance:
+        if not model.existJointName(joint):
+            raise ConfigError("robot.stance", f"joint {joint!r} not in the model")
+        q[model.joints[model.getJointId(joint)].idx_q] = float(angle)
+    pin.framesForwardKinematics(model, data, q)
+    z = np.array([data.oMf[f].translation[2] for f in fids]) - spec.foot_radius
+    q[2] -= z.mean()
+    if np.ptp(z) > _FLAT_TOL:
+        raise ConfigError("robot.stance", f"the feet are not level at the standing configuration: heights {z.tolist()} m")
+    pin.framesForwardKinematics(model, data, q)
+    com = np.array(pin.centerOfMass(model, data, q), dtype=float)
+    feet = np.array([data.oMf[f].translation - np.array([0.0, 0.0, spec.foot_radius]) for f in fids]) - com
+    pin.ccrba(model, data, q, np.zeros(model.nv))
+    return QuadrupedParams(
+        name=spec.name, mass=float(pin.computeTotalMass(model)), com_height=float(com[2]),
+        inertia=_frozen(np.array(data.Ig.inertia)), feet=_frozen(feet), q_ref=_frozen(q), spec=spec,
+    )
