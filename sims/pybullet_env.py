@@ -52,7 +52,15 @@ from acmpc.pybullet_bridge import (
     quat_multiply,
     quat_to_matrix,
 )
-from acmpc.robot import RobotParams, RobotSpec, load_pinocchio_model, load_robot, resolve_robot_path
+from acmpc.robot import (
+    QuadrupedParams,
+    QuadrupedSpec,
+    RobotParams,
+    RobotSpec,
+    load_quadruped,
+    load_robot,
+    resolve_robot_path,
+)
 
 __all__ = [
     "Contact",
@@ -154,6 +162,12 @@ class BoxPayload:
 # ---------------------------------------------------------------------------
 
 
+def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> quaternion (x, y, z, w)."""
+    q = pin.Quaternion(np.asarray(R, dtype=float))
+    return np.array([q.x, q.y, q.z, q.w])
+
+
 class HumanoidEnv:
     """A humanoid on flat ground in PyBullet, torque-controlled, Pinocchio conventions.
 
@@ -194,13 +208,16 @@ class HumanoidEnv:
         mass_tol: float = 1e-3,
         min_base_height: float | None = None,
         max_tilt: float = np.deg2rad(45.0),
-        params: RobotParams | None = None,
+        params: RobotParams | QuadrupedParams | None = None,
     ):
         self.spec = spec
         self.dt = float(dt)
-        self.model = load_pinocchio_model(spec)
+        self.quadruped = isinstance(spec, QuadrupedSpec)
+        self.model = pin.buildModelFromUrdf(resolve_robot_path(spec.urdf), pin.JointModelFreeFlyer())
         self.data = self.model.createData()
-        self.params = params if params is not None else load_robot(spec)
+        if params is None:
+            params = load_quadruped(spec) if self.quadruped else load_robot(spec)
+        self.params = params
         self.urdf_path = resolve_robot_path(spec.urdf)
 
         self.client = p.connect(p.GUI if gui else p.DIRECT)
@@ -296,7 +313,13 @@ class HumanoidEnv:
             )
 
             # feet: the link carrying each sole frame's collision geometry, plus links fixed to it
-            self.sole_frames = {"left": spec.left_sole_frame, "right": spec.right_sole_frame}
+            # the feet, in the planner's order: a humanoid's soles ("left", "right"), a quadruped's
+            # point feet ("FL", "FR", "RL", "RR")
+            if self.quadruped:
+                self.sole_frames = {f.split("_")[0]: f for f in spec.foot_frames}
+            else:
+                self.sole_frames = {"left": spec.left_sole_frame, "right": spec.right_sole_frame}
+            self.foot_names = tuple(self.sole_frames)
             self._sole_fid = {s: self.model.getFrameId(f) for s, f in self.sole_frames.items()}
             self.foot_links: dict[str, tuple[int, ...]] = {}
             self.foot_link_names: dict[str, str] = {}
@@ -681,6 +704,50 @@ class HumanoidEnv:
             p.changeConstraint(cid, maxForce=float(max_force), physicsClientId=c)
             cids.append(cid)
         payload = BoxPayload(body, float(mass), tuple(float(s) for s in size), links, tuple(cids))
+        self.payloads.append(payload)
+        self._contact_cache = None
+        return payload
+
+    def add_box_on_link(
+        self,
+        mass: float,
+        size: Sequence[float],
+        link: str | int,
+        offset: Sequence[float] = (0.0, 0.0, 0.0),
+        max_force: float = 1e6,
+        rgba: Sequence[float] = (0.85, 0.55, 0.2, 1.0),
+    ) -> BoxPayload:
+        """A rigid box (``mass`` [kg], ``size`` full extents [m]) fixed on ``link`` (the base too),
+        its centre at ``offset`` [m] in the link's URDF frame, its axes the link's: a load strapped
+        on a quadruped's trunk.  It does not collide with the robot (it does with the ground)."""
+        c = self.client
+        li = self.link_index(link)
+        p_in, R_in = self._link_inertial_pose(li)
+        if li == -1:
+            p_fr, R_fr = self.base_pose()
+        else:
+            ls = p.getLinkState(self.robot, li, computeForwardKinematics=1, physicsClientId=c)
+            p_fr, R_fr = np.array(ls[4]), quat_to_matrix(ls[5])
+        centre = p_fr + R_fr @ np.asarray(offset, dtype=float)
+        q_box = _matrix_to_quat(R_fr)
+        half = [0.5 * float(x) for x in size]
+        cs = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vs = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=list(rgba), physicsClientId=c)
+        body = p.createMultiBody(baseMass=float(mass), baseCollisionShapeIndex=cs, baseVisualShapeIndex=vs,
+                                 basePosition=centre.tolist(), baseOrientation=q_box.tolist(), physicsClientId=c)
+        p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+        for j in range(-1, self.num_links):
+            p.setCollisionFilterPair(self.robot, body, j, -1, 0, physicsClientId=c)
+        q_in = _matrix_to_quat(R_in)
+        cid = p.createConstraint(
+            parentBodyUniqueId=self.robot, parentLinkIndex=li, childBodyUniqueId=body, childLinkIndex=-1,
+            jointType=p.JOINT_FIXED, jointAxis=[0.0, 0.0, 0.0],
+            parentFramePosition=(R_in.T @ (centre - p_in)).tolist(), childFramePosition=[0.0, 0.0, 0.0],
+            parentFrameOrientation=quat_multiply(quat_conjugate(q_in), q_box).tolist(),
+            childFrameOrientation=[0.0, 0.0, 0.0, 1.0], physicsClientId=c,
+        )
+        p.changeConstraint(cid, maxForce=float(max_force), physicsClientId=c)
+        payload = BoxPayload(body, float(mass), tuple(float(x) for x in size), (self.link_name(li),), (cid,))
         self.payloads.append(payload)
         self._contact_cache = None
         return payload

@@ -25,6 +25,7 @@ import pinocchio as pin
 from acmpc.centroidal_sim import Setup, build_setup, run_meta, true_disturbance
 from acmpc.config import Scenario
 from acmpc.contacts import ContactSet, ContactSurface
+from acmpc.robot import QuadrupedParams
 from acmpc.controller import rot_z
 from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY
@@ -34,7 +35,6 @@ from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
 
 from .pybullet_env import HumanoidEnv, VideoRecorder
 
-TOUCHDOWN_FORCE_N = 30.0  # [N] normal force that counts as a touchdown
 EARLY_TOUCHDOWN_PHASE = 0.8  # an early contact after this fraction of the swing ends it
 LATE_TOUCHDOWN_MAX_S = 0.15  # [s] how long a late foot keeps descending before it is declared in stance
 LATE_DESCENT_SPEED = 0.1  # [m/s]
@@ -58,7 +58,11 @@ class PybulletRun:
     setup: Setup
     env: HumanoidEnv
     wbc: WholeBodyController
-    feet: list[FootSwitch] = field(default_factory=lambda: [FootSwitch(), FootSwitch()])
+    feet: list[FootSwitch] = field(default_factory=list)  # one per contact surface (foot)
+
+    def __post_init__(self) -> None:
+        if not self.feet:
+            self.feet = [FootSwitch() for _ in range(self.wbc.contacts.n_surfaces)]
 
 
 def _yaw(R: np.ndarray) -> float:
@@ -76,9 +80,14 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     robot = setup.robot
     env = HumanoidEnv(robot.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=robot)
     model = env.model
-    # the whole-body QP's contacts: the same surfaces as the MPC's, their points in the sole frames
-    contacts = ContactSet(tuple(ContactSurface(sole.frame, np.asarray(sole.corners, float)) for sole in (robot.left, robot.right)))
-    torso = "torso_2_link" if model.existFrame("torso_2_link") else model.frames[2].name
+    # the whole-body QP's contacts: the same surfaces as the MPC's, their points in the foot frames (a
+    # sole's corners; a point foot's sphere bottom, below its frame along world z: see acmpc.wbc)
+    if isinstance(robot, QuadrupedParams):
+        contacts = ContactSet(tuple(ContactSurface(f, np.array([[0.0, 0.0, -robot.spec.foot_radius]])) for f in robot.spec.foot_frames))
+        torso = robot.spec.trunk_frame
+    else:
+        contacts = ContactSet(tuple(ContactSurface(sole.frame, np.asarray(sole.corners, float)) for sole in (robot.left, robot.right)))
+        torso = "torso_2_link" if model.existFrame("torso_2_link") else model.frames[2].name
     wbc = WholeBodyController(
         model,
         contacts,
@@ -86,7 +95,8 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         np.asarray(robot.q_ref, float),
         sc.wbc,
     )
-    if sc.payload.kind == "point" and not model.existFrame(sc.payload.link):
+    loaded = sc.payload.mass > 0 or np.any(np.asarray(sc.payload.force) != 0)
+    if loaded and sc.payload.kind == "point" and not model.existFrame(sc.payload.link):
         env.close()
         raise ConfigError("payload.link", f"no link {sc.payload.link!r} in the {robot.name} model")
     add_disturbances(env, sc, push_start_s=setup.push_start_s)
@@ -103,7 +113,9 @@ def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> Non
     """
     pl = sc.payload
     if pl.mass > 0 or np.any(np.asarray(pl.force) != 0):
-        if pl.kind == "box":
+        if pl.kind == "box" and env.quadruped:  # strapped on the trunk at payload.offset (trunk frame)
+            env.add_box_on_link(pl.mass, pl.box_size, env.spec.trunk_frame, offset=pl.offset)
+        elif pl.kind == "box":
             env.add_box_payload(pl.mass, size=pl.box_size)
             if np.any(np.asarray(pl.force) != 0):
                 env.add_external_force(pl.force, env.spec.hand_frames[0], t_start=pl.start_s)
@@ -125,6 +137,8 @@ def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray) -> np.ndarra
     d = run.wbc.data
     m = run.wbc.model
     pl = sc.payload
+    if pl.kind == "box" and run.env.quadruped:  # on the trunk: the controller knows the trunk, not the offset
+        return d.oMf[m.getFrameId(run.env.spec.trunk_frame)].translation.copy()
     if pl.kind == "box":
         pts = [d.oMf[m.getFrameId(f)].translation for f in run.setup.robot.spec.hand_frames]
         return np.mean(pts, axis=0)
@@ -135,9 +149,10 @@ def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray) -> np.ndarra
 
 def _external_estimate(run: PybulletRun, sc: Scenario, theta_hat: np.ndarray, p_theta: np.ndarray):
     """theta_hat as generalised-force input to the WBC: half on each hand, or at the point on the link."""
-    hands = run.setup.robot.spec.hand_frames
+    if sc.payload.kind == "box" and run.env.quadruped:
+        return ((run.env.spec.trunk_frame, np.zeros(3), theta_hat),)
     if sc.payload.kind == "box":
-        return tuple((f, np.zeros(3), 0.5 * theta_hat) for f in hands)
+        return tuple((f, np.zeros(3), 0.5 * theta_hat) for f in run.setup.robot.spec.hand_frames)
     link = sc.payload.link
     m = run.wbc.model
     if not m.existFrame(link):
@@ -181,20 +196,20 @@ def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | Non
 def _land(run: PybulletRun, foot: int, step) -> None:
     """Tell the controller where ``step`` actually landed (the measured sole pose)."""
     model, data = run.wbc.model, run.env.data
-    spec = run.setup.robot.spec
-    oMf = data.oMf[model.getFrameId((spec.left_sole_frame, spec.right_sole_frame)[foot])]
+    oMf = data.oMf[run.wbc.sole_ids[foot]]
     centre = oMf.translation.copy()
     centre[2] = 0.0
     run.setup.controller.land(step, centre, _yaw(oMf.rotation))
 
 
-def _switch_contact(run: PybulletRun, foot: int, t: float, planned: bool, touching: bool, dt: float) -> None:
+def _switch_contact(run: PybulletRun, foot: int, t: float, planned: bool, touching: bool, dt: float, down: bool = False) -> None:
     """Update one foot's stance flag.
 
     Lift-off follows the plan.  Touchdown: at the planned time if the foot
-    touches; a late foot keeps descending until it touches (or for at most
-    LATE_TOUCHDOWN_MAX_S); an early contact in the last part of the swing
-    starts the stance at once.  Each touchdown records the measured foothold.
+    touches (or is ``down``: at its standing height); a late foot keeps
+    descending until it touches (or for at most LATE_TOUCHDOWN_MAX_S); an
+    early contact in the last part of the swing starts the stance at once.
+    Each touchdown records the measured foothold.
     """
     fs = run.feet[foot]
     plan = run.setup.controller.plan
@@ -214,7 +229,7 @@ def _switch_contact(run: PybulletRun, foot: int, t: float, planned: bool, touchi
         return
     if fs.late_since is None:
         fs.late_since = t
-    if touching or t - fs.late_since > LATE_TOUCHDOWN_MAX_S:
+    if touching or down or t - fs.late_since > LATE_TOUCHDOWN_MAX_S:
         if t - fs.late_since > 2 * dt:
             fs.late += 1
         fs.in_stance = True
@@ -260,7 +275,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     n_steps = int(round(setup.duration_s / dt))
     q, v = env.state()
     pin.framesForwardKinematics(model, data, q)
-    sole_z = float(np.mean([data.oMf[model.getFrameId(f)].translation[2] for f in (robot.spec.left_sole_frame, robot.spec.right_sole_frame)]))
+    sole_z = float(np.mean([data.oMf[fid].translation[2] for fid in wbc.sole_ids]))  # foot frames above the ground
     c0 = np.asarray(pin.centerOfMass(model, data, q), float)  # logged: the plan assumes the soles' midpoint at the origin
     log = RunLog(
         meta=run_meta(
@@ -320,8 +335,10 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             # contact switching: the plan, with early and late touchdowns from the measured contacts
             plan_stance = [st is not None for st in ctrl.plan.stance(t + 1e-9)]
             foot_f = env.foot_forces()
-            for foot, side in enumerate(("left", "right")):
-                _switch_contact(run, foot, t, plan_stance[foot], foot_f[side][2] > TOUCHDOWN_FORCE_N, dt)
+            for foot, side in enumerate(env.foot_names):
+                touching = foot_f[side][2] > sc.pybullet.touchdown_force_N
+                down = sc.pybullet.touchdown_height_m > 0 and data.oMf[wbc.sole_ids[foot]].translation[2] - sole_z < sc.pybullet.touchdown_height_m
+                _switch_contact(run, foot, t, plan_stance[foot], touching, dt, down)
             if i % mpc_every == 0:
                 deficit = deficit_sum / deficit_n if deficit_n else np.zeros(3)
                 out = ctrl.step(t, x, payload_point=p_theta, adapt=~held_axes if saturated else True,
@@ -336,19 +353,16 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
                 log.record_tick(out, x, com_ref, true_disturbance(sc, t) + sc.push.force_at(t, setup.push_start_s), viol)
                 log.record(
-                    foot_force_left=foot_f["left"],
-                    foot_force_right=foot_f["right"],
-                    mpc_force_left=forces[contacts.slice(0)].sum(0),
-                    mpc_force_right=forces[contacts.slice(1)].sum(0),
+                    **{f"foot_force_{n.lower()}": foot_f[n] for n in env.foot_names},
+                    **{f"mpc_force_{n.lower()}": forces[contacts.slice(k)].sum(0) for k, n in enumerate(env.foot_names)},
                     torque_clipped=float(env.clipped.any()),
                     torque_ratio_max=float(np.max(tau_ratio)),
                     torque_ratio_argmax=float(np.argmax(tau_ratio)),
-                    wbc_force_left=wbc_forces[contacts.slice(0)].sum(0),
-                    wbc_force_right=wbc_forces[contacts.slice(1)].sum(0),
+                    **{f"wbc_force_{n.lower()}": wbc_forces[contacts.slice(k)].sum(0) for k, n in enumerate(env.foot_names)},
                     wbc_force_deficit=deficit,
                 )
                 if t >= SETTLE_S and all(run.feet[f].in_stance for f in feet) and all(plan_stance):
-                    meas = foot_f["left"] + foot_f["right"]
+                    meas = sum(foot_f[n] for n in env.foot_names)
                     contact_err.append(float(np.linalg.norm(meas - forces.sum(0))))
                 qj = q[wbc._lim_q]
                 near = (qj >= wbc.q_max - LIMIT_TOUCH_RAD) | (qj <= wbc.q_min + LIMIT_TOUCH_RAD)
@@ -378,6 +392,11 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                 payload_moment=np.cross(p_theta - x[0:3], theta_hat),
             )
             res = wbc.compute(q, v, cmd)
+            if i % mpc_every == 0:  # where each foot is and where the swing wanted it (nan in stance) [m]
+                log.record(
+                    foot_z=[wbc.data.oMf[fid].translation[2] for fid in wbc.sole_ids],
+                    swing_target_z=[np.nan if tg is None else tg.position[2] for tg in cmd.swing],
+                )
             wbc_ms.append(res.solve_ms)
             if res.status != "solved":
                 wbc_fail += 1

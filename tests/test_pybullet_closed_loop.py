@@ -140,3 +140,17 @@ def test_cli_pybullet_writes_video(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "video.gif").stat().st_size > 1000
     assert (tmp_path / "summary.json").exists()
+
+
+def test_quadruped_trots_in_pybullet(tmp_path: Path) -> None:
+    """Laikago, point feet, four trot steps in PyBullet through the same loop, whole-body QP and log."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot.toml", ["walk.n_steps=4", "output.plots=false", "output.video=false"])
+    run = build_pybullet(sc)
+    assert run.env.foot_names == ("FL", "FR", "RL", "RR") and run.wbc.contacts.n_points == 4
+    s = run_pybullet(run, tmp_path, video=False)
+    assert not s["fell"], s
+    assert s["touchdowns"] == [2, 2, 2, 2]
+    assert s["distance_m"] > 0.1 and s["com_height_err_final_m"] < 0.005
+    assert s["wbc_failures"] == 0 and s["qp_failures"] == 0
+    log = np.load(tmp_path / "log.npz")
+    assert log["forces"].shape[1:] == (4, 3) and "foot_force_fl" in log.files

@@ -134,6 +134,10 @@ class PybulletConfig:
     friction: float = 1.0
     gui: bool = False
     wbc_rate_hz: float = 500.0
+    touchdown_force_N: float = 30.0  # [N] a foot's measured normal force that counts as a touchdown
+    # [m] a foot past its planned touchdown whose frame is this close to its standing height is down
+    # (0: force only); light point feet can stand on the ground below touchdown_force_N
+    touchdown_height_m: float = 0.0
     # anti wind-up: the estimator adapts on z2 minus the response to the whole-body QP's net-force
     # deficit (its forces - the MPC's, when its limits made it deviate; acmpc.adaptation.DeficitFilter)
     adaptation_deficit: bool = True
@@ -146,6 +150,9 @@ class PybulletConfig:
     def __post_init__(self) -> None:
         _positive("friction", self.friction)
         _positive("wbc_rate_hz", self.wbc_rate_hz)
+        _positive("touchdown_force_N", self.touchdown_force_N)
+        if not _is_number(self.touchdown_height_m) or self.touchdown_height_m < 0:
+            raise ConfigError("touchdown_height_m", f"must be a number >= 0 [m] (0: off), got {self.touchdown_height_m!r}")
         _positive("hold_adaptation_torque_ratio", self.hold_adaptation_torque_ratio)
         if not self.hold_adaptation_axes or set(self.hold_adaptation_axes) - set("xyz"):
             raise ConfigError("hold_adaptation_axes", f"got {self.hold_adaptation_axes!r}, allowed: a non-empty subset of 'xyz', e.g. \"xy\"")

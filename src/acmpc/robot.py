@@ -462,9 +462,9 @@ _QUADRUPEDS: dict[str, QuadrupedSpec] = {
     # Unitree's predecessor of Aliengo (the paper's robot): 25.4 kg in the URDF
     "laikago": QuadrupedSpec("laikago", "laikago_description/urdf/laikago.urdf", ("FL_foot", "FR_foot", "RL_foot", "RR_foot"),
                              0.0265, _stance(0.67, -1.3), "trunk"),
-    # Go2: 16.1 kg; the feet are meshes in the URDF, radius of their contact sphere 0.022 m
+    # Go2: 16.1 kg; the feet are meshes in the URDF: 0.0248 m is how far PyBullet finds their lowest point below the foot frame
     "go2": QuadrupedSpec("go2", "go2_description/urdf/go2.urdf", ("FL_foot", "FR_foot", "RL_foot", "RR_foot"),
-                         0.022, _stance(0.9, -1.8), "base"),
+                         0.0248, _stance(0.9, -1.8), "base"),
 }
 
 

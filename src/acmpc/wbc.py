@@ -154,7 +154,8 @@ class WholeBodyController:
     """Inverse-dynamics QP for a free-flyer legged robot: any set of contact surfaces (soles, point feet).
 
     ``contacts``: one surface per foot, named by its Pinocchio frame, its points given in that
-    frame [m] (a sole's corners, or the origin of a point foot).
+    frame [m] (a sole's corners); a point foot's single point is a *world* offset from its frame
+    (the bottom of the foot sphere, (0, 0, -radius), whatever the leg's angle).
     """
 
     def __init__(
@@ -280,8 +281,9 @@ class WholeBodyController:
             J, drift, vel, oMf = self._frame(self.sole_ids[foot], v)
             R = oMf.rotation
             o = offs[slot]
+            point_foot = len(groups[foot]) == 1
             for c, point in enumerate(self.corners[foot]):
-                r = R @ point
+                r = point if point_foot else R @ point  # a point foot's contact: a world offset (its sphere's bottom)
                 Jc[o + 3 * c : o + 3 * c + 3] = J[:3] - pin.skew(r) @ J[3:]
             f_des[o : offs[slot + 1]] = cmd.forces[list(groups[foot])].ravel()
             rows = 6 if len(groups[foot]) > 1 else 3  # a point foot may roll about its contact
