@@ -162,6 +162,62 @@ class BoxPayload:
 # ---------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Terrain:
+    """The ground: flat (PyBullet's plane), or seeded random blocks the controller does not know.
+
+    ``blocks``: a heightfield of square cells ``block_m`` [m] wide, each at a height drawn
+    U(0, ``height_m``) [m] from ``seed``, over ``size_m`` (x, y) [m] centred on the start, flat
+    within ``clear_m`` [m] of the start (the robot stands there at t = 0).
+    """
+
+    kind: str = "flat"
+    height_m: float = 0.04
+    block_m: float = 0.2
+    seed: int = 0
+    size_m: tuple[float, float] = (12.0, 8.0)
+    clear_m: float = 0.5
+    resolution_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("flat", "blocks"):
+            raise ConfigError("pybullet.terrain", f"got {self.kind!r}, allowed: flat, blocks")
+        for name in ("height_m", "block_m", "resolution_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"pybullet.terrain_{name}", f"must be > 0, got {getattr(self, name)!r}")
+
+    def heights(self) -> np.ndarray:
+        """(rows, cols) [m] heights on the grid of spacing ``resolution_m``, row = y, column = x."""
+        nx = int(round(self.size_m[0] / self.resolution_m)) + 1
+        ny = int(round(self.size_m[1] / self.resolution_m)) + 1
+        x = (np.arange(nx) - (nx - 1) / 2) * self.resolution_m
+        y = (np.arange(ny) - (ny - 1) / 2) * self.resolution_m
+        rng = np.random.default_rng(self.seed)
+        cells = int(np.ceil(max(self.size_m) / self.block_m)) + 2
+        table = rng.uniform(0.0, self.height_m, size=(cells, cells))
+        ix = np.floor((x + self.size_m[0] / 2) / self.block_m).astype(int)
+        iy = np.floor((y + self.size_m[1] / 2) / self.block_m).astype(int)
+        h = table[np.ix_(iy, ix)]
+        clear = (np.abs(y)[:, None] <= self.clear_m) & (np.abs(x)[None, :] <= self.clear_m)
+        h[clear] = 0.0
+        return h
+
+    def create(self, client: int) -> int:
+        """The ground body in ``client``."""
+        if self.kind == "flat":
+            return p.loadURDF(str(Path(pybullet_data.getDataPath()) / "plane.urdf"), physicsClientId=client)
+        h = self.heights()
+        rows, cols = h.shape
+        shape = p.createCollisionShape(
+            p.GEOM_HEIGHTFIELD, meshScale=[self.resolution_m, self.resolution_m, 1.0],
+            heightfieldData=h.ravel().tolist(), numHeightfieldRows=cols, numHeightfieldColumns=rows, physicsClientId=client,
+        )
+        # PyBullet centres the heightfield on its height range: lift it so z = 0 is the ground's zero
+        body = p.createMultiBody(0, shape, basePosition=[0.0, 0.0, 0.5 * (h.max() + h.min())], physicsClientId=client)
+        p.changeVisualShape(body, -1, rgbaColor=[0.55, 0.6, 0.55, 1.0], physicsClientId=client)
+        return body
+
+
 def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """Rotation matrix -> quaternion (x, y, z, w)."""
     q = pin.Quaternion(np.asarray(R, dtype=float))
@@ -209,6 +265,7 @@ class HumanoidEnv:
         min_base_height: float | None = None,
         max_tilt: float = np.deg2rad(45.0),
         params: RobotParams | QuadrupedParams | None = None,
+        terrain: Terrain | None = None,
     ):
         self.spec = spec
         self.dt = float(dt)
@@ -231,7 +288,8 @@ class HumanoidEnv:
             p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
             p.setTimeStep(self.dt, physicsClientId=c)
 
-            self.plane = p.loadURDF(str(Path(pybullet_data.getDataPath()) / "plane.urdf"), physicsClientId=c)
+            self.terrain = terrain if terrain is not None else Terrain()
+            self.plane = self.terrain.create(c)
             p.changeDynamics(self.plane, -1, lateralFriction=float(lateral_friction), physicsClientId=c)
             self.lateral_friction = float(lateral_friction)
 

@@ -33,7 +33,7 @@ from acmpc.robot import centroidal_state
 from acmpc.runlog import RunLog, friction_violation
 from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
 
-from .pybullet_env import HumanoidEnv, VideoRecorder
+from .pybullet_env import HumanoidEnv, Terrain, VideoRecorder
 
 EARLY_TOUCHDOWN_PHASE = 0.8  # an early contact after this fraction of the swing ends it
 LATE_TOUCHDOWN_MAX_S = 0.15  # [s] how long a late foot keeps descending before it is declared in stance
@@ -78,7 +78,9 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     """The controller of `build_setup`, a PyBullet world with the payload, and the whole-body QP."""
     setup = build_setup(sc, solver)
     robot = setup.robot
-    env = HumanoidEnv(robot.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=robot)
+    pb = sc.pybullet
+    terrain = Terrain(kind=pb.terrain, height_m=pb.terrain_height_m, block_m=pb.terrain_block_m, seed=pb.terrain_seed)
+    env = HumanoidEnv(robot.spec, gui=pb.gui, lateral_friction=pb.friction, params=robot, terrain=terrain)
     model = env.model
     # the whole-body QP's contacts: the same surfaces as the MPC's, their points in the foot frames (a
     # sole's corners; a point foot's sphere bottom, below its frame along world z: see acmpc.wbc)
@@ -164,7 +166,7 @@ def _external_estimate(run: PybulletRun, sc: Scenario, theta_hat: np.ndarray, p_
 def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | None, sole_z: float) -> SwingTarget | None:
     plan = run.setup.controller.plan
     ctrl = run.setup.controller
-    traj = plan.swing_trajectory(foot, t)
+    traj = plan.swing_trajectory(foot, t, height=run.setup.scenario.pybullet.swing_height_m)
     if traj is None:
         # late touchdown: keep descending onto the planned (adjusted) footstep
         step = plan.stance(t + 1e-9)[foot]

@@ -142,9 +142,11 @@ def test_cli_pybullet_writes_video(tmp_path: Path) -> None:
     assert (tmp_path / "summary.json").exists()
 
 
-def test_quadruped_trots_in_pybullet(tmp_path: Path) -> None:
-    """Laikago, point feet, four trot steps in PyBullet through the same loop, whole-body QP and log."""
-    sc = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot.toml", ["walk.n_steps=4", "output.plots=false", "output.video=false"])
+@pytest.mark.parametrize("config", ["laikago_trot.toml", "laikago_trot_uneven.toml"])
+def test_quadruped_trots_in_pybullet(config: str, tmp_path: Path) -> None:
+    """Laikago, point feet, four trot steps in PyBullet through the same loop, whole-body QP and log;
+    on flat ground and over random blocks up to 4 cm the controller does not know."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / config, ["walk.n_steps=4", "output.plots=false", "output.video=false"])
     run = build_pybullet(sc)
     assert run.env.foot_names == ("FL", "FR", "RL", "RR") and run.wbc.contacts.n_points == 4
     s = run_pybullet(run, tmp_path, video=False)

@@ -134,6 +134,11 @@ class PybulletConfig:
     friction: float = 1.0
     gui: bool = False
     wbc_rate_hz: float = 500.0
+    terrain: str = "flat"  # "flat" or "blocks": seeded random blocks the controller does not know (flat-ground assumption)
+    terrain_height_m: float = 0.04  # [m] blocks: heights U(0, this)
+    terrain_block_m: float = 0.2  # [m] blocks: cell width
+    terrain_seed: int = 0
+    swing_height_m: float = 0.05  # [m] swing-foot clearance at mid-swing
     touchdown_force_N: float = 30.0  # [N] a foot's measured normal force that counts as a touchdown
     # [m] a foot past its planned touchdown whose frame is this close to its standing height is down
     # (0: force only); light point feet can stand on the ground below touchdown_force_N
@@ -151,6 +156,11 @@ class PybulletConfig:
         _positive("friction", self.friction)
         _positive("wbc_rate_hz", self.wbc_rate_hz)
         _positive("touchdown_force_N", self.touchdown_force_N)
+        _positive("swing_height_m", self.swing_height_m)
+        if self.terrain not in ("flat", "blocks"):
+            raise ConfigError("terrain", f"got {self.terrain!r}, allowed: flat, blocks")
+        _positive("terrain_height_m", self.terrain_height_m)
+        _positive("terrain_block_m", self.terrain_block_m)
         if not _is_number(self.touchdown_height_m) or self.touchdown_height_m < 0:
             raise ConfigError("touchdown_height_m", f"must be a number >= 0 [m] (0: off), got {self.touchdown_height_m!r}")
         _positive("hold_adaptation_torque_ratio", self.hold_adaptation_torque_ratio)
