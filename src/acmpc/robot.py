@@ -459,9 +459,10 @@ def _stance(thigh: float, calf: float) -> tuple[tuple[str, float], ...]:
 
 
 _QUADRUPEDS: dict[str, QuadrupedSpec] = {
-    # Unitree's predecessor of Aliengo (the paper's robot): 25.4 kg in the URDF
+    # Unitree's predecessor of Aliengo (the paper's robot): 25.4 kg in the URDF; a fairly straight stance
+    # (thigh 0.5, calf -1.0 rad): with 0.67 / -1.3 the 55 N m knees saturated under an 18 kg load
     "laikago": QuadrupedSpec("laikago", "laikago_description/urdf/laikago.urdf", ("FL_foot", "FR_foot", "RL_foot", "RR_foot"),
-                             0.0265, _stance(0.67, -1.3), "trunk"),
+                             0.0265, _stance(0.5, -1.0), "trunk"),
     # Go2: 16.1 kg; the feet are meshes in the URDF: 0.0248 m is how far PyBullet finds their lowest point below the foot frame
     "go2": QuadrupedSpec("go2", "go2_description/urdf/go2.urdf", ("FL_foot", "FR_foot", "RL_foot", "RR_foot"),
                          0.0248, _stance(0.9, -1.8), "base"),
