@@ -626,6 +626,11 @@ def main(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError, RuntimeError) as exc:
         print(f"acmpc: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the finished trials are in trials.jsonl
+        from .exceptions import interrupt_status
+
+        print(f"acmpc campaign: stopped; the finished trials are in {out / 'trials.jsonl'} (--resume runs the rest)", file=sys.stderr)
+        return interrupt_status(exc)
     print((out / "table.md").read_text() if records else "no trial finished")
     print(f"trials.jsonl, table.md, table.csv, success.png in {out}/")
     return 0

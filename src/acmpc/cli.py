@@ -1,7 +1,10 @@
 """Command line: ``acmpc run CONFIG [--set key=value ...] [--out DIR] [--solver NAME]``.
 
 Exit status: 0 done, 1 the run raised (its partial log is written),
-2 bad configuration or arguments, 130 interrupted (partial log written).
+2 bad configuration or arguments, 130 interrupted by Ctrl-C, 143 terminated by
+SIGTERM (what ``timeout``, schedulers and ``kill`` send): in both cases the log
+so far is written with ``partial: true`` (a campaign keeps its finished trials
+in ``trials.jsonl``; ``--resume`` runs the rest).
 """
 
 from __future__ import annotations
@@ -9,10 +12,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 
-from .exceptions import ConfigError, SolverUnavailableError
+from .exceptions import ConfigError, SolverUnavailableError, Terminated, interrupt_status
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -36,8 +40,13 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _on_sigterm(signum, frame) -> None:  # noqa: ARG001
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small QPs: one BLAS thread is faster and steadier
+    signal.signal(signal.SIGTERM, _on_sigterm)
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["bench"]:  # its own arguments, passed through
         from solvers.bench import main as bench_main
@@ -94,9 +103,9 @@ def _run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("out") / Path(args.config).stem
     try:
         summary = runner(out, sc.output.progress and sys.stderr.isatty())
-    except KeyboardInterrupt:
-        print(f"acmpc: interrupted; partial log in {out}", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print(f"acmpc: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}; partial log in {out}", file=sys.stderr)
+        return interrupt_status(exc)
     except Exception as exc:  # noqa: BLE001
         print(f"acmpc: run failed ({type(exc).__name__}: {exc}); partial log in {out}", file=sys.stderr)
         return 1

@@ -19,5 +19,14 @@ class ConfigError(AcmpcError, ValueError):
         super().__init__(f"{field}: {message}")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C (a KeyboardInterrupt): the run stops and writes what it has."""
+
+
+def interrupt_status(exc: BaseException) -> int:
+    """Exit status of an interrupted run: 128 + the signal, 143 for SIGTERM, 130 for Ctrl-C."""
+    return 143 if isinstance(exc, Terminated) else 130
+
+
 class SolverUnavailableError(AcmpcError):
     """The requested QP backend is not installed; the message lists what is."""

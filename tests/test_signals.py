@@ -1,0 +1,67 @@
+"""SIGTERM and SIGINT during `acmpc run` and `acmpc campaign` leave their logs (tests send the signals)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "acmpc.cli", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    t0 = time.time()
+    while not path.exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() - t0 < timeout, f"{path} never appeared"
+        time.sleep(0.2)
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signalled_run_writes_its_partial_log(tmp_path: Path, sig: int, code: int) -> None:
+    """A long centroidal run stopped mid-way: exit status 128 + signal, log.npz and summary.json with partial = true."""
+    out = tmp_path / "run"
+    proc = _start(["run", str(ROOT / "configs" / "walk.toml"), "--set", "walk.n_steps=200", "--out", str(out), "--no-plots"])
+    time.sleep(6.0)  # imports and a few hundred ticks
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["partial"] is True and s["mpc_ticks"] > 0
+    log = np.load(out / "log.npz")
+    assert len(log["t"]) == s["mpc_ticks"]
+
+
+@pytest.mark.slow
+def test_a_terminated_campaign_keeps_its_trials_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "camp"
+    args = ["campaign", str(ROOT / "configs" / "walk.toml"), "--trials", "4", "--kinds", "box", "--fractions", "0,0.1",
+            "--controllers", "nominal", "--sim", "centroidal", "--set", "walk.n_steps=2", "--workers", "1", "--no-progress",
+            "--out", str(out)]
+    proc = _start(args)
+    jsonl = out / "trials.jsonl"
+    _wait_for(jsonl, proc)
+    t0 = time.time()
+    while not jsonl.read_text().strip() and time.time() - t0 < 120:  # at least one trial finished
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    done = [json.loads(line) for line in jsonl.read_text().splitlines() if line.strip()]
+    assert 1 <= len(done) < 8
+    resumed = subprocess.run([sys.executable, "-m", "acmpc.cli", *args, "--resume"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    allrec = [json.loads(line) for line in jsonl.read_text().splitlines() if line.strip()]
+    keys = {(r["trial"], r["fraction"]) for r in allrec}
+    assert len(allrec) == 8 and len(keys) == 8
