@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: demo demo-centroidal test bench sweep clean
+.PHONY: demo demo-centroidal demo-quadruped test bench sweep clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,10 @@ demo: $(VENV)/.installed
 demo-centroidal: $(VENV)/.installed
 	$(VENV)/bin/acmpc run configs/walk_payload.toml --out out/walk_payload
 	@echo "plots: out/walk_payload/*.png  summary: out/walk_payload/summary.json"
+
+demo-quadruped: $(VENV)/.installed
+	$(VENV)/bin/acmpc run configs/pybullet/laikago_trot_payload.toml --out out/laikago_trot_payload
+	@echo "video: out/laikago_trot_payload/video.gif  plots: out/laikago_trot_payload/*.png  summary: out/laikago_trot_payload/summary.json"
 
 sweep: $(VENV)/.installed
 	$(PY) sims/payload_sweep.py --out out/sweep

@@ -160,3 +160,23 @@ def test_push_sweep_cells_push_relative_to_the_heading():
 def test_push_limits_read_the_sweep():
     rows = [dict(kind="push_lateral", controller="adaptive", push_N=n, success_pct=p) for n, p in ((50, 100), (100, 100), (150, 95), (175, 100))]
     assert camp.push_limits(rows, ["adaptive"]) == {"push_lateral": {"adaptive": "100 (150 N: 95 %)"}}
+
+
+def test_quadruped_cells_put_the_box_on_the_trunk():
+    """trunk / trunk_uneven: a box on a quadruped's trunk at a jittered offset; uneven ground seeded per trial."""
+    from acmpc.config import load_scenario
+
+    cfg = str(Path(__file__).resolve().parents[1] / "configs" / "pybullet" / "laikago_trot.toml")
+    c = camp.CampaignSpec(config=cfg, trials=3, sim="pybullet", kinds=("trunk", "trunk_uneven"), fractions=(0.0, 0.71),
+                          controllers=("nominal", "adaptive"), seed=2)
+    specs = camp.trial_specs(c)
+    assert {s["mass_kg"] for s in specs} == {0.0, round(0.71 * 25.433, 2)}
+    seeds = set()
+    for s in specs:
+        sc = load_scenario(cfg, camp.trial_overrides(s))
+        assert sc.robot.name == "laikago" and sc.payload.kind == "box"
+        assert max(abs(sc.payload.offset[0]), abs(sc.payload.offset[1])) <= c.jitter_m + 1e-9 and sc.payload.offset[2] == 0.1
+        assert sc.pybullet.terrain == ("blocks" if s["kind"] == "trunk_uneven" else "flat")
+        if s["kind"] == "trunk_uneven":
+            seeds.add(sc.pybullet.terrain_seed)
+    assert seeds == {2000, 2001, 2002}

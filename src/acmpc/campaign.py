@@ -4,8 +4,12 @@
                    [--sim centroidal|pybullet] [--out DIR] [--set key=value ...]
 
 A *cell* is a payload kind ("box" in the hands, "front": a point load on the
-pelvis 0.35 m ahead of the CoM, picked up over 1 s during a 2 s stand) and a
-payload mass given as a fraction of the robot's body mass.  Each cell runs
+pelvis 0.35 m ahead of the CoM, picked up over 1 s during a 2 s stand; for a
+quadruped "trunk": a box strapped on the trunk 10 cm above its origin, jittered
+U(-j, j) in x and y, "trunk_uneven": the same on seeded random 4 cm blocks) and
+a payload mass given as a fraction of the robot's body mass, or a push sweep
+("push_lateral", "push_forward", "push_backward": a 10 kg box, one cell per
+push magnitude).  Each cell runs
 ``--trials`` randomized trials per controller; trial ``i`` of a cell has the
 same random parameters for every controller (paired comparison):
 
@@ -61,7 +65,12 @@ KINDS: dict[str, list[str]] = {
         "payload.ramp_s=1.0",
         "walk.initial_stand_s=2.0",
     ],
+    # quadrupeds: a box strapped on the trunk at TRUNK_OFFSET + U(-j, j) in x and y (trunk frame; the
+    # controller puts theta at the trunk origin), on flat ground or on seeded random blocks
+    "trunk": ["payload.kind=\"box\""],
+    "trunk_uneven": ["payload.kind=\"box\"", "pybullet.terrain=\"blocks\"", "pybullet.swing_height_m=0.08"],
 }
+TRUNK_OFFSET = (0.0, 0.0, 0.1)
 # push-sweep kinds: a 10 kg box in the hands, a push of a given magnitude relative to the heading
 PUSH_KINDS: dict[str, float] = {"push_lateral": 0.5 * math.pi, "push_forward": 0.0, "push_backward": math.pi}
 PUSH_PAYLOAD_KG = 10.0
@@ -97,7 +106,11 @@ def body_mass(config: str, overrides: Iterable[str] = ()) -> float:
     from .config import load_scenario
     from .robot import load_robot, robot_preset
 
+    from .robot import load_quadruped, quadruped_names, quadruped_preset
+
     sc = load_scenario(config, list(overrides))
+    if sc.robot.name in quadruped_names():
+        return float(load_quadruped(quadruped_preset(sc.robot.name)).mass)
     return float(load_robot(robot_preset(sc.robot.name)).mass)
 
 
@@ -132,6 +145,12 @@ def trial_overrides(spec: dict) -> list[str]:
         j = spec["jitter_m"]
         off = [FRONT_OFFSET[0] + j * p["jitter_x"], FRONT_OFFSET[1] + j * p["jitter_y"], FRONT_OFFSET[2] + j * p["jitter_z"]]
         out.append(f"payload.offset=[{off[0]:.6f}, {off[1]:.6f}, {off[2]:.6f}]")
+    if spec["kind"] in ("trunk", "trunk_uneven"):
+        j = spec["jitter_m"]
+        off = [TRUNK_OFFSET[0] + j * p["jitter_x"], TRUNK_OFFSET[1] + j * p["jitter_y"], TRUNK_OFFSET[2]]
+        out.append(f"payload.offset=[{off[0]:.6f}, {off[1]:.6f}, {off[2]:.6f}]")
+        if spec["kind"] == "trunk_uneven":
+            out.append(f"pybullet.terrain_seed={1000 * int(spec['seed']) + int(spec['trial'])}")
     walk_s = walk.n_steps * (walk.single_support_s + walk.double_support_s)
     t_push = walk.initial_stand_s + p["push_phase"] * walk_s
     # the same gait phase on every controller's clock (placo's walk starts later): push.walk_phase
