@@ -407,6 +407,8 @@ class HumanoidEnv:
             self._com_estimate: np.ndarray | None = None
             self._render_scene: _RenderScene | None = None
             self.camera = dict(distance=3.0, yaw=35.0, pitch=-15.0, target_z=0.8, fov=60.0)
+            if self.quadruped:  # a knee-high robot
+                self.camera.update(distance=1.4, pitch=-20.0, target_z=0.25)
 
             if q0 is None:
                 q0 = np.array(self.params.q_ref, dtype=float)
@@ -1052,7 +1054,7 @@ class _RenderScene:
             os.unlink(path)
         if p.getNumJoints(self.robot, physicsClientId=c) != env.num_links:
             raise RuntimeError("render copy of the robot has a different link count")
-        self.plane = p.loadURDF(str(Path(pybullet_data.getDataPath()) / "plane.urdf"), physicsClientId=c)
+        self.plane = env.terrain.create(c)  # the same ground (flat, or the same blocks)
         self.boxes: dict[int, int] = {}  # env payload body -> render body
         self.markers: list[int] = []
         self._marker_shape = p.createVisualShape(
