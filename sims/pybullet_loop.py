@@ -25,11 +25,10 @@ import pinocchio as pin
 from acmpc.centroidal_sim import Setup, build_setup, run_meta, true_disturbance
 from acmpc.config import Scenario
 from acmpc.contacts import ContactSet, ContactSurface
-from acmpc.robot import QuadrupedParams
 from acmpc.controller import rot_z
 from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY
-from acmpc.robot import centroidal_state
+from acmpc.robot import QuadrupedParams, centroidal_state
 from acmpc.runlog import RunLog, friction_violation
 from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
 
