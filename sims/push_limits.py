@@ -1,0 +1,100 @@
+"""Push limits at a fixed instant: the largest 0.2 s push each controller survives, per direction.
+
+The walk of `configs/pybullet/walk_push.toml` (10 steps at 0.2 m/s with a 10 kg box in the hands)
+is pushed at the torso at t = 5 s on the MPC's clock, in the same gait phase on placo's
+(`push.walk_phase`), to the left, to the right, forwards and backwards; each (controller,
+direction) line raises the magnitude until the first fall.  Runs go to worker processes.
+
+    python sims/push_limits.py [--levels 100,125,...] [--controllers adaptive,nominal,placo] [--out out/push_limits]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "pybullet" / "walk_push.toml"
+DIRECTIONS = {"left": (0.0, 1.0), "right": (0.0, -1.0), "forward": (1.0, 0.0), "backward": (-1.0, 0.0)}
+CONTROLLERS = {
+    "adaptive": ["controller.adaptive=true", "controller.stability_constraints=true"],
+    "nominal": ["controller.adaptive=false", "controller.stability_constraints=false"],
+    "placo": [],
+}
+PUSH_AT_S = 5.0
+
+
+def one_run(controller: str, direction: str, magnitude: float) -> dict:
+    from acmpc.config import load_scenario
+    from acmpc.planning import stepping_interval
+
+    base = load_scenario(CONFIG)
+    t0, t1 = stepping_interval(base.walk)
+    dx, dy = DIRECTIONS[direction]
+    sc = load_scenario(CONFIG, [*CONTROLLERS[controller], f"push.force=[{magnitude * dx}, {magnitude * dy}, 0.0]",
+                                f"push.start_s={PUSH_AT_S}", f"push.walk_phase={(PUSH_AT_S - t0) / (t1 - t0):.6f}",
+                                "output.plots=false", "output.progress=false", "output.video=false"])
+    if controller == "placo":
+        from sims.placo_baseline import run_placo
+
+        s = run_placo(sc)
+    else:
+        from sims.pybullet_loop import build_pybullet, run_pybullet
+
+        s = run_pybullet(build_pybullet(sc), None, video=False)
+    return dict(controller=controller, direction=direction, push_N=magnitude, fell=bool(s["fell"]), duration_s=s["duration_s"],
+                com_height_err_final_m=s["com_height_err_final_m"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--levels", default="100,125,150,175,200,225,250")
+    ap.add_argument("--controllers", default="adaptive,nominal,placo")
+    ap.add_argument("--directions", default=",".join(DIRECTIONS))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default=str(ROOT / "out" / "push_limits"))
+    args = ap.parse_args(argv)
+    levels = [float(x) for x in args.levels.split(",")]
+    lines = [(c, d) for c in args.controllers.split(",") for d in args.directions.split(",")]
+    rows: list[dict] = []
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+
+        def run_line(key: tuple[str, str]) -> list[dict]:
+            out = []
+            for level in levels:
+                r = pool.submit(one_run, key[0], key[1], level).result()
+                out.append(r)
+                print(f"{r['controller']:8s} {r['direction']:8s} {level:5.0f} N fell={r['fell']}", flush=True)
+                if r["fell"]:
+                    break
+            return out
+
+        with ThreadPoolExecutor(max_workers=len(lines)) as threads:
+            for out in threads.map(run_line, lines):
+                rows.extend(out)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "push_limits.json").write_text(json.dumps(rows, indent=1) + "\n")
+    ctls = args.controllers.split(",")
+    table = ["| push at t = 5 s, 0.2 s | " + " | ".join(f"{c}: largest survived [N] (first fall)" for c in ctls) + " |", "|" + "---|" * (1 + len(ctls))]
+    for d in args.directions.split(","):
+        cells = []
+        for c in ctls:
+            line = [r for r in rows if r["controller"] == c and r["direction"] == d]
+            ok = [r["push_N"] for r in line if not r["fell"]]
+            fall = [r["push_N"] for r in line if r["fell"]]
+            best = f"{max(ok):g}" if ok else "none"
+            cells.append(best + (f" ({fall[0]:g})" if fall else f" (no fall up to {levels[-1]:g})"))
+        table.append(f"| {d} | " + " | ".join(cells) + " |")
+    (out_dir / "push_limits.md").write_text("\n".join(table) + "\n")
+    print("\n".join(table))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
