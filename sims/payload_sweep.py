@@ -63,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     masses = [float(m) for m in args.masses.split(",")]
     lines = [(k, c) for k in args.kinds.split(",") for c in args.controllers.split(",")]
     rows: list[dict] = []
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    partial = open(out_dir / "sweep.jsonl", "w")  # each run as it finishes: an interrupted sweep keeps what it measured
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
 
         def run_line(key: tuple[str, str]) -> list[dict]:
@@ -71,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
             for m in masses:
                 r = pool.submit(one_run, key[0], key[1], m).result()
                 out.append(r)
+                partial.write(json.dumps(r) + "\n")
+                partial.flush()
                 print(f"{r['kind']:5s} {r['controller']:8s} {m:5.1f} kg fell={r['fell']} t={r['duration_s']:.2f}s "
                       f"h_err={r['com_height_err_final_m']:.4f} theta_err={r['theta_rel_err']} sat={r['saturated']}", flush=True)
                 if r["fell"]:
@@ -80,8 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         with ThreadPoolExecutor(max_workers=len(lines)) as threads:
             for out in threads.map(run_line, lines):
                 rows.extend(out)
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    partial.close()
     (out_dir / "sweep.json").write_text(json.dumps(rows, indent=2) + "\n")
     with open(out_dir / "sweep.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
