@@ -304,6 +304,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
     heading = 0.0
     wbc_forces = np.zeros((contacts.n_points, 3))
     theta_hat = np.zeros(3)
+    moment_hat = np.zeros(3)  # [N m] the controller's estimate of an unexplained moment (`acmpc.attitude`)
     tau = np.zeros(model.nv - 6)
     tau_ratio = np.zeros(model.nv - 6)  # |tau| / limit of the torques applied now
     fell = False
@@ -343,7 +344,9 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
             if i % mpc_every == 0:
                 deficit = deficit_sum / deficit_n if deficit_n else np.zeros(3)
                 out = ctrl.step(t, x, payload_point=p_theta, adapt=~held_axes if saturated else True,
-                                force_deficit=deficit if sc.pybullet.adaptation_deficit else None)
+                                force_deficit=deficit if sc.pybullet.adaptation_deficit else None,
+                                rotation=pin.Quaternion(q[3:7]).toRotationMatrix())
+                moment_hat = out.info.moment_hat
                 held_ticks += int(saturated and ctrl.estimator.enabled)
                 saturated = False
                 deficit_sum, deficit_n = np.zeros(3), 0
@@ -361,6 +364,7 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                     torque_ratio_argmax=float(np.argmax(tau_ratio)),
                     **{f"wbc_force_{n.lower()}": wbc_forces[contacts.slice(k)].sum(0) for k, n in enumerate(env.foot_names)},
                     wbc_force_deficit=deficit,
+                    base_rpy=pin.rpy.matrixToRpy(pin.Quaternion(q[3:7]).toRotationMatrix()),  # floating base roll, pitch, yaw [rad] (world)
                 )
                 if t >= SETTLE_S and all(run.feet[f].in_stance for f in feet) and all(plan_stance):
                     meas = sum(foot_f[n] for n in env.foot_names)
@@ -390,7 +394,8 @@ def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool =
                     None if stance[f] else _swing_target(run, f, t, run.feet[f].late_since, sole_z) for f in feet
                 ),
                 external=_external_estimate(run, sc, theta_hat, p_theta),
-                payload_moment=np.cross(p_theta - x[0:3], theta_hat),
+                external_moments=((wbc.model.frames[wbc.base_id].name, moment_hat),) if np.any(moment_hat) else (),
+                payload_moment=np.cross(p_theta - x[0:3], theta_hat) + moment_hat,
             )
             res = wbc.compute(q, v, cmd)
             if i % mpc_every == 0:  # where each foot is and where the swing wanted it (nan in stance) [m]

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .adaptation import AdaptiveGains
+from .attitude import AttitudeGains
 from .exceptions import ConfigError
 from .mpc import MpcSettings
 from .planning import WalkCommand
@@ -235,6 +236,7 @@ class Scenario:
     push: PushConfig = field(default_factory=PushConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     adaptation: AdaptiveGains = field(default_factory=AdaptiveGains)
+    attitude: AttitudeGains = field(default_factory=AttitudeGains)
     mpc: MpcSettings = field(default_factory=MpcSettings)
     solver: SolverConfig = field(default_factory=SolverConfig)
     output: OutputConfig = field(default_factory=OutputConfig)

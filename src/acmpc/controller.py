@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, lyapunov_rate, tracking_errors, tracking_force
+from .attitude import AttitudeGains, MomentEstimator, attitude_error
 from .contacts import ContactSet
 from .exceptions import ConfigError
 from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
@@ -65,6 +66,8 @@ class TickInfo:
     adapted: bool = True  # False: theta_hat was held this tick (``step(adapt=False)``, or an invalid state)
     z2_deficit: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [m/s] part of z2 due to the actuation deficit
     hw_ref: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [kg m^2/s] angular-momentum reference now
+    moment_hat: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [N m] estimated external moment (`acmpc.attitude`)
+    attitude_err: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [rad] e_R = log(R Rz(heading)^T), zero without a rotation
 
 
 @dataclass
@@ -130,6 +133,8 @@ class AdaptiveMpcController:
         feet: FeetGeometry | None = None,
         command: WalkCommand | None = None,
         recovery: RecoverySettings | None = None,
+        inertia: np.ndarray | None = None,
+        attitude: AttitudeGains | None = None,
     ):
         self.mass = float(mass)
         self.contacts = contacts  # surface i is the plan's foot i
@@ -162,6 +167,9 @@ class AdaptiveMpcController:
         self.recorder = None  # optional callable(t, tick, lin, problem, x, status, solve_ms), e.g. acmpc.record.QPRecorder
         self.com_shift = np.zeros(3)  # [m] world, added to the CoM reference
         self.yaw_inertia = float(yaw_inertia)  # [kg m^2] centroidal I_zz: the turn's angular-momentum reference
+        self.inertia = np.diag([0.0, 0.0, self.yaw_inertia]) if inertia is None else np.asarray(inertia, float)  # [kg m^2] centroidal, world
+        self.attitude = attitude if attitude is not None else AttitudeGains()
+        self.moments = MomentEstimator(self.attitude)
         self.feet = feet  # what the planner needs of the robot (replanning)
         self.command = command  # the walking command the plan follows
         self.recovery = recovery if recovery is not None else RecoverySettings(enabled=False)
@@ -332,6 +340,17 @@ class AdaptiveMpcController:
         out[:, 2] = self.yaw_inertia * rate
         return out
 
+    def _attitude_reference(self, t: float, times: np.ndarray, rotation: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray]:
+        """(hw_ref (N+1, 3) or None, e_R (3,)): the turn's momentum minus I kp e_R, decaying as exp(-kp (t_k - t))."""
+        hw_ref = self.angular_momentum_reference(times)
+        kp = self.attitude.kp_vec
+        if rotation is None or not np.any(kp > 0):
+            return (hw_ref if hw_ref is not None or not self.moments.enabled else np.zeros((len(times), 3))), np.zeros(3)
+        err = attitude_error(rotation, float(self.reference.heading(t)))
+        decay = np.exp(-np.outer(times - t, kp))  # (N+1, 3)
+        corr = (decay * (kp * err)) @ self.inertia.T
+        return (np.zeros((len(times), 3)) if hw_ref is None else hw_ref) - corr, err
+
     def payload_arm(self, t: float, com: np.ndarray, payload_point: np.ndarray | None) -> np.ndarray:
         """p_theta - c at the knots [m] world: measured now, rotated with the planned heading."""
         N, dt = self.settings.horizon, self.settings.dt
@@ -354,6 +373,7 @@ class AdaptiveMpcController:
         payload_point: np.ndarray | None = None,
         adapt: bool | np.ndarray = True,
         force_deficit: np.ndarray | None = None,
+        rotation: np.ndarray | None = None,
     ) -> TickOutput:
         """One MPC tick at time t [s] on the measured state x = (c, h_l, h_w) (world).
 
@@ -362,7 +382,9 @@ class AdaptiveMpcController:
         QP failed); a (3,) bool mask holds only the world axes where it is False.
         ``force_deficit`` [N] (world): how much the net contact force the robot was
         commanded since the last tick differed from this controller's (mean); the
-        estimator then adapts on z2 minus the response to it (`DeficitFilter`)."""
+        estimator then adapts on z2 minus the response to it (`DeficitFilter`).
+        ``rotation`` (3, 3): the floating base's orientation (world), for the attitude
+        feedback of `acmpc.attitude` (ignored with zero ``attitude.kp``)."""
         t_tick = time.perf_counter()
         if np.all(np.isfinite(x)):
             self._recover_if_pushed(t, x)
@@ -386,6 +408,10 @@ class AdaptiveMpcController:
         if self.shift_com:
             self.com_shift = payload_com_shift(theta_hat, arm[0], m)
         u_t = tracking_force(z1, z2, acc_ref[0], theta_hat, m, k1, k2)
+        hw_ref, att_err = self._attitude_reference(t, times, rotation)
+        tau_hat = self.moments.tau_hat.copy()
+        if self.moments.enabled and self.estimator.enabled and hw_ref is not None:
+            tau_hat = self.moments.update(np.where(mask, x[6:9] - hw_ref[0], 0.0), self.period)
         contacts = self.horizon_contacts(t)
         tick = TickInput(
             x0=np.asarray(x, float).copy(),
@@ -396,7 +422,8 @@ class AdaptiveMpcController:
             payload_arm=arm,
             contacts=contacts,
             f_prev=self._f_applied,
-            hw_ref=self.angular_momentum_reference(times),
+            hw_ref=hw_ref,
+            moment_hat=tau_hat,
         )
         self._warm = None
         lin = self._shifted_linearization(t, tick)
@@ -471,6 +498,8 @@ class AdaptiveMpcController:
             adapted=bool(mask.all() and self.estimator.enabled),
             z2_deficit=z2_def,
             hw_ref=href[0].copy(),
+            moment_hat=tau_hat,
+            attitude_err=att_err,
         )
         _, points = self.current_contacts(t)
         return TickOutput(forces=forces, active=active0.copy(), points=points, info=info)

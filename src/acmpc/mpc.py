@@ -204,7 +204,8 @@ class TickInput:
     the knots; theta_hat (3,) [N]; payload_arm (N, 3) [m], p_theta - c at each
     knot; f_prev (P, 3) [N] the forces applied at the previous tick;
     hw_ref (N+1, 3) [kg m^2/s] the angular-momentum reference at the knots
-    (eta = h_w - hw_ref; None: zero, the seed's eta = h_w).
+    (eta = h_w - hw_ref; None: zero, the seed's eta = h_w); moment_hat (3,)
+    [N m] an estimated external moment (`acmpc.attitude`; None: zero).
     """
 
     x0: np.ndarray
@@ -216,6 +217,7 @@ class TickInput:
     contacts: HorizonContacts
     f_prev: np.ndarray
     hw_ref: np.ndarray | None = None
+    moment_hat: np.ndarray | None = None  # (3,) [N m] estimated external moment about the CoM, constant over the horizon
 
     def eta_ref(self) -> np.ndarray:
         """hw_ref as an (N+1, 3) array (zeros when not given)."""
@@ -648,6 +650,8 @@ class MpcQP:
         dyn[:, 3:6] = dt * (m * GRAVITY + theta_p)
         # torque of the estimated payload (p_theta - c) x theta, arm held constant per knot
         dyn[:, 6:9] = dt * np.cross(tick.payload_arm, theta_p)
+        if tick.moment_hat is not None:
+            dyn[:, 6:9] += dt * np.asarray(tick.moment_hat, float)
         # constant of the bilinear linearisation: dt * sum_j S(f_bar) (R E delta_bar - c_bar)
         shift_bar = p_bar - con.points  # R E delta_bar at slotted corners, else 0
         dyn[:, 6:9] += dt * np.einsum("kjab,kjb->ka", S_f, shift_bar - lin.com[:, None, :])
@@ -815,6 +819,8 @@ class MpcQP:
         for k in range(N):
             c, hl, hw = X[k, 0:3], X[k, 3:6], X[k, 6:9]
             torque = np.cross(pts[k] - c, F[k]).sum(0) + np.cross(tick.payload_arm[k], theta_p)
+            if tick.moment_hat is not None:
+                torque = torque + tick.moment_hat
             nxt = np.concatenate([c + dt * hl / m, hl + dt * (F[k].sum(0) + m * GRAVITY + theta_p), hw + dt * torque])
             res[k] = X[k + 1] - nxt
         k1, k2, beta = self.k1, self.k2, self.beta

@@ -62,6 +62,8 @@ class RunLog:
             eta_margin=i.eta_margin,
             eta_norm=float(np.linalg.norm(x[6:9] - i.hw_ref)),
             hw_ref=i.hw_ref,
+            moment_hat=i.moment_hat,
+            attitude_err=i.attitude_err,
             z2_deficit=i.z2_deficit,
             solve_ms=i.solve_ms,
             build_ms=i.build_ms,

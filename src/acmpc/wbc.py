@@ -125,6 +125,8 @@ class WbcCommand:
     swing: tuple[SwingTarget | None, ...]  # per surface
     external: tuple[tuple[str, np.ndarray, np.ndarray], ...] = ()
     """Estimated external forces: (frame, world offset of the point from the frame [m], force [N] world)."""
+    external_moments: tuple[tuple[str, np.ndarray], ...] = ()
+    """Estimated external pure moments: (frame, moment [N m] world), e.g. `acmpc.attitude`'s tau_hat on the trunk."""
     payload_moment: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """[N m] the estimated payload's moment about the CoM (world): the torso leans back against it."""
 
@@ -341,6 +343,9 @@ class WholeBodyController:
             fid = self.model.getFrameId(frame)
             J = pin.getFrameJacobian(self.model, d, fid, pin.LOCAL_WORLD_ALIGNED)
             tau_ext += (J[:3] - pin.skew(np.asarray(offset, float)) @ J[3:]).T @ np.asarray(force, float)
+        for frame, moment in cmd.external_moments:
+            J = pin.getFrameJacobian(self.model, d, self.model.getFrameId(frame), pin.LOCAL_WORLD_ALIGNED)
+            tau_ext += J[3:].T @ np.asarray(moment, float)
         # floating-base dynamics rows: M_b v_dot + h_b = J_b' f + tau_ext_b
         dyn = np.zeros((6, n))
         dyn[:, :nv] = M[:6]

@@ -1,0 +1,100 @@
+"""Attitude feedback and an adaptive estimate of an unknown external moment (world frame).
+
+The adaptive law of `acmpc.adaptation` estimates a force theta at a known point
+p_theta.  A payload whose position is unknown also applies a moment the
+estimate does not explain, (p_true - p_theta) x theta: 12 N m for 18 kg 7 cm
+ahead of the point the controller assumes.  With the angular momentum pulled
+to its reference only, that moment tilts the trunk until the legs saturate.
+This module closes the rotational loop the same way the CoM loop is closed,
+on small angles::
+
+    e_R   = log(R R_d^T)                      [rad]  world, R_d = Rz(planned heading)
+    hw_ref = hw_turn - I kp e_R               [kg m^2/s] the MPC's angular-momentum reference
+    tau_hat_dot = gamma (h_w - hw_ref)        [N m / s]  projected onto |tau_hat_i| <= moment_max
+
+The MPC predicts with ``h_w_dot = sum (p_j - c) x f_j + (p_theta - c) x theta_hat
++ tau_hat``; at rest (tau_hat_dot = 0, h_w = 0) the attitude error is zero,
+whatever the constant moment: integral action on the attitude, as
+theta_hat is on the CoM.  Gains per world axis (roll x, pitch y, yaw z); zero
+gains (the default) switch each part off, and the controller is then exactly
+the one of FORMULATION.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .exceptions import ConfigError
+
+
+def _vec3(value, name: str, lo: float = 0.0) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape == ():
+        arr = np.full(3, float(arr))
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)) or np.any(arr < lo):
+        raise ConfigError(name, f"expected a number or a list of 3 finite numbers >= {lo:g}, got {value!r}")
+    return arr
+
+
+@dataclass(frozen=True)
+class AttitudeGains:
+    """Attitude feedback and moment adaptation (config section ``[attitude]``).
+
+    kp [1/s] per world axis: the attitude error's weight in the angular-momentum
+    reference (0: no attitude feedback, the seed's eta reference); gamma [1/s^2]
+    per axis: adaptation rate of the moment estimate (0: no estimate);
+    moment_max [N m]: the box onto which the estimate is projected.
+    """
+
+    kp: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gamma: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    moment_max: float = 60.0
+
+    def __post_init__(self) -> None:
+        _vec3(self.kp, "attitude.kp")
+        _vec3(self.gamma, "attitude.gamma")
+        if not isinstance(self.moment_max, (int, float)) or not np.isfinite(self.moment_max) or self.moment_max < 0:
+            raise ConfigError("attitude.moment_max", f"must be a number >= 0 [N m], got {self.moment_max!r}")
+
+    @property
+    def kp_vec(self) -> np.ndarray:
+        return _vec3(self.kp, "attitude.kp")
+
+    @property
+    def gamma_vec(self) -> np.ndarray:
+        return _vec3(self.gamma, "attitude.gamma")
+
+    @property
+    def active(self) -> bool:
+        return bool(np.any(self.kp_vec > 0) or np.any(self.gamma_vec > 0))
+
+
+def attitude_error(rotation: np.ndarray, heading: float) -> np.ndarray:
+    """e_R = log(R Rz(heading)^T) [rad] (3,), world axes: how far the body is rotated from upright at the heading."""
+    c, s = np.cos(heading), np.sin(heading)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.asarray(pin.log3(np.asarray(rotation, float) @ rz.T), float)
+
+
+class MomentEstimator:
+    """tau_hat [N m] (world): ``update(eta, dt)`` integrates gamma * eta, eta = h_w - hw_ref [kg m^2/s]."""
+
+    def __init__(self, gains: AttitudeGains):
+        self.gamma = gains.gamma_vec
+        self.limit = float(gains.moment_max)
+        self.tau_hat = np.zeros(3)
+
+    @property
+    def enabled(self) -> bool:
+        return bool(np.any(self.gamma > 0))
+
+    def update(self, eta: np.ndarray, dt: float) -> np.ndarray:
+        """One explicit-Euler step of the law, projected onto the box; returns tau_hat (a copy)."""
+        self.tau_hat = np.clip(self.tau_hat + dt * self.gamma * np.asarray(eta, float), -self.limit, self.limit)
+        return self.tau_hat.copy()
+
+    def reset(self) -> None:
+        self.tau_hat = np.zeros(3)
