@@ -1,0 +1,200 @@
+"""The backend base classes: `QPBackend` (checks, timing, the residual test) and the persistent (setup once, update) base."""
+
+from __future__ import annotations
+
+import abc
+import time
+from typing import Any
+
+import numpy as np
+import qpsolvers
+
+from .canonical import _Canon, _copy_key, _exc_text, _keys_equal
+from .types import QPResult, QPSettings, QPStatus
+
+
+# --------------------------------------------------------------------------
+# Backend base class
+# --------------------------------------------------------------------------
+
+
+class QPBackend(abc.ABC):
+    """One QP solver.  ``solve`` never raises; ``reset`` drops any state."""
+
+    name: str = "?"
+    persistent: bool = False
+
+    def __init__(self, settings: QPSettings = QPSettings()):
+        self.settings = settings
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r}, settings={self.settings!r})"
+
+    def solve(self, problem: qpsolvers.Problem, initvals: np.ndarray | None = None) -> QPResult:
+        t0 = time.perf_counter()
+        try:
+            canon = _Canon(problem)
+            msg = canon.data_error()
+            if msg is not None:
+                return self._early(QPStatus.FAILED, msg, t0)
+            msg = canon.trivially_infeasible()
+            if msg is not None:
+                return self._early(QPStatus.INFEASIBLE, msg, t0)
+            if initvals is not None:
+                initvals = np.asarray(initvals, dtype=float).reshape(-1)
+                if initvals.size != canon.n or not np.all(np.isfinite(initvals)):
+                    initvals = None  # a bad guess is ignored, not fatal
+            return self._solve(canon, problem, initvals, t0)
+        except BaseException as exc:  # noqa: BLE001 - the contract is "never raises"
+            if isinstance(exc, (KeyboardInterrupt, SystemExit, GeneratorExit)):
+                raise
+            try:
+                self.reset()
+            except Exception:  # noqa: BLE001
+                pass
+            return QPResult(
+                status=QPStatus.FAILED,
+                x=None,
+                y=None,
+                z=None,
+                solve_time_s=0.0,
+                setup_time_s=time.perf_counter() - t0,
+                iterations=None,
+                primal_residual=float("inf"),
+                message=f"{self.name}: {_exc_text(exc)}",
+            )
+
+    def reset(self) -> None:
+        """Drop persistent state (solver objects, warm-start values)."""
+
+    @abc.abstractmethod
+    def _solve(
+        self, canon: _Canon, problem: qpsolvers.Problem, initvals: np.ndarray | None, t0: float
+    ) -> QPResult: ...
+
+    # -- helpers -------------------------------------------------------------
+    def _early(self, status: QPStatus, msg: str, t0: float) -> QPResult:
+        return QPResult(status, None, None, None, 0.0, time.perf_counter() - t0, None, float("inf"), msg)
+
+    def _finish(
+        self,
+        canon: _Canon,
+        status: QPStatus,
+        x: np.ndarray | None,
+        y: np.ndarray | None,
+        z: np.ndarray | None,
+        z_box: np.ndarray | None,
+        solve_time: float,
+        setup_time: float,
+        iterations: int | None,
+        message: str,
+    ) -> QPResult:
+        """Residual check and packaging; only SOLVED results carry x and duals."""
+        if x is not None:
+            x = np.array(x, dtype=float, copy=True).reshape(-1)
+        res = canon.primal_residual(x) if x is not None else float("inf")
+        if status is QPStatus.SOLVED:
+            tol = self.settings.residual_tol * canon.residual_scale()
+            if x is None or x.shape != (canon.n,):
+                status, message = QPStatus.INVALID_SOLUTION, f"{message}; no primal solution of size {canon.n}"
+            elif not np.all(np.isfinite(x)):
+                status, message = QPStatus.INVALID_SOLUTION, f"{message}; solution contains NaN/inf"
+            elif not res <= tol:
+                status = QPStatus.INVALID_SOLUTION
+                message = f"{message}; primal residual {res:.3e} > tolerance {tol:.3e}"
+        if status is not QPStatus.SOLVED:
+            x = y = z = z_box = None
+
+        def arr(v: Any, size: int) -> np.ndarray | None:
+            if v is None:
+                return None
+            v = np.array(v, dtype=float, copy=True).reshape(-1)
+            return v if v.size == size else None
+
+        return QPResult(
+            status=status,
+            x=x,
+            y=arr(y, canon.m_eq),
+            z=arr(z, canon.m_in),
+            solve_time_s=float(solve_time),
+            setup_time_s=float(setup_time),
+            iterations=None if iterations is None else int(iterations),
+            primal_residual=float(res),
+            message=message,
+            z_box=arr(z_box, canon.n),
+        )
+
+
+# --------------------------------------------------------------------------
+# Persistent backends
+# --------------------------------------------------------------------------
+
+
+class _PersistentBackend(QPBackend):
+    """Setup once per pattern, then update values in place."""
+
+    persistent = True
+    uses_dense = False  # does this backend honour settings.dense
+
+    def __init__(self, settings: QPSettings = QPSettings()):
+        super().__init__(settings)
+        self.n_setups = 0  # number of (re-)creations of the solver object
+        self.n_updates = 0  # number of in-place updates
+        self.reset()
+
+    def reset(self) -> None:
+        self._solver: Any = None
+        self._key: tuple | None = None
+        self._last: dict[str, np.ndarray] = {}
+        self._x: np.ndarray | None = None  # last good primal
+        self._warm: Any = None  # last good duals, solver layout
+
+    @property
+    def _dense(self) -> bool:
+        return self.uses_dense and self.settings.dense
+
+    def _changed(self, name: str, values: np.ndarray) -> bool:
+        """True (and remembered) if these matrix values differ from last time."""
+        old = self._last.get(name)
+        if old is not None and old.shape == values.shape and np.array_equal(old, values):
+            return False
+        self._last[name] = values.copy()
+        return True
+
+    def _solve(self, canon, problem, initvals, t0):
+        key = canon.key(with_pattern=not self._dense)
+        if self._solver is None or not _keys_equal(key, self._key):
+            self.reset()
+            self._setup(canon)
+            self._key = _copy_key(key)
+            self.n_setups += 1
+            how = "setup"
+        else:
+            self._update(canon)
+            self.n_updates += 1
+            how = "update"
+        setup_time = time.perf_counter() - t0
+        status, x, (y, z, zb), warm, iters, msg, solve_time = self._run(canon, initvals)
+        result = self._finish(canon, status, x, y, z, zb, solve_time, setup_time, iters, f"{msg} ({how})")
+        if result.status is QPStatus.SOLVED:
+            self._x = result.x.copy()
+            self._warm = warm
+        return result
+
+    @abc.abstractmethod
+    def _setup(self, canon: _Canon) -> None: ...
+
+    @abc.abstractmethod
+    def _update(self, canon: _Canon) -> None: ...
+
+    @abc.abstractmethod
+    def _run(self, canon: _Canon, initvals: np.ndarray | None) -> tuple:
+        """-> (status, x, (y_eq, z_ineq, z_box), warm_state, iterations, message, solve_time).
+
+        ``warm_state`` (solver-layout duals) is kept only if the result is SOLVED.
+        """
+
+    def _warm_primal(self, initvals: np.ndarray | None) -> np.ndarray | None:
+        if initvals is not None:
+            return initvals
+        return self._x if self.settings.warm_start else None
