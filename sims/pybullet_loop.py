@@ -14,7 +14,6 @@ of the CoM) is unknown to the controller: it only sees theta_hat.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,14 +21,15 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from acmpc.centroidal_sim import Setup, build_setup, run_meta, true_disturbance
+from acmpc.runner import MpcInputs, run_closed_loop
+from acmpc.setup import Setup, build_setup
 from acmpc.config import Scenario
 from acmpc.contacts import ContactSet, ContactSurface
 from acmpc.controller import rot_z
 from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY
 from acmpc.robot import QuadrupedParams, centroidal_state
-from acmpc.runlog import RunLog, friction_violation
+from acmpc.runlog import RunLog
 from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
 
 from .pybullet_env import HumanoidEnv, Terrain, VideoRecorder
@@ -196,8 +196,7 @@ def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | Non
 
 def _land(run: PybulletRun, foot: int, step) -> None:
     """Tell the controller where ``step`` actually landed (the measured sole pose)."""
-    model, data = run.wbc.model, run.env.data
-    oMf = data.oMf[run.wbc.sole_ids[foot]]
+    oMf = run.env.data.oMf[run.wbc.sole_ids[foot]]
     centre = oMf.translation.copy()
     centre[2] = 0.0
     run.setup.controller.land(step, centre, _yaw(oMf.rotation))
@@ -261,196 +260,212 @@ def _lift_time(plan, foot: int, t: float) -> float:
     return max((st.t_end for st in plan.footsteps if st.foot == foot and st.t_end <= t + 1e-9), default=0.0)
 
 
-def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool = False, video: bool = True) -> dict[str, Any]:
-    """Run the PyBullet closed loop; write log.npz, summary.json, plots and video; return the summary."""
-    setup, env, wbc = run.setup, run.env, run.wbc
-    sc = setup.scenario
-    ctrl = setup.controller
-    s = ctrl.settings
-    robot = setup.robot
-    model, data = env.model, env.data
-    m = robot.mass
-    dt = env.dt
-    mpc_every = max(1, int(round(1.0 / (s.rate_hz * dt))))
-    wbc_every = max(1, int(round(1.0 / (sc.pybullet.wbc_rate_hz * dt))))
-    n_steps = int(round(setup.duration_s / dt))
-    q, v = env.state()
-    pin.framesForwardKinematics(model, data, q)
-    sole_z = float(np.mean([data.oMf[fid].translation[2] for fid in wbc.sole_ids]))  # foot frames above the ground
-    c0 = np.asarray(pin.centerOfMass(model, data, q), float)  # logged: the plan assumes the soles' midpoint at the origin
-    log = RunLog(
-        meta=run_meta(
-            setup,
-            "pybullet",
-            plant_rate_hz=1.0 / dt,
-            wbc_rate_hz=sc.pybullet.wbc_rate_hz,
-            friction=sc.pybullet.friction,
-            wbc="pinocchio+" + sc.wbc.solver,
-            initial_com_m=c0.tolist(),
-        )
-    )
-    recorder = None
-    if video and sc.output.video:
-        w, h = (int(x) for x in sc.output.video_size)
-        recorder = VideoRecorder(env, period=sc.output.video_period_s, width=w, height=h)
-    bar = None
-    if progress:
-        from tqdm import tqdm
+class PybulletPlant:
+    """A PyBullet world driven through the whole-body QP (`acmpc.runner.Plant`): humanoids and quadrupeds.
 
-        bar = tqdm(total=n_steps, unit="ms", desc="pybullet", leave=False)
-    contacts = wbc.contacts
-    feet = range(contacts.n_surfaces)
-    forces = np.zeros((contacts.n_points, 3))
-    heading = 0.0
-    wbc_forces = np.zeros((contacts.n_points, 3))
-    theta_hat = np.zeros(3)
-    moment_hat = np.zeros(3)  # [N m] the controller's estimate of an unexplained moment (`acmpc.attitude`)
-    tau = np.zeros(model.nv - 6)
-    tau_ratio = np.zeros(model.nv - 6)  # |tau| / limit of the torques applied now
-    fell = False
-    partial = True
-    error = None
-    wbc_fail = 0
-    limits_relaxed = 0
-    at_limit_ticks = np.zeros(model.nv - 6, int)  # MPC ticks with a joint's measured position within 0.5 deg of a URDF limit
-    saturated = False  # since the last MPC tick: a whole-body failure (or a torque at its limit, if asked)
-    deficit_sum, deficit_n = np.zeros(3), 0  # whole-body net contact force - MPC's [N] (world), summed since the last MPC tick
-    held_axes = np.array([a in sc.pybullet.hold_adaptation_axes for a in "xyz"])
-    held_ticks = 0
-    wbc_ms: list[float] = []
-    contact_err: list[float] = []
-    wall0 = time.perf_counter()
-    t = 0.0
-    try:
-        for i in range(n_steps):
-            t = env.time
-            if i % wbc_every:  # between whole-body ticks the torques are held
-                env.step()
-                continue
-            q, v = env.state()
-            x = centroidal_state(model, data, q, v)  # also fills data (CoM, frames) for this state
-            env.set_com_estimate(x[0:3])  # point loads ahead of the CoM use it until the next whole-body tick
-            pin.framesForwardKinematics(model, data, q)
-            if i % mpc_every == 0:
-                heading = float(ctrl.reference.heading(t))  # planned yaw, refreshed at the MPC rate
-            p_theta = _payload_point(run, sc, x[0:3])
-            # contact switching: the plan, with early and late touchdowns from the measured contacts
-            plan_stance = [st is not None for st in ctrl.plan.stance(t + 1e-9)]
-            foot_f = env.foot_forces()
-            for foot, side in enumerate(env.foot_names):
-                touching = foot_f[side][2] > sc.pybullet.touchdown_force_N
-                down = sc.pybullet.touchdown_height_m > 0 and data.oMf[wbc.sole_ids[foot]].translation[2] - sole_z < sc.pybullet.touchdown_height_m
-                _switch_contact(run, foot, t, plan_stance[foot], touching, dt, down)
-            if i % mpc_every == 0:
-                deficit = deficit_sum / deficit_n if deficit_n else np.zeros(3)
-                out = ctrl.step(t, x, payload_point=p_theta, adapt=~held_axes if saturated else True,
-                                force_deficit=deficit if sc.pybullet.adaptation_deficit else None,
-                                rotation=pin.Quaternion(q[3:7]).toRotationMatrix())
-                moment_hat = out.info.moment_hat
-                held_ticks += int(saturated and ctrl.estimator.enabled)
-                saturated = False
-                deficit_sum, deficit_n = np.zeros(3), 0
-                forces = out.forces
-                theta_hat = out.info.theta_hat
-                com_ref, _, _ = ctrl.reference.sample(t)
-                yaw = ctrl.horizon_contacts(t).yaw[0]
-                viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
-                log.record_tick(out, x, com_ref, true_disturbance(sc, t) + sc.push.force_at(t, setup.push_start_s), viol)
-                log.record(
-                    **{f"foot_force_{n.lower()}": foot_f[n] for n in env.foot_names},
-                    **{f"mpc_force_{n.lower()}": forces[contacts.slice(k)].sum(0) for k, n in enumerate(env.foot_names)},
-                    torque_clipped=float(env.clipped.any()),
-                    torque_ratio_max=float(np.max(tau_ratio)),
-                    torque_ratio_argmax=float(np.argmax(tau_ratio)),
-                    **{f"wbc_force_{n.lower()}": wbc_forces[contacts.slice(k)].sum(0) for k, n in enumerate(env.foot_names)},
-                    wbc_force_deficit=deficit,
-                    base_rpy=pin.rpy.matrixToRpy(pin.Quaternion(q[3:7]).toRotationMatrix()),  # floating base roll, pitch, yaw [rad] (world)
-                )
-                if t >= SETTLE_S and all(run.feet[f].in_stance for f in feet) and all(plan_stance):
-                    meas = sum(foot_f[n] for n in env.foot_names)
-                    contact_err.append(float(np.linalg.norm(meas - forces.sum(0))))
-                qj = q[wbc._lim_q]
-                near = (qj >= wbc.q_max - LIMIT_TOUCH_RAD) | (qj <= wbc.q_min + LIMIT_TOUCH_RAD)
-                at_limit_ticks[wbc._lim_v[near] - 6] += 1
-                if bar is not None:
-                    bar.update(mpc_every)
-            # the whole-body tick
-            c_ref, v_ref, _ = ctrl.reference.sample(t)
-            c_ref = c_ref + ctrl.com_shift
-            stance = tuple(run.feet[f].in_stance for f in feet)
-            f_cmd = forces.copy()
-            for foot in feet:
-                if not stance[foot]:
-                    f_cmd[contacts.slice(foot)] = 0.0
-            a_com = (forces.sum(0) + m * GRAVITY + theta_hat) / m
-            cmd = WbcCommand(
-                stance=stance,
-                forces=f_cmd,
-                com=c_ref,
-                com_vel=v_ref,
-                com_acc=a_com,
-                heading=heading,
-                swing=tuple(
-                    None if stance[f] else _swing_target(run, f, t, run.feet[f].late_since, sole_z) for f in feet
-                ),
-                external=_external_estimate(run, sc, theta_hat, p_theta),
-                external_moments=((wbc.model.frames[wbc.base_id].name, moment_hat),) if np.any(moment_hat) else (),
-                payload_moment=np.cross(p_theta - x[0:3], theta_hat) + moment_hat,
-            )
-            res = wbc.compute(q, v, cmd)
-            if i % mpc_every == 0:  # where each foot is and where the swing wanted it (nan in stance) [m]
-                log.record(
-                    foot_z=[wbc.data.oMf[fid].translation[2] for fid in wbc.sole_ids],
-                    swing_target_z=[np.nan if tg is None else tg.position[2] for tg in cmd.swing],
-                )
-            wbc_ms.append(res.solve_ms)
-            if res.status != "solved":
-                wbc_fail += 1
-            limits_relaxed += int(res.limits_relaxed)
-            tau = res.tau
-            tau_ratio = np.abs(tau) / wbc.tau_max
-            if res.status != "solved" or np.max(tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
-                saturated = True
-            if res.status == "solved":
-                deficit_sum += res.forces.sum(0) - f_cmd.sum(0)
-                deficit_n += 1
-            wbc_forces = res.forces
-            env.set_torques(tau)
+    Plant steps are PyBullet's (1 ms).  Every ``1/wbc_rate_hz`` the state is read, contacts are
+    switched (plan, early and late touchdowns from the measured contacts) and the whole-body QP
+    turns the latest MPC forces into joint torques, held until the next whole-body tick.
+    """
+
+    sim = "pybullet"
+
+    def __init__(self, run: PybulletRun, video: bool = True):
+        self.run = run
+        setup, env, wbc = run.setup, run.env, run.wbc
+        sc = self.sc = setup.scenario
+        ctrl = self.ctrl = setup.controller
+        model, data = env.model, env.data
+        self.dt = env.dt
+        self.mpc_every = max(1, int(round(1.0 / (ctrl.settings.rate_hz * self.dt))))
+        self.wbc_every = max(1, int(round(1.0 / (sc.pybullet.wbc_rate_hz * self.dt))))
+        if self.mpc_every % self.wbc_every:
+            raise ConfigError("pybullet.wbc_rate_hz", f"must be a multiple of mpc.rate_hz ({ctrl.settings.rate_hz:g} Hz), got {sc.pybullet.wbc_rate_hz:g} Hz")
+        self.n_steps = int(round(setup.duration_s / self.dt))
+        q, v = env.state()
+        pin.framesForwardKinematics(model, data, q)
+        self.sole_z = float(np.mean([data.oMf[fid].translation[2] for fid in wbc.sole_ids]))  # foot frames above the ground
+        self.c0 = np.asarray(pin.centerOfMass(model, data, q), float)  # logged: the plan assumes the soles' midpoint at the origin
+        self.recorder = None
+        if video and sc.output.video:
+            w, h = (int(x) for x in sc.output.video_size)
+            self.recorder = VideoRecorder(env, period=sc.output.video_period_s, width=w, height=h)
+        contacts = self.contacts = wbc.contacts
+        self.feet = range(contacts.n_surfaces)
+        self.forces = np.zeros((contacts.n_points, 3))
+        self.heading = 0.0
+        self.wbc_forces = np.zeros((contacts.n_points, 3))
+        self.theta_hat = np.zeros(3)
+        self.moment_hat = np.zeros(3)  # [N m] the controller's estimate of an unexplained moment (`acmpc.attitude`)
+        self.tau_ratio = np.zeros(model.nv - 6)  # |tau| / limit of the torques applied now
+        self.wbc_fail = 0
+        self.limits_relaxed = 0
+        self.at_limit_ticks = np.zeros(model.nv - 6, int)  # MPC ticks with a joint's measured position within 0.5 deg of a URDF limit
+        self.saturated = False  # since the last MPC tick: a whole-body failure (or a torque at its limit, if asked)
+        self.deficit_sum, self.deficit_n = np.zeros(3), 0  # whole-body net contact force - MPC's [N] (world), summed since the last MPC tick
+        self.held_axes = np.array([a in sc.pybullet.hold_adaptation_axes for a in "xyz"])
+        self.held_ticks = 0
+        self.wbc_ms: list[float] = []
+        self.contact_err: list[float] = []
+        self.q, self.v = q, v
+        self.x = np.zeros(9)
+        self.p_theta = np.zeros(3)
+        self.foot_f: dict = {}
+        self.plan_stance: list[bool] = []
+        self.deficit = np.zeros(3)
+        self._log: RunLog | None = None
+
+    def start(self, log: RunLog) -> None:
+        self._log = log
+
+    def meta(self) -> dict[str, Any]:
+        sc = self.sc
+        return dict(plant_rate_hz=1.0 / self.dt, wbc_rate_hz=sc.pybullet.wbc_rate_hz, friction=sc.pybullet.friction,
+                    wbc="pinocchio+" + sc.wbc.solver, initial_com_m=self.c0.tolist())
+
+    def sense(self, i: int) -> float:
+        run, env, wbc, sc, ctrl = self.run, self.run.env, self.run.wbc, self.sc, self.ctrl
+        t = env.time
+        if i % self.wbc_every:  # between whole-body ticks the torques are held
+            return t
+        model, data = env.model, env.data
+        self.q, self.v = q, v = env.state()
+        self.x = x = centroidal_state(model, data, q, v)  # also fills data (CoM, frames) for this state
+        env.set_com_estimate(x[0:3])  # point loads ahead of the CoM use it until the next whole-body tick
+        pin.framesForwardKinematics(model, data, q)
+        if i % self.mpc_every == 0:
+            self.heading = float(ctrl.reference.heading(t))  # planned yaw, refreshed at the MPC rate
+        self.p_theta = _payload_point(run, sc, x[0:3])
+        # contact switching: the plan, with early and late touchdowns from the measured contacts
+        self.plan_stance = [st is not None for st in ctrl.plan.stance(t + 1e-9)]
+        self.foot_f = foot_f = env.foot_forces()
+        for foot, side in enumerate(env.foot_names):
+            touching = foot_f[side][2] > sc.pybullet.touchdown_force_N
+            down = sc.pybullet.touchdown_height_m > 0 and data.oMf[wbc.sole_ids[foot]].translation[2] - self.sole_z < sc.pybullet.touchdown_height_m
+            _switch_contact(run, foot, t, self.plan_stance[foot], touching, self.dt, down)
+        return t
+
+    def mpc_inputs(self, t: float) -> MpcInputs:
+        sc = self.sc
+        self.deficit = self.deficit_sum / self.deficit_n if self.deficit_n else np.zeros(3)
+        return MpcInputs(x=self.x, payload_point=self.p_theta, adapt=~self.held_axes if self.saturated else True,
+                         force_deficit=self.deficit if sc.pybullet.adaptation_deficit else None,
+                         rotation=pin.Quaternion(self.q[3:7]).toRotationMatrix())
+
+    def on_mpc(self, t: float, out: Any, log: RunLog) -> None:
+        run, env, wbc, ctrl = self.run, self.run.env, self.run.wbc, self.ctrl
+        contacts = self.contacts
+        self.held_ticks += int(self.saturated and ctrl.estimator.enabled)
+        self.saturated = False
+        self.deficit_sum, self.deficit_n = np.zeros(3), 0
+        self.forces = forces = out.forces
+        self.theta_hat = out.info.theta_hat
+        self.moment_hat = out.info.moment_hat
+        foot_f, q = self.foot_f, self.q
+        log.record(
+            **{f"foot_force_{n.lower()}": foot_f[n] for n in env.foot_names},
+            **{f"mpc_force_{n.lower()}": forces[contacts.slice(k)].sum(0) for k, n in enumerate(env.foot_names)},
+            torque_clipped=float(env.clipped.any()),
+            torque_ratio_max=float(np.max(self.tau_ratio)),
+            torque_ratio_argmax=float(np.argmax(self.tau_ratio)),
+            **{f"wbc_force_{n.lower()}": self.wbc_forces[contacts.slice(k)].sum(0) for k, n in enumerate(env.foot_names)},
+            wbc_force_deficit=self.deficit,
+            base_rpy=pin.rpy.matrixToRpy(pin.Quaternion(q[3:7]).toRotationMatrix()),  # floating base roll, pitch, yaw [rad] (world)
+        )
+        if t >= SETTLE_S and all(run.feet[f].in_stance for f in self.feet) and all(self.plan_stance):
+            meas = sum(foot_f[n] for n in env.foot_names)
+            self.contact_err.append(float(np.linalg.norm(meas - forces.sum(0))))
+        qj = q[wbc._lim_q]
+        near = (qj >= wbc.q_max - LIMIT_TOUCH_RAD) | (qj <= wbc.q_min + LIMIT_TOUCH_RAD)
+        self.at_limit_ticks[wbc._lim_v[near] - 6] += 1
+
+    def advance(self, i: int, t: float) -> bool:
+        run, env, wbc, sc, ctrl = self.run, self.run.env, self.run.wbc, self.sc, self.ctrl
+        if i % self.wbc_every:
             env.step()
-            if _fallen(env, q):
-                fell = True
-                break
-        partial = False
-    except BaseException as exc:  # noqa: BLE001 - the log must be written whatever happened
-        error = f"{type(exc).__name__}: {exc}"
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-        wall = time.perf_counter() - wall0
-        render_s = 1e-3 * sum(recorder.render_ms) if recorder is not None else 0.0
-        summary = log.summary(fell=fell, wall_time_s=wall, duration_s=env.time, partial=partial, error=error)
+            return False
+        m = self.setup_mass
+        feet, contacts, x, q, v = self.feet, self.contacts, self.x, self.q, self.v
+        c_ref, v_ref, _ = ctrl.reference.sample(t)
+        c_ref = c_ref + ctrl.com_shift
+        stance = tuple(run.feet[f].in_stance for f in feet)
+        f_cmd = self.forces.copy()
+        for foot in feet:
+            if not stance[foot]:
+                f_cmd[contacts.slice(foot)] = 0.0
+        a_com = (self.forces.sum(0) + m * GRAVITY + self.theta_hat) / m
+        cmd = WbcCommand(
+            stance=stance,
+            forces=f_cmd,
+            com=c_ref,
+            com_vel=v_ref,
+            com_acc=a_com,
+            heading=self.heading,
+            swing=tuple(
+                None if stance[f] else _swing_target(run, f, t, run.feet[f].late_since, self.sole_z) for f in feet
+            ),
+            external=_external_estimate(run, sc, self.theta_hat, self.p_theta),
+            external_moments=((wbc.model.frames[wbc.base_id].name, self.moment_hat),) if np.any(self.moment_hat) else (),
+            payload_moment=np.cross(self.p_theta - x[0:3], self.theta_hat) + self.moment_hat,
+        )
+        res = wbc.compute(q, v, cmd)
+        if i % self.mpc_every == 0:  # where each foot is and where the swing wanted it (nan in stance) [m]
+            self._log.record(
+                foot_z=[wbc.data.oMf[fid].translation[2] for fid in wbc.sole_ids],
+                swing_target_z=[np.nan if tg is None else tg.position[2] for tg in cmd.swing],
+            )
+        self.wbc_ms.append(res.solve_ms)
+        if res.status != "solved":
+            self.wbc_fail += 1
+        self.limits_relaxed += int(res.limits_relaxed)
+        tau = res.tau
+        self.tau_ratio = np.abs(tau) / wbc.tau_max
+        if res.status != "solved" or np.max(self.tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
+            self.saturated = True
+        if res.status == "solved":
+            self.deficit_sum += res.forces.sum(0) - f_cmd.sum(0)
+            self.deficit_n += 1
+        self.wbc_forces = res.forces
+        env.set_torques(tau)
+        env.step()
+        return _fallen(env, q)
+
+    @property
+    def setup_mass(self) -> float:
+        return self.run.setup.robot.mass
+
+    def elapsed(self) -> float:
+        return self.run.env.time
+
+    def finish(self, summary: dict[str, Any], wall_s: float, out_dir: Path | None) -> None:
+        env, wbc_ms, contact_err = self.run.env, self.wbc_ms, self.contact_err
+        render_s = 1e-3 * sum(self.recorder.render_ms) if self.recorder is not None else 0.0
         summary.update(
-            real_time_factor_without_video=env.time / max(wall - render_s, 1e-9),
+            real_time_factor_without_video=env.time / max(wall_s - render_s, 1e-9),
             video_render_s=render_s,
-            wbc_failures=wbc_fail,
-            wbc_limits_relaxed=limits_relaxed,
-            position_limit_ticks={n: int(c) for n, c in zip(env.joint_names, at_limit_ticks) if c},
-            adaptation_held_ticks=held_ticks,
+            wbc_failures=self.wbc_fail,
+            wbc_limits_relaxed=self.limits_relaxed,
+            position_limit_ticks={n: int(c) for n, c in zip(env.joint_names, self.at_limit_ticks) if c},
+            adaptation_held_ticks=self.held_ticks,
             wbc_solve_ms={"median": float(np.median(wbc_ms)) if wbc_ms else None, "p99": float(np.percentile(wbc_ms, 99)) if wbc_ms else None},
             torque_clip_counts={n: int(c) for n, c in zip(env.joint_names, env.clip_counts) if c},
-            torque_saturated_ticks=_saturation(log, env.joint_names),
-            touchdowns=[f.touchdowns for f in run.feet],
-            early_touchdowns=[f.early for f in run.feet],
-            late_touchdowns=[f.late for f in run.feet],
+            torque_saturated_ticks=_saturation(self._log, env.joint_names) if self._log is not None else {},
+            touchdowns=[f.touchdowns for f in self.run.feet],
+            early_touchdowns=[f.early for f in self.run.feet],
+            late_touchdowns=[f.late for f in self.run.feet],
             stance_force_err_N={"median": float(np.median(contact_err)) if contact_err else None, "max": float(np.max(contact_err)) if contact_err else None},
         )
-        if out_dir is not None:
-            if recorder is not None and recorder.frames:
-                try:
-                    summary["video"] = str(recorder.save(out_dir / "video.gif"))
-                except Exception as exc:  # noqa: BLE001 - the video must not lose the run
-                    summary["video_error"] = str(exc)
-            log.save_with_plots(out_dir, summary, sc.output.plots)
-        env.close()
-    return summary
+        if out_dir is not None and self.recorder is not None and self.recorder.frames:
+            try:
+                summary["video"] = str(self.recorder.save(out_dir / "video.gif"))
+            except Exception as exc:  # noqa: BLE001 - the video must not lose the run
+                summary["video_error"] = str(exc)
+
+    def close(self) -> None:
+        self.run.env.close()
+
+
+def run_pybullet(run: PybulletRun, out_dir: Path | None = None, progress: bool = False, video: bool = True) -> dict[str, Any]:
+    """Run the PyBullet closed loop; write log.npz, summary.json, plots and video; return the summary."""
+    plant = PybulletPlant(run, video=video)
+    return run_closed_loop(run.setup, plant, out_dir, progress)

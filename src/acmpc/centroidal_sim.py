@@ -3,161 +3,84 @@
 Forces are held between MPC ticks; a corner whose contact is not active at
 the plant's current time applies nothing.  The disturbance (payload weight
 plus explicit force) is unknown to the controller: it only sees the state.
+`CentroidalPlant` is this plant for `acmpc.runner.run_closed_loop`.
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .config import Scenario
-from .exceptions import ConfigError
-from .contacts import ContactSet, ContactSurface, point_foot
-from .controller import AdaptiveMpcController, RecoverySettings, rot_z
-from .model import GRAVITY, ContactForces, Disturbance, rk4_step
-from .planning import FeetGeometry, plan_trot, plan_walk
-from .qp import QPSettings, make_backend
-from .robot import QuadrupedParams, RobotParams, load_quadruped, load_robot, quadruped_names, quadruped_preset, robot_preset
-from .runlog import RunLog, friction_violation
+from .controller import rot_z
+from .model import ContactForces, Disturbance, rk4_step
+from .runlog import RunLog
+from .runner import MpcInputs, run_closed_loop
+from .setup import Setup, build_setup, payload_offset, robot_contacts, run_meta, true_disturbance
+
+__all__ = ["CentroidalPlant", "Setup", "build_setup", "payload_offset", "robot_contacts", "run_centroidal", "run_meta", "true_disturbance"]
 
 
-@dataclass
-class Setup:
-    """Everything a run is made of, built from a `Scenario`."""
+class CentroidalPlant:
+    """The exact centroidal dynamics (RK4 at ``plant.rate_hz``) with the scenario's payload and push."""
 
-    scenario: Scenario
-    robot: RobotParams
-    controller: AdaptiveMpcController
-    duration_s: float
-    x0: np.ndarray
-    push_start_s: float = 0.0  # [s] when the scenario's push starts on this plan's clock
+    sim = "centroidal"
 
+    def __init__(self, setup: Setup):
+        self.setup = setup
+        sc, ctrl = setup.scenario, setup.controller
+        self.dt = 1.0 / sc.plant.rate_hz
+        self.mpc_every = max(1, int(round(sc.plant.rate_hz / ctrl.settings.rate_hz)))
+        self.n_steps = int(round(setup.duration_s * sc.plant.rate_hz))
+        self.x = setup.x0.copy()
+        self.forces = np.zeros((ctrl.contacts.n_points, 3))
+        self.t = 0.0
+        self._theta = np.zeros(3)
+        self._offset_w = np.zeros(3)
 
-def robot_contacts(robot: RobotParams) -> ContactSet:
-    """The robot's contact surfaces in the planner's foot order: each sole's corners about its centre (sole frame) [m]."""
-    surfaces = []
-    for sole in (robot.left, robot.right):
-        centre = sole.corners.mean(axis=0)
-        surfaces.append(ContactSurface(sole.frame, np.asarray(sole.corners, float) - centre))
-    return ContactSet(tuple(surfaces))
+    def meta(self) -> dict[str, Any]:
+        return dict(plant_rate_hz=self.setup.scenario.plant.rate_hz)
 
+    def start(self, log: RunLog) -> None:
+        pass
 
-def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
-    """Robot, plan, backend and controller for a scenario (the simulator is separate).
+    def sense(self, i: int) -> float:
+        ctrl = self.setup.controller
+        self.t = t = i * self.dt
+        ctrl.commit_touchdowns(t)
+        self._theta = true_disturbance(self.setup.scenario, t)  # the payload; the log adds the push
+        self._offset_w = rot_z(float(ctrl.reference.heading(t))) @ ctrl.payload_offset
+        return t
 
-    A humanoid (two soles) walks (`plan_walk`, replanning and recovery steps available); a
-    quadruped (four point feet) trots (`plan_trot`)."""
-    feet: FeetGeometry | None
-    if sc.robot.name in quadruped_names():
-        robot = load_quadruped(quadruped_preset(sc.robot.name))
-        contacts = ContactSet(tuple(point_foot(f) for f in robot.spec.foot_frames))
-        plan, reference = plan_trot(sc.walk, robot.feet[:, :2], robot.com_height)
-        feet = None
-    else:
-        robot = load_robot(robot_preset(sc.robot.name))
-        contacts = robot_contacts(robot)
-        feet = FeetGeometry(
-            foot_spacing=robot.foot_spacing,
-            sole_half_extents=tuple(robot.left.half_extents),
-            com_height=robot.com_height,
-            com_offset=tuple(robot.com_offset),
-        )
-        plan, reference = plan_walk(sc.walk, feet)
-    backend = make_backend(
-        solver or sc.solver.name,
-        QPSettings(
-            eps_abs=sc.solver.eps_abs,
-            warm_start=sc.solver.warm_start,
-            dense=sc.solver.dense,
-            time_limit_s=1e-3 * sc.mpc.time_budget_ms if sc.mpc.time_budget_ms > 0 else None,
-        ),
-    )
-    mpc = sc.effective_mpc()
-    controller = AdaptiveMpcController(
-        mass=robot.mass,
-        contacts=contacts,
-        plan=plan,
-        reference=reference,
-        settings=mpc,
-        gains=sc.effective_gains(),
-        backend=backend,
-        payload_offset=payload_offset(sc, robot),
-        shift_com=sc.controller.com_shift,
-        warm_start=sc.solver.warm_start,
-        yaw_inertia=float(robot.inertia[2, 2]),
-        inertia=np.asarray(robot.inertia, float),
-        attitude=sc.attitude,
-        feet=feet,
-        command=sc.walk,
-        recovery=RecoverySettings(sc.controller.recovery, sc.controller.recovery_threshold_m, sc.controller.recovery_min_steps),
-    )
-    duration = sc.duration_s if sc.duration_s > 0 else plan.duration
-    c0, _, _ = reference.sample(0.0)
-    x0 = np.concatenate([c0, np.zeros(6)])
-    return Setup(scenario=sc, robot=robot, controller=controller, duration_s=float(duration), x0=x0,
-                 push_start_s=sc.push.start_time(plan.stepping_interval()))
+    def mpc_inputs(self, t: float) -> MpcInputs:
+        return MpcInputs(x=self.x, payload_point=self.x[0:3] + self._offset_w)
 
+    def on_mpc(self, t: float, out: Any, log: RunLog) -> None:
+        self.forces = out.forces
 
-def payload_offset(sc: Scenario, robot: RobotParams | QuadrupedParams) -> np.ndarray:
-    """Where theta acts relative to the CoM, heading frame [m]: the hands for a humanoid's box (a
-    quadruped's box sits on its trunk at `payload.offset`), `payload.offset` for a point in the
-    heading frame, and for a point on a link (``offset_frame = "link"``) where that point is at
-    the reference configuration (the centroidal plant has no joint motion)."""
-    pl = sc.payload
-    if pl.kind == "box" and isinstance(robot, RobotParams):
-        return np.asarray(robot.hands_offset, float)
-    if pl.offset_frame == "link":
-        import pinocchio as pin
+    def advance(self, i: int, t: float) -> bool:
+        setup, sc = self.setup, self.setup.scenario
+        x = self.x
+        active, points = setup.controller.current_contacts(t)
+        push = sc.push.force_at(t, setup.push_start_s)
+        if np.any(push):  # at the CoM, held over the plant step like the contact forces
+            points, forces_all, active = np.vstack([points, x[0:3]]), np.vstack([self.forces, push]), np.append(active, True)
+        else:
+            forces_all = self.forces
+        contacts = ContactForces(points=points, forces=forces_all, active=active)
+        self.x = rk4_step(x, self.dt, setup.robot.mass, contacts, Disturbance(self._theta, x[0:3] + self._offset_w),
+                          disturbance_offset=self._offset_w)
+        return bool(not np.all(np.isfinite(self.x)) or self.x[2] < sc.plant.fall_height_ratio * setup.robot.com_height)
 
-        from .robot import load_pinocchio_model
+    def elapsed(self) -> float:
+        return (self.t + self.dt) if self.n_steps else 0.0
 
-        model = load_pinocchio_model(robot.spec)
-        if not model.existFrame(pl.link):
-            raise ConfigError("payload.link", f"no frame {pl.link!r} in the {robot.name} model")
-        data = model.createData()
-        q = np.asarray(robot.q_ref, float)
-        pin.framesForwardKinematics(model, data, q)
-        com = pin.centerOfMass(model, data, q)
-        return np.asarray(data.oMf[model.getFrameId(pl.link)].act(np.asarray(pl.offset, float)) - com, float)
-    return np.asarray(pl.offset, float)
+    def finish(self, summary: dict[str, Any], wall_s: float, out_dir: Path | None) -> None:
+        pass
 
-
-def true_disturbance(sc: Scenario, t: float) -> np.ndarray:
-    """theta [N] (world) acting at time t: payload weight plus the explicit force."""
-    if t < sc.payload.start_s:
-        return np.zeros(3)
-    ramp = 1.0 if sc.payload.ramp_s <= 0 else min((t - sc.payload.start_s) / sc.payload.ramp_s, 1.0)
-    return ramp * (sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float))
-
-
-def run_meta(setup: Setup, sim: str, **extra: Any) -> dict[str, Any]:
-    """The summary fields that describe a run (both simulators)."""
-    sc, ctrl = setup.scenario, setup.controller
-    s = ctrl.settings
-    meta = dict(
-        sim=sim,
-        robot=setup.robot.name,
-        solver=ctrl.backend.name,
-        adaptive=bool(sc.controller.adaptive),
-        stability_constraints=bool(sc.controller.stability_constraints),
-        mass_kg=setup.robot.mass,
-        payload_mass_kg=sc.payload.mass,
-        payload_kind=sc.payload.kind,
-        payload_offset_m=ctrl.payload_offset.tolist() if ctrl.payload_offset is not None else None,
-        disturbance_force_N=list(sc.payload.force),
-        mpc_rate_hz=s.rate_hz,
-        horizon=s.horizon,
-        horizon_dt_s=s.dt,
-        lyapunov_scope=s.lyapunov,
-        eta_scope=s.eta,
-        eta_form=s.eta_form,
-    )
-    meta.update(extra)
-    return meta
+    def close(self) -> None:
+        pass
 
 
 def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = False) -> dict[str, Any]:
@@ -166,64 +89,4 @@ def run_centroidal(setup: Setup, out_dir: Path | None = None, progress: bool = F
     On an exception or Ctrl-C the log so far is written with ``partial: true``
     and the exception is re-raised.
     """
-    sc = setup.scenario
-    ctrl = setup.controller
-    s = ctrl.settings
-    m = setup.robot.mass
-    dt_plant = 1.0 / sc.plant.rate_hz
-    ticks_every = max(1, int(round(sc.plant.rate_hz / s.rate_hz)))
-    n_steps = int(round(setup.duration_s * sc.plant.rate_hz))
-    log = RunLog(meta=run_meta(setup, "centroidal", plant_rate_hz=sc.plant.rate_hz))
-    x = setup.x0.copy()
-    fell = False
-    partial = True
-    error: str | None = None
-    wall0 = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_steps, unit="ms", desc="centroidal", leave=False)
-    forces = np.zeros((ctrl.contacts.n_points, 3))
-    t = 0.0
-    try:
-        for i in range(n_steps):
-            t = i * dt_plant
-            ctrl.commit_touchdowns(t)
-            theta = true_disturbance(sc, t)  # the payload; the push is added to the log's theta_true below
-            heading = float(ctrl.reference.heading(t))
-            offset_w = rot_z(heading) @ ctrl.payload_offset
-            if i % ticks_every == 0:
-                out = ctrl.step(t, x, payload_point=x[0:3] + offset_w)
-                forces = out.forces
-                com_ref, _, _ = ctrl.reference.sample(t)
-                yaw = ctrl.horizon_contacts(t).yaw[0]
-                viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
-                log.record_tick(out, x, com_ref, theta + sc.push.force_at(t, setup.push_start_s), viol)
-                if bar is not None:
-                    bar.update(ticks_every)
-            active, points = ctrl.current_contacts(t)
-            push = sc.push.force_at(t, setup.push_start_s)
-            if np.any(push):  # at the CoM, held over the plant step like the contact forces
-                points, forces_all, active = np.vstack([points, x[0:3]]), np.vstack([forces, push]), np.append(active, True)
-            else:
-                forces_all = forces
-            contacts = ContactForces(points=points, forces=forces_all, active=active)
-            x = rk4_step(x, dt_plant, m, contacts, Disturbance(theta, x[0:3] + offset_w), disturbance_offset=offset_w)
-            if not np.all(np.isfinite(x)) or x[2] < sc.plant.fall_height_ratio * setup.robot.com_height:
-                fell = True
-                break
-        partial = False
-    except BaseException as exc:  # noqa: BLE001 - the log must be written whatever happened
-        error = f"{type(exc).__name__}: {exc}"
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-        wall = time.perf_counter() - wall0
-        simulated = (t + dt_plant) if n_steps else 0.0
-        summary = log.summary(fell=fell, wall_time_s=wall, duration_s=simulated, partial=partial, error=error)
-        if out_dir is not None:
-            log.save_with_plots(out_dir, summary, sc.output.plots)
-    return summary
-
+    return run_closed_loop(setup, CentroidalPlant(setup), out_dir, progress)

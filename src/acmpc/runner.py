@@ -1,0 +1,117 @@
+"""One closed loop for every plant: the MPC tick, the log and a finish that never loses the run.
+
+A *plant* is what the controller drives: the exact centroidal dynamics
+(`acmpc.centroidal_sim.CentroidalPlant`) or a PyBullet world with its
+whole-body layer (`sims.pybullet_loop.PybulletPlant`, humanoids and
+quadrupeds).  A new simulator or robot is a new plant (or a config), not
+another loop.  After ``plant.start(log)``, each plant step ``i``::
+
+    t = plant.sense(i)                        read the state (and switch contacts)
+    every plant.mpc_every steps:
+        out = controller.step(t, **plant.mpc_inputs(t))      the MPC tick
+        log.record_tick(...); plant.on_mpc(t, out, log)
+    fell = plant.advance(i, t)                apply the latest command, integrate one step
+
+On an exception or Ctrl-C the log so far is written with ``partial: true``
+and the exception is re-raised.  This module imports no simulator.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from .runlog import RunLog, friction_violation
+from .setup import Setup, run_meta, true_disturbance
+
+
+@dataclass
+class MpcInputs:
+    """What a plant measured for one MPC tick (world frame): the arguments of `AdaptiveMpcController.step`."""
+
+    x: np.ndarray  # (9,) centroidal state (c [m], h_l [kg m/s], h_w [kg m^2/s])
+    payload_point: np.ndarray | None = None  # [m] where theta acts, if known from kinematics
+    adapt: bool | np.ndarray = True  # False (or a per-axis mask): hold theta_hat this tick
+    force_deficit: np.ndarray | None = None  # [N] net contact force commanded minus the MPC's, since the last tick
+    rotation: np.ndarray | None = None  # (3, 3) floating-base orientation (attitude feedback)
+
+
+class Plant(Protocol):
+    """The interface `run_closed_loop` drives (see the module docstring for the order of calls)."""
+
+    sim: str  # "centroidal", "pybullet": the summary's ``sim``
+    n_steps: int  # plant steps of the run
+    mpc_every: int  # plant steps between MPC ticks
+
+    def meta(self) -> dict[str, Any]: ...  # extra summary fields describing the plant
+
+    def start(self, log: RunLog) -> None: ...  # the run's log (plants may record their own fields)
+
+    def sense(self, i: int) -> float: ...  # read the state before step i; the time [s]
+
+    def mpc_inputs(self, t: float) -> MpcInputs: ...
+
+    def on_mpc(self, t: float, out: Any, log: RunLog) -> None: ...  # use the tick's output; log plant fields
+
+    def advance(self, i: int, t: float) -> bool: ...  # one plant step; True when the robot fell
+
+    def elapsed(self) -> float: ...  # simulated time so far [s]
+
+    def finish(self, summary: dict[str, Any], wall_s: float, out_dir: Path | None) -> None: ...  # plant fields, video
+
+    def close(self) -> None: ...
+
+
+def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, progress: bool = False) -> dict[str, Any]:
+    """Run ``plant`` under ``setup.controller``; write log.npz, summary.json (and plots) to out_dir; return the summary."""
+    sc, ctrl = setup.scenario, setup.controller
+    s = ctrl.settings
+    log = RunLog(meta=run_meta(setup, plant.sim, **plant.meta()))
+    plant.start(log)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=plant.n_steps, unit="ms", desc=plant.sim, leave=False)
+    fell = False
+    partial = True
+    error: str | None = None
+    wall0 = time.perf_counter()
+    try:
+        for i in range(plant.n_steps):
+            t = plant.sense(i)
+            if i % plant.mpc_every == 0:
+                inp = plant.mpc_inputs(t)
+                out = ctrl.step(t, inp.x, payload_point=inp.payload_point, adapt=inp.adapt,
+                                force_deficit=inp.force_deficit, rotation=inp.rotation)
+                com_plan, _, _ = ctrl.reference.sample(t)
+                yaw = ctrl.horizon_contacts(t).yaw[0]
+                viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
+                theta_true = true_disturbance(sc, t) + sc.push.force_at(t, setup.push_start_s)
+                log.record_tick(out, inp.x, com_plan, theta_true, viol)
+                plant.on_mpc(t, out, log)
+                if bar is not None:
+                    bar.update(plant.mpc_every)
+            if plant.advance(i, t):
+                fell = True
+                break
+        partial = False
+    except BaseException as exc:  # noqa: BLE001 - the log must be written whatever happened
+        error = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        wall = time.perf_counter() - wall0
+        summary = log.summary(fell=fell, wall_time_s=wall, duration_s=plant.elapsed(), partial=partial, error=error)
+        try:
+            plant.finish(summary, wall, out_dir)
+            if out_dir is not None:
+                log.save_with_plots(out_dir, summary, sc.output.plots)
+        finally:
+            plant.close()
+    return summary

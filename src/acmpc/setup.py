@@ -1,0 +1,156 @@
+"""What a run is made of, from a `Scenario`: robot, contacts, plan, QP backend and controller (no simulator).
+
+`build_setup` is shared by every plant (`acmpc.centroidal_sim`, `sims.pybullet_loop`) and by
+users who drive `Setup.controller` from their own loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .config import Scenario
+from .contacts import ContactSet, ContactSurface, point_foot
+from .controller import AdaptiveMpcController, RecoverySettings
+from .exceptions import ConfigError
+from .model import GRAVITY
+from .planning import FeetGeometry, plan_trot, plan_walk
+from .qp import QPSettings, make_backend
+from .robot import QuadrupedParams, RobotParams, load_quadruped, load_robot, quadruped_names, quadruped_preset, robot_preset
+
+
+@dataclass
+class Setup:
+    """Everything a run is made of, built from a `Scenario`."""
+
+    scenario: Scenario
+    robot: RobotParams
+    controller: AdaptiveMpcController
+    duration_s: float
+    x0: np.ndarray
+    push_start_s: float = 0.0  # [s] when the scenario's push starts on this plan's clock
+
+
+def robot_contacts(robot: RobotParams) -> ContactSet:
+    """The robot's contact surfaces in the planner's foot order: each sole's corners about its centre (sole frame) [m]."""
+    surfaces = []
+    for sole in (robot.left, robot.right):
+        centre = sole.corners.mean(axis=0)
+        surfaces.append(ContactSurface(sole.frame, np.asarray(sole.corners, float) - centre))
+    return ContactSet(tuple(surfaces))
+
+
+def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
+    """Robot, plan, backend and controller for a scenario (the simulator is separate).
+
+    A humanoid (two soles) walks (`plan_walk`, replanning and recovery steps available); a
+    quadruped (four point feet) trots (`plan_trot`)."""
+    feet: FeetGeometry | None
+    if sc.robot.name in quadruped_names():
+        robot = load_quadruped(quadruped_preset(sc.robot.name))
+        contacts = ContactSet(tuple(point_foot(f) for f in robot.spec.foot_frames))
+        plan, reference = plan_trot(sc.walk, robot.feet[:, :2], robot.com_height)
+        feet = None
+    else:
+        robot = load_robot(robot_preset(sc.robot.name))
+        contacts = robot_contacts(robot)
+        feet = FeetGeometry(
+            foot_spacing=robot.foot_spacing,
+            sole_half_extents=tuple(robot.left.half_extents),
+            com_height=robot.com_height,
+            com_offset=tuple(robot.com_offset),
+        )
+        plan, reference = plan_walk(sc.walk, feet)
+    backend = make_backend(
+        solver or sc.solver.name,
+        QPSettings(
+            eps_abs=sc.solver.eps_abs,
+            warm_start=sc.solver.warm_start,
+            dense=sc.solver.dense,
+            time_limit_s=1e-3 * sc.mpc.time_budget_ms if sc.mpc.time_budget_ms > 0 else None,
+        ),
+    )
+    mpc = sc.effective_mpc()
+    controller = AdaptiveMpcController(
+        mass=robot.mass,
+        contacts=contacts,
+        plan=plan,
+        reference=reference,
+        settings=mpc,
+        gains=sc.effective_gains(),
+        backend=backend,
+        payload_offset=payload_offset(sc, robot),
+        shift_com=sc.controller.com_shift,
+        warm_start=sc.solver.warm_start,
+        yaw_inertia=float(robot.inertia[2, 2]),
+        inertia=np.asarray(robot.inertia, float),
+        attitude=sc.attitude,
+        feet=feet,
+        command=sc.walk,
+        recovery=RecoverySettings(sc.controller.recovery, sc.controller.recovery_threshold_m, sc.controller.recovery_min_steps),
+    )
+    duration = sc.duration_s if sc.duration_s > 0 else plan.duration
+    c0, _, _ = reference.sample(0.0)
+    x0 = np.concatenate([c0, np.zeros(6)])
+    return Setup(scenario=sc, robot=robot, controller=controller, duration_s=float(duration), x0=x0,
+                 push_start_s=sc.push.start_time(plan.stepping_interval()))
+
+
+def payload_offset(sc: Scenario, robot: RobotParams | QuadrupedParams) -> np.ndarray:
+    """Where theta acts relative to the CoM, heading frame [m]: the hands for a humanoid's box (a
+    quadruped's box sits on its trunk at `payload.offset`), `payload.offset` for a point in the
+    heading frame, and for a point on a link (``offset_frame = "link"``) where that point is at
+    the reference configuration (the centroidal plant has no joint motion)."""
+    pl = sc.payload
+    if pl.kind == "box" and isinstance(robot, RobotParams):
+        return np.asarray(robot.hands_offset, float)
+    if pl.offset_frame == "link":
+        import pinocchio as pin
+
+        from .robot import load_pinocchio_model
+
+        model = load_pinocchio_model(robot.spec)
+        if not model.existFrame(pl.link):
+            raise ConfigError("payload.link", f"no frame {pl.link!r} in the {robot.name} model")
+        data = model.createData()
+        q = np.asarray(robot.q_ref, float)
+        pin.framesForwardKinematics(model, data, q)
+        com = pin.centerOfMass(model, data, q)
+        return np.asarray(data.oMf[model.getFrameId(pl.link)].act(np.asarray(pl.offset, float)) - com, float)
+    return np.asarray(pl.offset, float)
+
+
+def true_disturbance(sc: Scenario, t: float) -> np.ndarray:
+    """theta [N] (world) acting at time t: payload weight plus the explicit force."""
+    if t < sc.payload.start_s:
+        return np.zeros(3)
+    ramp = 1.0 if sc.payload.ramp_s <= 0 else min((t - sc.payload.start_s) / sc.payload.ramp_s, 1.0)
+    return ramp * (sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float))
+
+
+def run_meta(setup: Setup, sim: str, **extra: Any) -> dict[str, Any]:
+    """The summary fields that describe a run (both simulators)."""
+    sc, ctrl = setup.scenario, setup.controller
+    s = ctrl.settings
+    meta = dict(
+        sim=sim,
+        robot=setup.robot.name,
+        solver=ctrl.backend.name,
+        adaptive=bool(sc.controller.adaptive),
+        stability_constraints=bool(sc.controller.stability_constraints),
+        mass_kg=setup.robot.mass,
+        payload_mass_kg=sc.payload.mass,
+        payload_kind=sc.payload.kind,
+        payload_offset_m=ctrl.payload_offset.tolist() if ctrl.payload_offset is not None else None,
+        disturbance_force_N=list(sc.payload.force),
+        mpc_rate_hz=s.rate_hz,
+        horizon=s.horizon,
+        horizon_dt_s=s.dt,
+        lyapunov_scope=s.lyapunov,
+        eta_scope=s.eta,
+        eta_form=s.eta_form,
+    )
+    meta.update(extra)
+    return meta
