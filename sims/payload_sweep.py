@@ -1,7 +1,8 @@
 """Payload sweep in PyBullet: the largest payload each controller carries over 10 steps.
 
 For each payload kind (a box in the hands, a front load on the pelvis 0.35 m
-ahead of the CoM) and each controller (adaptive stable MPC, nominal MPC,
+ahead of the CoM; for quadrupeds a box on the trunk, `laikago_trunk`,
+`go2_trunk`, 10 s of trotting) and each controller (adaptive stable MPC, nominal MPC,
 placo's LIPM walk as shipped or with its joint limits on), masses 0, 5,
 10, ... kg are walked until the first fall.  Runs go to worker
 processes (default 2: this machine has 2 cores).
@@ -24,7 +25,11 @@ ROOT = Path(__file__).resolve().parents[1]
 KINDS = {
     "box": ROOT / "configs" / "pybullet" / "walk_payload.toml",
     "front": ROOT / "configs" / "pybullet" / "walk_front_load.toml",
+    # quadrupeds: 10 s of trotting at 0.2 m/s with a box strapped on the trunk (adaptive and nominal only)
+    "laikago_trunk": ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
+    "go2_trunk": ROOT / "configs" / "pybullet" / "go2_trot_payload.toml",
 }
+QUADRUPED_KINDS = ("laikago_trunk", "go2_trunk")
 CONTROLLERS = {
     "adaptive": ["controller.adaptive=true", "controller.stability_constraints=true"],
     "nominal": ["controller.adaptive=false", "controller.stability_constraints=false"],
@@ -61,7 +66,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "out" / "sweep"))
     args = ap.parse_args(argv)
     masses = [float(m) for m in args.masses.split(",")]
-    lines = [(k, c) for k in args.kinds.split(",") for c in args.controllers.split(",")]
+    for k in args.kinds.split(","):
+        if k not in KINDS:
+            ap.error(f"--kinds: unknown kind {k!r}, allowed: {', '.join(KINDS)}")
+    for c in args.controllers.split(","):
+        if c not in CONTROLLERS:
+            ap.error(f"--controllers: unknown controller {c!r}, allowed: {', '.join(CONTROLLERS)}")
+    # placo's LIPM walk is a biped walker: no quadruped lines for it
+    lines = [(k, c) for k in args.kinds.split(",") for c in args.controllers.split(",") if not (k in QUADRUPED_KINDS and c.startswith("placo"))]
     rows: list[dict] = []
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
