@@ -142,10 +142,11 @@ def test_cli_pybullet_writes_video(tmp_path: Path) -> None:
     assert (tmp_path / "summary.json").exists()
 
 
-@pytest.mark.parametrize("config", ["laikago_trot.toml", "laikago_trot_uneven.toml"])
+@pytest.mark.parametrize("config", ["laikago_trot.toml", "laikago_trot_uneven.toml", "go2_trot_payload.toml"])
 def test_quadruped_trots_in_pybullet(config: str, tmp_path: Path) -> None:
-    """Laikago, point feet, four trot steps in PyBullet through the same loop, whole-body QP and log;
-    on flat ground and over random blocks up to 4 cm the controller does not know."""
+    """Point feet, four trot steps in PyBullet through the same loop, whole-body QP and log: Laikago
+    on flat ground and, with its unknown 18 kg box, over random blocks up to 4 cm the controller does
+    not know; Go2 with an unknown 7.7 kg box."""
     sc = load_scenario(ROOT / "configs" / "pybullet" / config, ["walk.n_steps=4", "output.plots=false", "output.video=false"])
     run = build_pybullet(sc)
     assert run.env.foot_names == ("FL", "FR", "RL", "RR") and run.wbc.contacts.n_points == 4
@@ -156,3 +157,21 @@ def test_quadruped_trots_in_pybullet(config: str, tmp_path: Path) -> None:
     assert s["wbc_failures"] == 0 and s["qp_failures"] == 0
     log = np.load(tmp_path / "log.npz")
     assert log["forces"].shape[1:] == (4, 3) and "foot_force_fl" in log.files
+
+
+@pytest.mark.slow
+def test_unknown_lateral_offset_of_a_quadruped_payload_is_estimated_as_a_moment(tmp_path: Path) -> None:
+    """Laikago, 18 kg box on the trunk 3 cm to the left of where the controller puts theta: the
+    unknown moment (-18 * 9.81 * 0.03 = -5.3 N m about x) rolled the trunk past 20 deg and it fell
+    within 1.4 s without `acmpc.attitude`; with it the moment is estimated and the trunk levels."""
+    base = ["payload.offset=[0.0, 0.03, 0.1]", "walk.n_steps=6", "output.plots=false", "output.video=false"]
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml", base)
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"], s
+    log = np.load(tmp_path / "log.npz")
+    true_roll_moment = -sc.payload.mass * G * 0.03
+    assert abs(log["moment_hat"][-1, 0] - true_roll_moment) <= 0.2 * abs(true_roll_moment), log["moment_hat"][-1]
+    assert abs(np.degrees(log["base_rpy"][-1, 0])) < 1.0
+    assert s["com_height_err_final_m"] <= 0.005
+    off = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml", [*base, "attitude.kp=[0, 0, 0]", "attitude.gamma=[0, 0, 0]"])
+    assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
