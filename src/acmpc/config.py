@@ -314,13 +314,40 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
     return value
 
 
+#: Fields that exist on the dataclasses but are not configuration keys: each is set from another key.
+INTERNAL_FIELDS = {"adaptation.enabled": "the adaptation is switched by controller.adaptive"}
+
+
+def _public_fields(cls: type, prefix: str) -> dict[str, dataclasses.Field]:
+    return {f.name: f for f in dataclasses.fields(cls) if (f"{prefix}.{f.name}" if prefix else f.name) not in INTERNAL_FIELDS}
+
+
+def config_keys() -> list[str]:
+    """Every key a scenario accepts, dotted (``section.key``), in declaration order."""
+    keys: list[str] = []
+
+    def walk(cls: type, prefix: str) -> None:
+        for name, f in _public_fields(cls, prefix).items():
+            dotted = f"{prefix}.{name}" if prefix else name
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            if dataclasses.is_dataclass(default):
+                walk(type(default), dotted)
+            else:
+                keys.append(dotted)
+
+    walk(Scenario, "")
+    return keys
+
+
 def _build(cls: type, data: dict, prefix: str) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(prefix or "<root>", f"expected a table, got {data!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = _public_fields(cls, prefix)
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         dotted = f"{prefix}.{key}" if prefix else key
+        if dotted in INTERNAL_FIELDS:
+            raise ConfigError(dotted, f"not a configuration key: {INTERNAL_FIELDS[dotted]}")
         if key not in fields:
             raise ConfigError(dotted, f"unknown key; allowed: {', '.join(sorted(fields))}")
         f = fields[key]

@@ -14,7 +14,7 @@ import numpy as np
 from .config import Scenario
 from .contacts import ContactSet, ContactSurface, point_foot
 from .controller import AdaptiveMpcController, RecoverySettings
-from .exceptions import ConfigError
+from .exceptions import ConfigError, SolverUnavailableError
 from .model import GRAVITY
 from .planning import FeetGeometry, plan_trot, plan_walk
 from .qp import QPSettings, make_backend
@@ -63,15 +63,18 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
             com_offset=tuple(robot.com_offset),
         )
         plan, reference = plan_walk(sc.walk, feet)
-    backend = make_backend(
-        solver or sc.solver.name,
-        QPSettings(
-            eps_abs=sc.solver.eps_abs,
-            warm_start=sc.solver.warm_start,
-            dense=sc.solver.dense,
-            time_limit_s=1e-3 * sc.mpc.time_budget_ms if sc.mpc.time_budget_ms > 0 else None,
-        ),
-    )
+    try:
+        backend = make_backend(
+            solver or sc.solver.name,
+            QPSettings(
+                eps_abs=sc.solver.eps_abs,
+                warm_start=sc.solver.warm_start,
+                dense=sc.solver.dense,
+                time_limit_s=1e-3 * sc.mpc.time_budget_ms if sc.mpc.time_budget_ms > 0 else None,
+            ),
+        )
+    except SolverUnavailableError as exc:
+        raise ConfigError("solver.name", str(exc)) from None
     mpc = sc.effective_mpc()
     controller = AdaptiveMpcController(
         mass=robot.mass,

@@ -1,0 +1,61 @@
+"""Every configuration key is documented in the README's key table, and every documented key is accepted."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from acmpc.config import config_keys, load_scenario
+from acmpc.exceptions import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def documented_keys() -> set[str]:
+    """Keys named in the first column of the README's "Configuration keys" table.
+
+    A cell lists keys separated by commas; a name without a dot takes the section of the key
+    before it (``pybullet.terrain``, ``terrain_height_m``); ``section.*`` stands for the section.
+    """
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Configuration keys", 1)[1].split("\n## ", 1)[0]
+    keys: set[str] = set()
+    for line in section.splitlines():
+        if not line.startswith("| `"):
+            continue
+        prefix = ""
+        for name in re.findall(r"`([^`]+)`", line.split("|")[1]):
+            if "." in name:
+                prefix = name.rsplit(".", 1)[0]
+                keys.add(name)
+            elif prefix:
+                keys.add(f"{prefix}.{name}")
+            else:
+                keys.add(name)
+    return keys
+
+
+def test_every_key_is_documented_and_every_documented_key_exists() -> None:
+    schema = set(config_keys())
+    doc = documented_keys()
+    wild = {k[:-2] for k in doc if k.endswith(".*")}
+    covered = {k for k in schema if k in doc or k.rsplit(".", 1)[0] in wild}
+    assert not schema - covered, f"accepted but not in the README key table: {sorted(schema - covered)}"
+    named = {k for k in doc if not k.endswith(".*")}
+    assert not named - schema, f"in the README key table but not accepted: {sorted(named - schema)}"
+    for w in wild:
+        assert any(k.startswith(w + ".") for k in schema), f"{w}.* names no section"
+
+
+def test_internal_fields_are_not_keys() -> None:
+    with pytest.raises(ConfigError, match="adaptation.enabled.*controller.adaptive"):
+        load_scenario(ROOT / "configs" / "walk.toml", ["adaptation.enabled=false"])
+
+
+def test_an_unknown_solver_names_its_key() -> None:
+    from acmpc.setup import build_setup
+
+    with pytest.raises(ConfigError, match=r"^solver\.name: .*available backends"):
+        build_setup(load_scenario(ROOT / "configs" / "walk.toml", ["solver.name=nope"]))
