@@ -98,7 +98,7 @@ import scipy.sparse as sp  # noqa: E402
 from acmpc.qp import QPResult, QPSettings, QPStatus, available_backends, make_backend, residual_scale  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_EXTERNAL = Path(os.environ.get("ACMPC_QPBENCH_DIR", str(ROOT.parent / "shared" / "external" / "mpc_qpbenchmark" / "data")))
+DEFAULT_EXTERNAL = Path(os.environ.get("ACMPC_QPBENCH_DIR", str(ROOT / "solvers" / "data" / "mpc_qpbenchmark" / "data")))
 ALL_SOURCES = ("recorded", "external", "closed-loop", "scaling", "nlp")
 SHIFT_S = 0.010  # shifted geometric mean shift [s]
 FAIL_TIME_S = 10.0  # time charged to a failure in the shifted geometric mean [s]

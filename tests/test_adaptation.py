@@ -1,4 +1,4 @@
-"""The adaptive law's algebra (FORMULATION section 2) against the exact model."""
+"""The adaptive law's algebra (docs/method.md section 2) against the exact model."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Adaptive tracking law (FORMULATION section 2), for any mass.
+"""Adaptive tracking law (docs/method.md section 2), for any mass.
 
 Per axis (diagonal gains), with the CoM reference ``c_d`` and its derivatives::
 

@@ -17,7 +17,7 @@ The MPC predicts with ``h_w_dot = sum (p_j - c) x f_j + (p_theta - c) x theta_ha
 whatever the constant moment: integral action on the attitude, as
 theta_hat is on the CoM.  Gains per world axis (roll x, pitch y, yaw z); zero
 gains (the default) switch each part off, and the controller is then exactly
-the one of FORMULATION.md.
+the one of docs/method.md (sections 1-3).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Exact centroidal dynamics (FORMULATION section 1) and its integrators.
+"""Exact centroidal dynamics (docs/method.md section 1) and its integrators.
 
 State vector ``x = (c, h_l, h_w)`` in R^9, all in the world frame:
 
@@ -111,5 +111,5 @@ def euler_step(
     contacts: ContactForces,
     disturbance: Disturbance | None = None,
 ) -> np.ndarray:
-    """One forward-Euler step, the MPC's prediction model (FORMULATION 3.1)."""
+    """One forward-Euler step, the MPC's prediction model (docs/method.md section 3, constraint 1)."""
     return x + dt * centroidal_rate(x, mass, contacts, disturbance)

@@ -1,4 +1,4 @@
-"""The adaptive stable centroidal MPC as one convex QP per tick (FORMULATION section 3).
+"""The adaptive stable centroidal MPC as one convex QP per tick (docs/method.md section 3).
 
 Decision vector (fixed layout for a run, world frame unless stated):
 
