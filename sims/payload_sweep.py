@@ -40,11 +40,11 @@ CONTROLLERS = {
 
 def one_run(kind: str, controller: str, mass: float) -> dict:
     from acmpc.config import load_scenario
-    from sims.pybullet_loop import build_pybullet, run_pybullet
+    from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
 
     sc = load_scenario(KINDS[kind], [*CONTROLLERS[controller], f"payload.mass={mass}", "output.plots=false", "output.progress=false", "output.video=false"])
     if controller.startswith("placo"):
-        from sims.placo_baseline import run_placo
+        from acmpc_sims.placo_baseline import run_placo
 
         s = run_placo(sc)
     else:

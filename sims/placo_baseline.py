@@ -4,9 +4,9 @@ placo's `HumanoidRobot` + `FootstepsPlannerRepetitive` + `WalkPatternGenerator`
 (LIPM / ZMP preview) plan the CoM, feet and trunk; a `DynamicsSolver`
 (torque cost 1e-6, planar foot contacts, CoM / feet / trunk / posture tasks)
 turns them into joint torques every 1 ms on the measured PyBullet state
-(`sims.pybullet_env.HumanoidEnv`, torque control).  The payload (a box held
+(`acmpc_sims.pybullet_env.HumanoidEnv`, torque control).  The payload (a box held
 by the hands, or a force on a link ahead of the CoM) and the pushes are those
-of the MPC runs (`sims.pybullet_loop.build_pybullet`) and unknown to placo.
+of the MPC runs (`acmpc_sims.pybullet_loop.build_pybullet`) and unknown to placo.
 
     python sims/placo_baseline.py configs/pybullet/walk_front_load.toml [--set payload.mass=20]
 
@@ -217,8 +217,8 @@ def run_placo(sc, out_dir: Path | None = None) -> dict[str, Any]:
     """Run the placo baseline on scenario ``sc`` (PyBullet); the summary keys of the MPC runs."""
     from acmpc.robot import load_robot, robot_preset
 
-    from sims.pybullet_env import HumanoidEnv
-    from sims.pybullet_loop import add_disturbances
+    from acmpc_sims.pybullet_env import HumanoidEnv
+    from acmpc_sims.pybullet_loop import add_disturbances
 
     params = load_robot(robot_preset(sc.robot.name))
     env = HumanoidEnv(params.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=params)

@@ -40,11 +40,11 @@ def one_run(controller: str, direction: str, magnitude: float) -> dict:
                                 f"push.start_s={PUSH_AT_S}", f"push.walk_phase={(PUSH_AT_S - t0) / (t1 - t0):.6f}",
                                 "output.plots=false", "output.progress=false", "output.video=false"])
     if controller == "placo":
-        from sims.placo_baseline import run_placo
+        from acmpc_sims.placo_baseline import run_placo
 
         s = run_placo(sc)
     else:
-        from sims.pybullet_loop import build_pybullet, run_pybullet
+        from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
 
         s = run_pybullet(build_pybullet(sc), None, video=False)
     return dict(controller=controller, direction=direction, push_N=magnitude, fell=bool(s["fell"]), duration_s=s["duration_s"],

@@ -2,7 +2,7 @@
 
     acmpc bench [--sources recorded,external,closed-loop,scaling,nlp] [--solvers piqp,osqp,...]
                 [--eps 1e-6] [--out out/bench]
-    python -m solvers.bench ...          (same; run from the repository root)
+    python -m acmpc_solvers.bench ...          (same; run from the repository root)
 
 Sources
 -------
@@ -30,7 +30,7 @@ Sources
     exponent a of ``t ~ N^a``; a backend whose median tick exceeds
     ``--scaling-budget-ms`` is not run at longer horizons.
 ``nlp``
-    `solvers.nlp_reference`: the exact nonlinear MPC problem in CasADi/IPOPT
+    `acmpc_solvers.nlp_reference`: the exact nonlinear MPC problem in CasADi/IPOPT
     on recorded ticks against 1, 2, 3 QPs per tick with the fastest warm
     backend, timed side by side.
 
@@ -332,7 +332,7 @@ def load_recorded(directory: Path, config: Path | None, limit: int | None = None
     qp = None
     if config is not None and files:
         try:
-            from solvers.nlp_reference import mpc_for_config
+            from acmpc_solvers.nlp_reference import mpc_for_config
 
             qp = mpc_for_config(config)
         except Exception as exc:  # noqa: BLE001
@@ -344,7 +344,7 @@ def load_recorded(directory: Path, config: Path | None, limit: int | None = None
         prob = None
         if qp is not None:
             try:
-                from solvers.nlp_reference import load_tick
+                from acmpc_solvers.nlp_reference import load_tick
 
                 tick, lin, _ = load_tick(f)
                 prob = qp.build(tick, lin).problem
@@ -526,7 +526,7 @@ def closed_loop_run(config: Path, backend: str, overrides: list[str], timeout_s:
     if timeout_s is None:
         return _closed_loop_inproc(config, backend, overrides)
     code = (
-        "import json, sys; sys.path.insert(0, %r); from solvers.bench import _closed_loop_inproc; "
+        "import json, sys; sys.path.insert(0, %r); from acmpc_solvers.bench import _closed_loop_inproc; "
         "print('@@ROW@@' + json.dumps(_closed_loop_inproc(%r, %r, %r), default=float))" % (str(ROOT), str(config), backend, list(overrides))
     )
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
@@ -858,7 +858,7 @@ def render_report(store: dict[str, Any]) -> str:
         parts.append("")
         s = nl.get("summary", {})
         if nl.get("rows"):
-            from solvers.nlp_reference import summarize
+            from acmpc_solvers.nlp_reference import summarize
 
             s = summarize(nl["rows"])
         parts.append(f"Run {nl.get('date')}; load average at start/end {nl.get('load_start')} / {nl.get('load_end')}. QP backend: "
@@ -1154,7 +1154,7 @@ def fastest_warm_backend(store: dict[str, Any], backends: list[str]) -> str:
 
 
 def run_nlp(args, backends, store, log) -> tuple[dict, list]:
-    from solvers import nlp_reference as nr
+    from acmpc_solvers import nlp_reference as nr
 
     src = _source_header("nlp")
     if not nr.casadi_available():
@@ -1229,7 +1229,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         backends = installed
     if args.recorded is None:
-        from solvers.nlp_reference import DEFAULT_RECORDED
+        from acmpc_solvers.nlp_reference import DEFAULT_RECORDED
 
         args.recorded = [f"{d}={c}" for d, c in DEFAULT_RECORDED.values()]
     args.slow = [s.strip() for s in args.slow.split(",") if s.strip()]

@@ -29,7 +29,7 @@ constraints) and made exactly feasible (h_w re-integrated through the exact
 torque from the plan's forces, CoM and footsteps; slacks raised to the least
 value covering the exact constraints), which is what the plan would really
 cost.  ``python -m solvers.nlp_reference`` runs the comparison on recorded
-ticks; `solvers.bench` calls the same code for its ``nlp`` source.
+ticks; `acmpc_solvers.bench` calls the same code for its ``nlp`` source.
 """
 
 from __future__ import annotations

@@ -15,8 +15,8 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from acmpc.qp import QPResult, QPSettings, QPStatus, available_backends, make_backend  # noqa: E402
-from solvers import bench  # noqa: E402
-from solvers import nlp_reference as nr  # noqa: E402
+from acmpc_solvers import bench  # noqa: E402
+from acmpc_solvers import nlp_reference as nr  # noqa: E402
 
 
 # --------------------------------------------------------------------------

@@ -20,7 +20,7 @@ pytest.importorskip("pybullet")
 
 from acmpc.config import load_scenario  # noqa: E402
 from acmpc.controller import rot_z  # noqa: E402
-from sims.pybullet_loop import _payload_point, build_pybullet  # noqa: E402
+from acmpc_sims.pybullet_loop import _payload_point, build_pybullet  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -96,8 +96,8 @@ def test_the_push_lands_in_the_same_gait_phase_for_placo_and_the_mpc() -> None:
     pytest.importorskip("placo")
     from acmpc.centroidal_sim import build_setup
     from acmpc.robot import load_robot, robot_preset
-    from sims.placo_baseline import PlacoWalker
-    from sims.pybullet_env import HumanoidEnv
+    from acmpc_sims.placo_baseline import PlacoWalker
+    from acmpc_sims.pybullet_env import HumanoidEnv
 
     params = load_robot(robot_preset("talos"))
     for phase in (0.3, 0.5, 0.62):

@@ -2,7 +2,7 @@
 
 The pure conversions (`acmpc.pybullet_bridge`) are checked without a
 simulator (round trips, finite differences of the pose); the rest runs
-PyBullet (`sims.pybullet_env.HumanoidEnv`, p.DIRECT) and compares its own
+PyBullet (`acmpc_sims.pybullet_env.HumanoidEnv`, p.DIRECT) and compares its own
 readings (link states, masses, inertias, contact forces) with Pinocchio.
 """
 
@@ -29,7 +29,7 @@ pb = pytest.importorskip("pybullet")
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
-from sims.pybullet_env import HumanoidEnv, VideoRecorder  # noqa: E402
+from acmpc_sims.pybullet_env import HumanoidEnv, VideoRecorder  # noqa: E402
 
 G = 9.81
 

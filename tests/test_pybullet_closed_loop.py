@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("pybullet")
 
 from acmpc.config import load_scenario  # noqa: E402
-from sims.pybullet_loop import build_pybullet, run_pybullet  # noqa: E402
+from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 G = 9.81

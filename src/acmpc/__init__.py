@@ -16,7 +16,7 @@ The main pieces, one concept per module:
 - `acmpc.setup`       robot, plan, backend and controller of a scenario
 - `acmpc.runner`      the one closed loop over a plant interface
 - `acmpc.centroidal_sim`  the exact centroidal dynamics as a plant
-  (the PyBullet plant is `sims.pybullet_loop.PybulletPlant`)
+  (the PyBullet plant is `acmpc_sims.pybullet_loop.PybulletPlant`)
 - `acmpc.config`      TOML scenarios into validated dataclasses
 """
 

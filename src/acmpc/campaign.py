@@ -23,7 +23,7 @@ same random parameters for every controller (paired comparison):
   plant has no friction limit and ``mpc.mu`` stays the controller's belief).
 
 Controllers: ``placo`` (placo's LIPM walk + DynamicsSolver, PyBullet only,
-`sims.placo_baseline`), ``nominal`` (no adaptation, no stability
+`acmpc_sims.placo_baseline`), ``nominal`` (no adaptation, no stability
 constraints), ``adaptive`` (adaptive stable MPC).  A trial succeeds when it
 runs to the end without falling; a trial that raises is a failed trial with
 its message.  The final CoM height error is averaged over the trials that did not fall.
@@ -230,11 +230,11 @@ def run_trial(spec: dict) -> dict:
 
         sc = load_scenario(spec["config"], trial_overrides(spec))
         if spec["controller"].startswith("placo"):
-            from sims.placo_baseline import run_placo
+            from acmpc_sims.placo_baseline import run_placo
 
             s = run_placo(sc)
         elif sc.sim == "pybullet":
-            from sims.pybullet_loop import build_pybullet, run_pybullet
+            from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
 
             s = run_pybullet(build_pybullet(sc), None, video=False)
         else:

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_sigterm)
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["bench"]:  # its own arguments, passed through
-        from solvers.bench import main as bench_main
+        from acmpc_solvers.bench import main as bench_main
 
         return int(bench_main(argv[1:]) or 0)
     args = _parser().parse_args(argv)
@@ -82,7 +82,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         sc = load_scenario(args.config, overrides)
         if sc.sim == "pybullet":
-            from sims.pybullet_loop import build_pybullet, run_pybullet  # imports pybullet
+            from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet  # imports pybullet
 
             built = build_pybullet(sc)
             controller = built.setup.controller

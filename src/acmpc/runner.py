@@ -2,7 +2,7 @@
 
 A *plant* is what the controller drives: the exact centroidal dynamics
 (`acmpc.centroidal_sim.CentroidalPlant`) or a PyBullet world with its
-whole-body layer (`sims.pybullet_loop.PybulletPlant`, humanoids and
+whole-body layer (`acmpc_sims.pybullet_loop.PybulletPlant`, humanoids and
 quadrupeds).  A new simulator or robot is a new plant (or a config), not
 another loop.  After ``plant.start(log)``, each plant step ``i``::
 

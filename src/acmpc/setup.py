@@ -1,6 +1,6 @@
 """What a run is made of, from a `Scenario`: robot, contacts, plan, QP backend and controller (no simulator).
 
-`build_setup` is shared by every plant (`acmpc.centroidal_sim`, `sims.pybullet_loop`) and by
+`build_setup` is shared by every plant (`acmpc.centroidal_sim`, `acmpc_sims.pybullet_loop`) and by
 users who drive `Setup.controller` from their own loop.
 """
 
