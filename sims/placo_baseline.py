@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import sys
@@ -215,12 +214,12 @@ class PlacoWalker:
 
 def run_placo(sc, out_dir: Path | None = None) -> dict[str, Any]:
     """Run the placo baseline on scenario ``sc`` (PyBullet); the summary keys of the MPC runs."""
-    from acmpc.robot import load_robot, robot_preset
+    from acmpc.robot import load_robot, robot_spec
 
     from acmpc_sims.pybullet_env import HumanoidEnv
     from acmpc_sims.pybullet_loop import add_disturbances
 
-    params = load_robot(robot_preset(sc.robot.name))
+    params = load_robot(robot_spec(sc.robot))
     env = HumanoidEnv(params.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=params)
     wall0 = time.perf_counter()
     walker = PlacoWalker(sc, env, params)

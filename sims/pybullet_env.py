@@ -446,12 +446,12 @@ class HumanoidEnv:
         if frame in self._link_index:
             return self._link_index[frame]
         if not self.model.existFrame(frame):
-            raise ConfigError("robot.sole_frame", f"frame {frame!r} not in the model")
+            raise ConfigError("robot.left_sole_frame", f"frame {frame!r} (a sole or foot frame) not in the model")
         jname = self.model.names[self.model.frames[self.model.getFrameId(frame)].parentJoint]
         for j in range(self.num_links):
             if p.getJointInfo(self.robot, j, physicsClientId=self.client)[1].decode() == jname:
                 return j
-        raise ConfigError("robot.sole_frame", f"no PyBullet link for frame {frame!r}")
+        raise ConfigError("robot.left_sole_frame", f"no PyBullet link for frame {frame!r} (a sole or foot frame)")
 
     def _rigid_root(self, link: int) -> int:
         while link >= 0 and self._joint_type[link] == p.JOINT_FIXED:

@@ -59,3 +59,32 @@ def test_an_unknown_solver_names_its_key() -> None:
 
     with pytest.raises(ConfigError, match=r"^solver\.name: .*available backends"):
         build_setup(load_scenario(ROOT / "configs" / "walk.toml", ["solver.name=nope"]))
+
+
+def test_a_robot_of_your_own_from_the_config() -> None:
+    """Every RobotSpec field is a robot.* key; a name that is not a preset needs the URDF and frames."""
+    from acmpc.config import RobotConfig
+    from acmpc.robot import robot_preset, robot_spec
+
+    assert robot_spec(RobotConfig()) == robot_preset("talos")
+    spec = robot_spec(RobotConfig(name="talos", joint_overrides={"leg_left_4_joint": 0.3}, sole_half_extents=(0.1, 0.06)))
+    assert spec.joint_overrides == (("leg_left_4_joint", 0.3),) and spec.sole_half_extents == (0.1, 0.06)
+    with pytest.raises(ConfigError, match=r"robot.name: 'mybot' is not a preset.*robot.urdf, robot.left_sole_frame"):
+        robot_spec(RobotConfig(name="mybot"))
+    with pytest.raises(ConfigError, match="robot.joint_overrides: expected a table"):
+        load_scenario(ROOT / "configs" / "walk.toml", ["robot.joint_overrides=[1, 2]"])
+    with pytest.raises(ConfigError, match="robot.sole_half_extents"):
+        load_scenario(ROOT / "configs" / "walk.toml", ["robot.sole_half_extents=[0.1, 0.0]"])
+
+
+@pytest.mark.slow
+def test_the_non_preset_humanoid_walks_with_its_payload() -> None:
+    """configs/romeo_walk_payload.toml: Romeo from example-robot-data, defined in the config alone, 10 steps
+    with an unknown 4 kg (10 %) payload on the exact centroidal dynamics."""
+    from acmpc.centroidal_sim import build_setup, run_centroidal
+
+    setup = build_setup(load_scenario(ROOT / "configs" / "romeo_walk_payload.toml", ["output.plots=false"]))
+    assert setup.robot.name == "romeo" and 40.0 < setup.robot.mass < 41.0
+    s = run_centroidal(setup)
+    assert not s["fell"] and s["qp_failures"] == 0
+    assert s["theta_rel_err"] < 0.01 and s["com_height_err_final_m"] < 0.005 and s["friction_violation_max_N"] < 1e-6

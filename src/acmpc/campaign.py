@@ -104,14 +104,14 @@ class CampaignSpec:
 def body_mass(config: str, overrides: Iterable[str] = ()) -> float:
     """The robot's mass [kg] from its URDF (Pinocchio; no pybullet)."""
     from .config import load_scenario
-    from .robot import load_robot, robot_preset
+    from .robot import load_robot, robot_spec
 
     from .robot import load_quadruped, quadruped_names, quadruped_preset
 
     sc = load_scenario(config, list(overrides))
     if sc.robot.name in quadruped_names():
         return float(load_quadruped(quadruped_preset(sc.robot.name)).mass)
-    return float(load_robot(robot_preset(sc.robot.name)).mass)
+    return float(load_robot(robot_spec(sc.robot)).mass)
 
 
 def sample_params(seed: int, trial: int) -> dict[str, float]:

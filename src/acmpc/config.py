@@ -43,9 +43,32 @@ class PlantConfig:
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """Robot preset name (see `acmpc.robot.robot_preset`)."""
+    """The robot: a preset by ``name`` (see `acmpc.robot.robot_preset`), each field below overriding it.
+
+    A humanoid that is not a preset needs ``urdf``, both sole frames and both hand frames (any
+    ``name`` that is not a preset).  Paths are relative to example-robot-data's ``robots/``
+    directory, or absolute.  Empty strings / lists keep the preset's value.
+    """
 
     name: str = "talos"
+    urdf: str = ""
+    srdf: str = ""
+    reference_configuration: str = ""  # an SRDF group state (e.g. "half_sitting"); "" = the preset's, or neutral
+    joint_overrides: dict = field(default_factory=dict)  # {joint name = angle [rad]} applied after the reference
+    left_sole_frame: str = ""
+    right_sole_frame: str = ""
+    sole_offset: tuple[float, float, float] | None = None  # [m] sole frame -> sole plane centre, sole frame
+    sole_half_extents: tuple[float, float] | None = None  # (half length, half width) [m]; None: the preset's, or from the URDF
+    left_hand_frame: str = ""
+    right_hand_frame: str = ""
+
+    def __post_init__(self) -> None:
+        for name, n in (("sole_offset", 3), ("sole_half_extents", 2)):
+            v = getattr(self, name)
+            if v is not None and (len(v) != n or not all(_is_number(x) for x in v)):
+                raise ConfigError(f"robot.{name}", f"expected a list of {n} numbers, got {v!r}")
+        if self.sole_half_extents is not None and min(self.sole_half_extents) <= 0:
+            raise ConfigError("robot.sole_half_extents", f"must be > 0 [m], got {self.sole_half_extents!r}")
 
 
 @dataclass(frozen=True)
@@ -285,6 +308,10 @@ def _type_name(default: Any) -> str:
 
 def _coerce(key: str, value: Any, default: Any) -> Any:
     """Check ``value`` against the type of the field's default; convert lists to tuples."""
+    if isinstance(default, dict):  # a table of numbers (robot.joint_overrides)
+        if not isinstance(value, dict) or not all(isinstance(k, str) and _is_number(v) for k, v in value.items()):
+            raise ConfigError(key, f"expected a table of name = number, got {value!r}")
+        return {k: float(v) for k, v in value.items()}
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(key, f"expected true or false, got {value!r}")

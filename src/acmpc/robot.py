@@ -14,6 +14,8 @@ module does not import pybullet.
 
 from __future__ import annotations
 
+import dataclasses
+
 import importlib.metadata
 import os
 import sysconfig
@@ -123,6 +125,43 @@ _PRESETS: dict[str, RobotSpec] = {
 def robot_names() -> tuple[str, ...]:
     """Names accepted by `robot_preset`."""
     return tuple(_PRESETS)
+
+
+def robot_spec(cfg) -> RobotSpec:
+    """The `RobotSpec` of a `acmpc.config.RobotConfig`: its preset with the fields the config sets.
+
+    A name that is not a preset needs ``robot.urdf``, ``robot.left_sole_frame``,
+    ``robot.right_sole_frame``, ``robot.left_hand_frame`` and ``robot.right_hand_frame``.
+    """
+    base = _PRESETS.get(cfg.name)
+    if base is None:
+        missing = [k for k in ("urdf", "left_sole_frame", "right_sole_frame", "left_hand_frame", "right_hand_frame") if not getattr(cfg, k)]
+        if missing:
+            raise ConfigError(
+                "robot.name",
+                f"{cfg.name!r} is not a preset ({', '.join(_PRESETS)}; quadrupeds: {', '.join(_QUADRUPEDS)}); "
+                f"a robot of your own also needs robot.{', robot.'.join(missing)}",
+            )
+        base = RobotSpec(name=cfg.name, urdf=cfg.urdf, srdf=None, reference_configuration=None, joint_overrides=(),
+                         left_sole_frame=cfg.left_sole_frame, right_sole_frame=cfg.right_sole_frame, sole_offset=(0.0, 0.0, 0.0),
+                         sole_half_extents=None, hand_frames=(cfg.left_hand_frame, cfg.right_hand_frame))
+    changes: dict = {"name": cfg.name}
+    for key in ("urdf", "left_sole_frame", "right_sole_frame"):
+        if getattr(cfg, key):
+            changes[key] = getattr(cfg, key)
+    if cfg.srdf:
+        changes["srdf"] = cfg.srdf
+    if cfg.reference_configuration:
+        changes["reference_configuration"] = cfg.reference_configuration
+    if cfg.joint_overrides:
+        changes["joint_overrides"] = tuple((str(k), float(v)) for k, v in cfg.joint_overrides.items())
+    if cfg.sole_offset is not None:
+        changes["sole_offset"] = tuple(float(x) for x in cfg.sole_offset)
+    if cfg.sole_half_extents is not None:
+        changes["sole_half_extents"] = tuple(float(x) for x in cfg.sole_half_extents)
+    if cfg.left_hand_frame or cfg.right_hand_frame:
+        changes["hand_frames"] = (cfg.left_hand_frame or base.hand_frames[0], cfg.right_hand_frame or base.hand_frames[1])
+    return dataclasses.replace(base, **changes)
 
 
 def robot_preset(name: str) -> RobotSpec:
@@ -354,7 +393,7 @@ def load_robot(spec: RobotSpec) -> RobotParams:
         "left": _frame_id(model, spec.left_sole_frame, "robot.left_sole_frame"),
         "right": _frame_id(model, spec.right_sole_frame, "robot.right_sole_frame"),
     }
-    hand_ids = [_frame_id(model, h, "robot.hand_frames") for h in spec.hand_frames]
+    hand_ids = [_frame_id(model, h, f"robot.{side}_hand_frame") for h, side in zip(spec.hand_frames, ("left", "right"))]
     offset = np.asarray(spec.sole_offset, dtype=float)
     if offset.shape != (3,):
         raise ConfigError("robot.sole_offset", f"expected 3 numbers, got {spec.sole_offset!r}")

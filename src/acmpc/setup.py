@@ -18,7 +18,7 @@ from .exceptions import ConfigError, SolverUnavailableError
 from .model import GRAVITY
 from .planning import FeetGeometry, plan_trot, plan_walk
 from .qp import QPSettings, make_backend
-from .robot import QuadrupedParams, RobotParams, load_quadruped, load_robot, quadruped_names, quadruped_preset, robot_preset
+from .robot import QuadrupedParams, RobotParams, load_quadruped, load_robot, quadruped_names, quadruped_preset, robot_spec
 
 
 @dataclass
@@ -54,7 +54,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         plan, reference = plan_trot(sc.walk, robot.feet[:, :2], robot.com_height)
         feet = None
     else:
-        robot = load_robot(robot_preset(sc.robot.name))
+        robot = load_robot(robot_spec(sc.robot))
         contacts = robot_contacts(robot)
         feet = FeetGeometry(
             foot_spacing=robot.foot_spacing,
