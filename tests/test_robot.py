@@ -229,7 +229,7 @@ def test_g1_sole_from_spheres(g1: RobotParams):
     "change, field",
     [
         ({"left_sole_frame": "no_such_frame"}, "robot.left_sole_frame"),
-        ({"hand_frames": ("no_such_frame", "right_rubber_hand")}, "robot.hand_frames"),
+        ({"hand_frames": ("no_such_frame", "right_rubber_hand")}, "robot.left_hand_frame"),
         ({"joint_overrides": (("no_such_joint", 0.1),)}, "robot.joint_overrides"),
         ({"joint_overrides": (("left_knee_joint", 10.0),)}, "robot.joint_overrides"),
         ({"urdf": "nowhere/robot.urdf"}, "robot.urdf"),
