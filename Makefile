@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: demo demo-centroidal demo-quadruped test bench sweep clean
+.PHONY: demo demo-centroidal demo-quadruped demo-schedule test bench sweep clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,10 @@ demo-centroidal: $(VENV)/.installed
 demo-quadruped: $(VENV)/.installed
 	$(VENV)/bin/acmpc run configs/pybullet/laikago_trot_payload.toml --out out/laikago_trot_payload
 	@echo "video: out/laikago_trot_payload/video.gif  plots: out/laikago_trot_payload/*.png  summary: out/laikago_trot_payload/summary.json"
+
+demo-schedule: $(VENV)/.installed
+	$(VENV)/bin/acmpc run configs/pybullet/walk_schedule.toml --out out/pybullet_walk_schedule
+	@echo "video: out/pybullet_walk_schedule/video.gif  plots: out/pybullet_walk_schedule/*.png  summary: out/pybullet_walk_schedule/summary.json"
 
 sweep: $(VENV)/.installed
 	$(PY) sims/payload_sweep.py --out out/sweep

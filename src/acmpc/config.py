@@ -247,6 +247,25 @@ class PlacoConfig:
 
 
 @dataclass(frozen=True)
+class CommandChange:
+    """One ``[[schedule]]`` entry: from time ``t`` [s] on, walk ``n_steps`` more steps at these
+    velocities (heading frame [m/s], [rad/s]); ``n_steps = 0`` stops (the swing in progress lands).
+    The walk replans online (`AdaptiveMpcController.replan`): started footsteps stay."""
+
+    t: float = 0.0
+    forward_speed: float = 0.0
+    lateral_speed: float = 0.0
+    yaw_rate: float = 0.0
+    n_steps: int = 0
+
+    def __post_init__(self) -> None:
+        if not _is_number(self.t) or self.t < 0:
+            raise ConfigError("t", f"must be a time >= 0 [s], got {self.t!r}")
+        if isinstance(self.n_steps, bool) or not isinstance(self.n_steps, int) or self.n_steps < 0:
+            raise ConfigError("n_steps", f"must be an integer >= 0, got {self.n_steps!r}")
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole closed-loop run."""
 
@@ -266,8 +285,14 @@ class Scenario:
     pybullet: PybulletConfig = field(default_factory=PybulletConfig)
     wbc: WbcSettings = field(default_factory=WbcSettings)
     placo: PlacoConfig = field(default_factory=PlacoConfig)
+    schedule: tuple[CommandChange, ...] = ()  # [[schedule]]: walking commands that change while it walks
 
     def __post_init__(self) -> None:
+        times = [c.t for c in self.schedule]
+        if times != sorted(times):
+            raise ConfigError("schedule", f"entries must be in time order, got t = {times}")
+        if self.schedule and not self.duration_s > 0:
+            raise ConfigError("duration_s", "a [[schedule]] changes the plan while it runs: give the run length duration_s > 0 [s]")
         if self.sim not in SIM_KINDS:
             raise ConfigError("sim", f"got {self.sim!r}, allowed: {', '.join(SIM_KINDS)}")
         if not _is_number(self.duration_s) or self.duration_s < 0:
@@ -359,6 +384,8 @@ def config_keys() -> list[str]:
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
             if dataclasses.is_dataclass(default):
                 walk(type(default), dotted)
+            elif cls is Scenario and name == "schedule":  # [[schedule]] entries
+                walk(CommandChange, dotted)
             else:
                 keys.append(dotted)
 
@@ -373,6 +400,11 @@ def _build(cls: type, data: dict, prefix: str) -> Any:
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         dotted = f"{prefix}.{key}" if prefix else key
+        if cls is Scenario and key == "schedule":  # an array of tables
+            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+                raise ConfigError("schedule", f"expected an array of tables ([[schedule]] entries), got {value!r}")
+            kwargs[key] = tuple(_build(CommandChange, v, f"schedule[{i}]") for i, v in enumerate(value))
+            continue
         if dotted in INTERNAL_FIELDS:
             raise ConfigError(dotted, f"not a configuration key: {INTERNAL_FIELDS[dotted]}")
         if key not in fields:

@@ -18,6 +18,7 @@ and the exception is re-raised.  This module imports no simulator.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,11 +81,16 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
     fell = False
     partial = True
     error: str | None = None
+    pending = list(sc.schedule)  # command changes still to come (build_setup checked that the robot replans)
     wall0 = time.perf_counter()
     try:
         for i in range(plant.n_steps):
             t = plant.sense(i)
             if i % plant.mpc_every == 0:
+                while pending and pending[0].t <= t + 1e-9:
+                    change = pending.pop(0)
+                    ctrl.replan(t, dataclasses.replace(ctrl.command, forward_speed=change.forward_speed, lateral_speed=change.lateral_speed,
+                                                       yaw_rate=change.yaw_rate, n_steps=change.n_steps), reason="schedule")
                 inp = plant.mpc_inputs(t)
                 out = ctrl.step(t, inp.x, payload_point=inp.payload_point, adapt=inp.adapt,
                                 force_deficit=inp.force_deficit, rotation=inp.rotation)
@@ -93,6 +99,8 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
                 theta_true = true_disturbance(sc, t) + sc.push.force_at(t, setup.push_start_s)
                 log.record_tick(out, inp.x, com_plan, theta_true, viol)
+                if sc.schedule:  # the command being followed [m/s, m/s, rad/s] (heading frame)
+                    log.record(command=[ctrl.command.forward_speed, ctrl.command.lateral_speed, ctrl.command.yaw_rate])
                 plant.on_mpc(t, out, log)
                 if bar is not None:
                     bar.update(plant.mpc_every)
@@ -108,6 +116,8 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
             bar.close()
         wall = time.perf_counter() - wall0
         summary = log.summary(fell=fell, wall_time_s=wall, duration_s=plant.elapsed(), partial=partial, error=error)
+        if ctrl.replans:
+            summary["replans"] = ctrl.replans  # every replan: time, reason, command, the next footsteps
         try:
             plant.finish(summary, wall, out_dir)
             if out_dir is not None:

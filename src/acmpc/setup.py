@@ -53,6 +53,8 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         contacts = ContactSet(tuple(point_foot(f) for f in robot.spec.foot_frames))
         plan, reference = plan_trot(sc.walk, robot.feet[:, :2], robot.com_height)
         feet = None
+        if sc.schedule:
+            raise ConfigError("schedule", "a command schedule needs online replanning, which the trot does not have yet (humanoids only)")
     else:
         robot = load_robot(robot_spec(sc.robot))
         contacts = robot_contacts(robot)

@@ -1,0 +1,72 @@
+"""Walking commands that change while the robot walks ([[schedule]]): parsing, the replanned walk, PyBullet."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acmpc.config import load_scenario, scenario_from_dict
+from acmpc.exceptions import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "configs" / "pybullet" / "walk_schedule.toml"
+
+
+def test_schedule_entries_are_validated_and_named() -> None:
+    sc = load_scenario(DEMO)
+    assert [c.t for c in sc.schedule] == [4.0, 10.4, 11.6] and sc.schedule[2].forward_speed == -0.15
+    with pytest.raises(ConfigError, match=r"schedule\[1\]\.n_steps"):
+        scenario_from_dict({"duration_s": 5.0, "schedule": [{"t": 1.0}, {"t": 2.0, "n_steps": -1}]})
+    with pytest.raises(ConfigError, match=r"schedule\[0\]\.speed: unknown key"):
+        scenario_from_dict({"duration_s": 5.0, "schedule": [{"t": 1.0, "speed": 0.1}]})
+    with pytest.raises(ConfigError, match="schedule: entries must be in time order"):
+        scenario_from_dict({"duration_s": 5.0, "schedule": [{"t": 2.0}, {"t": 1.0}]})
+    with pytest.raises(ConfigError, match="duration_s"):
+        scenario_from_dict({"schedule": [{"t": 1.0}]})
+    with pytest.raises(ConfigError, match="schedule: expected an array of tables"):
+        scenario_from_dict({"duration_s": 5.0, "schedule": {"t": 1.0}})
+
+
+def test_a_quadruped_schedule_is_refused_clearly() -> None:
+    from acmpc.setup import build_setup
+
+    with pytest.raises(ConfigError, match="^schedule: .*humanoids only"):
+        build_setup(load_scenario(ROOT / "configs" / "laikago_trot.toml", ["duration_s=5.0", "schedule=[{t = 1.0}]"]))
+
+
+def test_command_change_mid_walk_replans_and_is_logged(tmp_path: Path) -> None:
+    """The demo's schedule on the exact centroidal dynamics: each change replans at its time, the log
+    carries the command followed, the turn ends at the commanded heading, and the payload is still
+    estimated."""
+    from acmpc.centroidal_sim import build_setup, run_centroidal
+
+    setup = build_setup(load_scenario(DEMO, ['sim="centroidal"', "output.plots=false"]))
+    s = run_centroidal(setup, tmp_path)
+    assert not s["fell"] and s["qp_failures"] == 0
+    assert [(r["t"], r["reason"], r["n_steps"]) for r in s["replans"]] == [(4.0, "schedule", 6), (10.4, "schedule", 0), (11.6, "schedule", 4)]
+    log = np.load(tmp_path / "log.npz")
+    t, cmd = log["t"], log["command"]
+    np.testing.assert_allclose(cmd[t < 4.0][-1], [0.2, 0.0, 0.0])
+    np.testing.assert_allclose(cmd[(t >= 4.0) & (t < 10.4)][0], [0.1, 0.0, 0.39])
+    np.testing.assert_allclose(cmd[-1], [-0.15, 0.0, 0.0])
+    heading = float(setup.controller.reference.heading(s["duration_s"] - 0.1))
+    assert abs(np.degrees(heading) - 89.4) < 0.5
+    # started footsteps stay: the plan's first six footsteps are the original walk's (heading 0)
+    assert all(abs(f.yaw) < 1e-12 for f in setup.controller.plan.footsteps[:6])
+    # walking back: the CoM ends behind where it stopped, along the new heading
+    stop = log["com"][np.searchsorted(t, 11.6)]
+    back = log["com"][-1] - stop
+    fwd = np.array([np.cos(heading), np.sin(heading)])
+    assert float(back[:2] @ fwd) < -0.3
+    assert s["theta_rel_err"] < 0.01 and s["com_height_err_final_m"] < 0.005
+
+
+@pytest.mark.slow
+def test_schedule_demo_walks_in_pybullet() -> None:
+    from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
+
+    s = run_pybullet(build_pybullet(load_scenario(DEMO, ["output.plots=false", "output.video=false"])), None, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
+    assert len(s["replans"]) == 3 and s["com_height_err_final_m"] < 0.005
