@@ -17,11 +17,13 @@ import csv
 import json
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
+
+from acmpc_sims.ladder import run_ladders  # noqa: E402
+
 KINDS = {
     "box": ROOT / "configs" / "pybullet" / "walk_payload.toml",
     "front": ROOT / "configs" / "pybullet" / "walk_front_load.toml",
@@ -74,30 +76,10 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--controllers: unknown controller {c!r}, allowed: {', '.join(CONTROLLERS)}")
     # placo's LIPM walk is a biped walker: no quadruped lines for it
     lines = [(k, c) for k in args.kinds.split(",") for c in args.controllers.split(",") if not (k in QUADRUPED_KINDS and c.startswith("placo"))]
-    rows: list[dict] = []
     out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    partial = open(out_dir / "sweep.jsonl", "w")  # each run as it finishes: an interrupted sweep keeps what it measured
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-
-        def run_line(key: tuple[str, str]) -> list[dict]:
-            """One (kind, controller) line: masses in order, stopping at the first fall."""
-            out = []
-            for m in masses:
-                r = pool.submit(one_run, key[0], key[1], m).result()
-                out.append(r)
-                partial.write(json.dumps(r) + "\n")
-                partial.flush()
-                print(f"{r['kind']:5s} {r['controller']:8s} {m:5.1f} kg fell={r['fell']} t={r['duration_s']:.2f}s "
-                      f"h_err={r['com_height_err_final_m']:.4f} theta_err={r['theta_rel_err']} sat={r['saturated']}", flush=True)
-                if r["fell"]:
-                    break
-            return out
-
-        with ThreadPoolExecutor(max_workers=len(lines)) as threads:
-            for out in threads.map(run_line, lines):
-                rows.extend(out)
-    partial.close()
+    rows = run_ladders(lines, masses, one_run, out_dir / "sweep.jsonl", args.workers, describe=lambda r: (
+        f"{r['kind']:5s} {r['controller']:8s} {r['mass_kg']:5.1f} kg fell={r['fell']} t={r['duration_s']:.2f}s "
+        f"h_err={r['com_height_err_final_m']:.4f} theta_err={r['theta_rel_err']} sat={r['saturated']}"))
     (out_dir / "sweep.json").write_text(json.dumps(rows, indent=2) + "\n")
     with open(out_dir / "sweep.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))

@@ -14,11 +14,12 @@ import argparse
 import json
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
+
+from acmpc_sims.ladder import run_ladders  # noqa: E402
 CONFIG = ROOT / "configs" / "pybullet" / "walk_push.toml"
 DIRECTIONS = {"left": (0.0, 1.0), "right": (0.0, -1.0), "forward": (1.0, 0.0), "backward": (-1.0, 0.0)}
 CONTROLLERS = {
@@ -61,22 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     levels = [float(x) for x in args.levels.split(",")]
     lines = [(c, d) for c in args.controllers.split(",") for d in args.directions.split(",")]
-    rows: list[dict] = []
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-
-        def run_line(key: tuple[str, str]) -> list[dict]:
-            out = []
-            for level in levels:
-                r = pool.submit(one_run, key[0], key[1], level).result()
-                out.append(r)
-                print(f"{r['controller']:8s} {r['direction']:8s} {level:5.0f} N fell={r['fell']}", flush=True)
-                if r["fell"]:
-                    break
-            return out
-
-        with ThreadPoolExecutor(max_workers=len(lines)) as threads:
-            for out in threads.map(run_line, lines):
-                rows.extend(out)
+    rows = run_ladders(lines, levels, one_run, Path(args.out) / "push_limits.jsonl", args.workers,
+                       describe=lambda r: f"{r['controller']:8s} {r['direction']:8s} {r['push_N']:5.0f} N fell={r['fell']}")
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "push_limits.json").write_text(json.dumps(rows, indent=1) + "\n")
