@@ -78,7 +78,6 @@ import csv
 import datetime
 import glob
 import json
-import math
 import os
 import platform
 import re

@@ -23,7 +23,6 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
 
 from acmpc.centroidal_sim import build_setup, run_centroidal  # noqa: E402
 from acmpc.config import load_scenario  # noqa: E402

@@ -693,7 +693,7 @@ def replan_walk(
     if [f.index for f in kept] != list(range(len(kept))):  # pragma: no cover - footsteps are sorted by start time
         raise RuntimeError("the footsteps started by t are not a prefix of the plan")
     latest = {foot: max((f for f in kept if f.foot == foot), key=lambda f: f.t_start) for foot in (LEFT, RIGHT)}
-    ss, ds = Fraction(cmd.single_support_s), Fraction(cmd.double_support_s)
+    ds = Fraction(cmd.double_support_s)
     tq = Fraction(t).limit_denominator(10**6)
     swinging = [foot for foot in (LEFT, RIGHT) if latest[foot].t_start > t + eps]
     if swinging:
