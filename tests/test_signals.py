@@ -15,8 +15,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _default_signals() -> None:
+    # a shell starting a job in the background (``cmd &``, as CI runners may) sets SIGINT to
+    # "ignore", which the child inherits and Python then keeps: give the child the default handler
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "acmpc.cli", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, "-m", "acmpc.cli", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_signals)
 
 
 def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None:

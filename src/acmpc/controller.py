@@ -67,7 +67,7 @@ class TickInfo:
     z2_deficit: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [m/s] part of z2 due to the actuation deficit
     hw_ref: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [kg m^2/s] angular-momentum reference now
     moment_hat: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [N m] estimated external moment (`acmpc.attitude`)
-    attitude_err: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [rad] e_R = log(R Rz(heading)^T), zero without a rotation
+    attitude_err: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [rad] e_R = log(R Rz(heading)^T) (zero when no rotation is given or attitude.kp is zero)
 
 
 @dataclass
