@@ -1,7 +1,9 @@
 """MPC tick time per QP backend, in closed loop on the centroidal payload walk.
 
 The tick is everything the controller does per MPC period: shift the
-previous solution, linearise, build the QP, solve it, unpack.  Every
+previous solution, linearise, build the QP, solve it, unpack; a second table
+splits it into its parts (`acmpc.runlog.TICK_PARTS`: reference, adaptation,
+contact schedule, linearisation, QP fill, backend call, unpack, rest).  Every
 installed backend runs the same scenario in this one process, one after the
 other, so the figures compare as ratios (the machines here are shared and
 noisy: read medians and p99, not single runs).
@@ -57,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
                 mpc_ticks=s["mpc_ticks"],
                 fell=s["fell"],
                 com_err_rms_m=s["com_err_rms_m"],
+                parts_median_ms=s.get("mpc_tick_parts_ms", {}),
                 wall_s=time.perf_counter() - t0,
             )
         )
@@ -82,6 +85,14 @@ def main(argv: list[str] | None = None) -> int:
         ratio = f"{r['median_ratio_to_fastest']:.2f}" if r["median_ratio_to_fastest"] else "-"
         print(f"| {r['solver']} | {r['tick_median_ms']:.2f} | {r['tick_p99_ms']:.2f} | {r['solve_median_ms']:.2f} | "
               f"{r['build_median_ms']:.2f} | {r['qp_failures']}/{r['mpc_ticks']} | {ratio} |")
+    parts = list(rows[0]["parts_median_ms"]) if rows else []
+    if parts:  # where the tick goes, per backend: medians of each part and their share of the summed medians
+        print("\n| backend | " + " | ".join(f"{p} [ms]" for p in parts) + " |")
+        print("|---|" + "---|" * len(parts))
+        for r in rows:
+            med = r["parts_median_ms"]
+            total = sum(med.values()) or 1.0
+            print(f"| {r['solver']} | " + " | ".join(f"{med[p]:.3f} ({100 * med[p] / total:.0f} %)" for p in parts) + " |")
     print(f"\nwritten {out}")
     return 0
 

@@ -67,6 +67,7 @@ class TickInfo:
     z2_deficit: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [m/s] part of z2 due to the actuation deficit
     hw_ref: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [kg m^2/s] angular-momentum reference now
     moment_hat: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [N m] estimated external moment (`acmpc.attitude`)
+    parts_ms: dict = field(default_factory=dict)  # [ms] where the tick went: reference, adaptation, contacts, linearise, build, backend, unpack, rest
     attitude_err: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [rad] e_R = log(R Rz(heading)^T) (zero when no rotation is given or attitude.kp is zero)
 
 
@@ -394,11 +395,17 @@ class AdaptiveMpcController:
         gains = self.gains
         k1, k2, beta = gains.k1_vec, gains.k2_vec, gains.beta_vec
         times = t + dt * np.arange(N + 1)
+        clock = time.perf_counter
+        t_part = clock()
         com_ref, vel_ref, acc_ref = self.reference.sample(times)
+        ref_s = clock() - t_part
         if not np.all(np.isfinite(x)) or (payload_point is not None and not np.all(np.isfinite(payload_point))):
             return self._invalid_state(t, t_tick, com_ref[0])
+        t_part = clock()
         arm = self.payload_arm(t, x[0:3], payload_point)
         com_ref = com_ref + self.com_shift  # shift chosen last tick (theta_hat changes slowly)
+        ref_s += clock() - t_part
+        t_part = clock()
         z1, z2 = tracking_errors(x[0:3], x[3:6], m, com_ref[0], vel_ref[0], k1)
         mask = np.broadcast_to(np.asarray(adapt, dtype=bool), (3,))
         if force_deficit is not None:
@@ -408,11 +415,16 @@ class AdaptiveMpcController:
         if self.shift_com:
             self.com_shift = payload_com_shift(theta_hat, arm[0], m)
         u_t = tracking_force(z1, z2, acc_ref[0], theta_hat, m, k1, k2)
+        adapt_s = clock() - t_part
+        t_part = clock()
         hw_ref, att_err = self._attitude_reference(t, times, rotation)
         tau_hat = self.moments.tau_hat.copy()
         if self.moments.enabled and self.estimator.enabled and hw_ref is not None:
             tau_hat = self.moments.update(np.where(mask, x[6:9] - hw_ref[0], 0.0), self.period)
+        adapt_s += clock() - t_part
+        t_part = clock()
         contacts = self.horizon_contacts(t)
+        contacts_s = clock() - t_part
         tick = TickInput(
             x0=np.asarray(x, float).copy(),
             com_ref=com_ref,
@@ -426,7 +438,10 @@ class AdaptiveMpcController:
             moment_hat=tau_hat,
         )
         self._warm = None
+        t_part = clock()
         lin = self._shifted_linearization(t, tick)
+        linearise_s = clock() - t_part
+        backend_s = unpack_s = 0.0
         solve_ms = 0.0
         build_ms = 0.0
         status = "solved"
@@ -439,7 +454,9 @@ class AdaptiveMpcController:
             reduced = self.qp.build(tick, lin)
             build_ms += 1e3 * (time.perf_counter() - tb)
             x_init = None if initvals is None else reduced.restrict(initvals)
+            t_part = clock()
             result = self.backend.solve(reduced.problem, x_init)
+            backend_s += clock() - t_part
             solve_ms += 1e3 * (result.solve_time_s + result.setup_time_s)
             iterations += 1
             if self.recorder is not None and iterations == 1:
@@ -447,9 +464,11 @@ class AdaptiveMpcController:
             if result.status is not QPStatus.SOLVED or result.x is None:
                 status = result.status.value if hasattr(result.status, "value") else str(result.status)
                 break  # keep the last good SQP iterate, if any
+            t_part = clock()
             z_good = reduced.expand(result.x)
             view = self.qp.unpack(z_good, tick.x0)
             lin = Linearization.at(view)
+            unpack_s += clock() - t_part
             initvals = z_good
         if view is not None and s.time_budget_ms > 0 and build_ms + solve_ms > s.time_budget_ms:
             status = "over_budget"  # a real-time loop would not have had this solution in time
@@ -476,13 +495,18 @@ class AdaptiveMpcController:
         else:
             eta_margin, ls, es = float("nan"), 0.0, 0.0
         eta_form = "off" if s.eta == "off" else ("contraction" if np.linalg.norm(eta0) > s.alpha_bar else "alpha_bar")
+        tick_s = time.perf_counter() - t_tick
+        parts_ms = {k: 1e3 * v for k, v in dict(reference=ref_s, adaptation=adapt_s, contacts=contacts_s, linearise=linearise_s,
+                                                build=1e-3 * build_ms, backend=backend_s, unpack=unpack_s).items()}
+        parts_ms["rest"] = 1e3 * tick_s - sum(parts_ms.values())
         info = TickInfo(
             t=t,
             status=status,
             fallback=fallback,
             solve_ms=solve_ms,
             build_ms=build_ms,
-            tick_ms=1e3 * (time.perf_counter() - t_tick),
+            tick_ms=1e3 * tick_s,
+            parts_ms=parts_ms,
             theta_hat=theta_hat,
             u_t=u_t,
             u_s=u_s,

@@ -15,6 +15,12 @@ from .controller import TickOutput, rot_z
 SLACK_TOL = 1e-6  # a slack above this counts as used [same units as the constraint]
 
 
+#: Where an MPC tick's time goes (`TickInfo.parts_ms`): the reference and payload arm, the adaptive
+#: laws, the contact schedule over the horizon, the shifted linearisation, the QP fill, the backend
+#: call, unpacking the solution, and the rest (fallback, bookkeeping).
+TICK_PARTS = ("reference", "adaptation", "contacts", "linearise", "build", "backend", "unpack", "rest")
+
+
 def friction_violation(forces: np.ndarray, active: np.ndarray, yaw: np.ndarray, mu_bar: float, f_min: float) -> float:
     """Largest violation [N] of the friction pyramids (and f_z >= f_min) by active corner forces (world)."""
     worst = 0.0
@@ -71,6 +77,7 @@ class RunLog:
             fallback=float(i.fallback),
             friction_violation=friction_viol,
             adapted=float(i.adapted),
+            **{f"tick_{k}_ms": i.parts_ms.get(k, float("nan")) for k in TICK_PARTS},
         )
         self.rows.setdefault("status", []).append(i.status)
         self.rows.setdefault("eta_form", []).append(i.eta_form)
@@ -132,6 +139,7 @@ class RunLog:
                 "p99": float(np.percentile(tick_ms, 99)),
                 "max": float(np.max(tick_ms)),
             },
+            mpc_tick_parts_ms={k: float(np.nanmedian(a[f"tick_{k}_ms"])) for k in TICK_PARTS if f"tick_{k}_ms" in a and np.any(np.isfinite(a[f"tick_{k}_ms"]))} if n else {},
             solve_ms_median=float(np.median(a["solve_ms"])) if n else None,
             build_ms_median=float(np.median(a["build_ms"])) if n else None,
             eta_form_ticks={form: int(np.sum(a["eta_form"] == form)) for form in sorted(set(a["eta_form"]))} if n else {},
