@@ -308,6 +308,7 @@ class PybulletPlant:
         self.wbc_ms: list[float] = []
         self.contact_err: list[float] = []
         self.q, self.v = q, v
+        self.rotation = pin.Quaternion(q[3:7]).toRotationMatrix()
         self.x = np.zeros(9)
         self.p_theta = np.zeros(3)
         self.foot_f: dict = {}
@@ -330,6 +331,7 @@ class PybulletPlant:
             return t
         model, data = env.model, env.data
         self.q, self.v = q, v = env.state()
+        self.rotation = pin.Quaternion(q[3:7]).toRotationMatrix()  # floating base orientation (world)
         self.x = x = centroidal_state(model, data, q, v)  # also fills data (CoM, frames) for this state
         env.set_com_estimate(x[0:3])  # point loads ahead of the CoM use it until the next whole-body tick
         pin.framesForwardKinematics(model, data, q)
@@ -350,7 +352,7 @@ class PybulletPlant:
         self.deficit = self.deficit_sum / self.deficit_n if self.deficit_n else np.zeros(3)
         return MpcInputs(x=self.x, payload_point=self.p_theta, adapt=~self.held_axes if self.saturated else True,
                          force_deficit=self.deficit if sc.pybullet.adaptation_deficit else None,
-                         rotation=pin.Quaternion(self.q[3:7]).toRotationMatrix())
+                         rotation=self.rotation)
 
     def on_mpc(self, t: float, out: Any, log: RunLog) -> None:
         run, env, wbc, ctrl = self.run, self.run.env, self.run.wbc, self.ctrl
@@ -370,7 +372,7 @@ class PybulletPlant:
             torque_ratio_argmax=float(np.argmax(self.tau_ratio)),
             **{f"wbc_force_{n.lower()}": self.wbc_forces[contacts.slice(k)].sum(0) for k, n in enumerate(env.foot_names)},
             wbc_force_deficit=self.deficit,
-            base_rpy=pin.rpy.matrixToRpy(pin.Quaternion(q[3:7]).toRotationMatrix()),  # floating base roll, pitch, yaw [rad] (world)
+            base_rpy=pin.rpy.matrixToRpy(self.rotation),  # floating base roll, pitch, yaw [rad] (world)
         )
         if t >= SETTLE_S and all(run.feet[f].in_stance for f in self.feet) and all(self.plan_stance):
             meas = sum(foot_f[n] for n in env.foot_names)
@@ -384,7 +386,7 @@ class PybulletPlant:
         if i % self.wbc_every:
             env.step()
             return False
-        m = self.setup_mass
+        m = run.setup.robot.mass
         feet, contacts, x, q, v = self.feet, self.contacts, self.x, self.q, self.v
         c_ref, v_ref, _ = ctrl.reference.sample(t)
         c_ref = c_ref + ctrl.com_shift
@@ -429,10 +431,6 @@ class PybulletPlant:
         env.set_torques(tau)
         env.step()
         return _fallen(env, q)
-
-    @property
-    def setup_mass(self) -> float:
-        return self.run.setup.robot.mass
 
     def elapsed(self) -> float:
         return self.run.env.time

@@ -67,10 +67,6 @@ class AttitudeGains:
     def gamma_vec(self) -> np.ndarray:
         return _vec3(self.gamma, "attitude.gamma")
 
-    @property
-    def active(self) -> bool:
-        return bool(np.any(self.kp_vec > 0) or np.any(self.gamma_vec > 0))
-
 
 def attitude_error(rotation: np.ndarray, heading: float) -> np.ndarray:
     """e_R = log(R Rz(heading)^T) [rad] (3,), world axes: how far the body is rotated from upright at the heading."""
