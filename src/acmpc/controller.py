@@ -345,12 +345,13 @@ class AdaptiveMpcController:
         """(hw_ref (N+1, 3) or None, e_R (3,)): the turn's momentum minus I kp e_R, decaying as exp(-kp (t_k - t))."""
         hw_ref = self.angular_momentum_reference(times)
         kp = self.attitude.kp_vec
+        if hw_ref is None and (self.moments.enabled or (rotation is not None and np.any(kp > 0))):
+            hw_ref = np.zeros((len(times), 3))  # the moment estimate and the attitude feedback need a reference
         if rotation is None or not np.any(kp > 0):
-            return (hw_ref if hw_ref is not None or not self.moments.enabled else np.zeros((len(times), 3))), np.zeros(3)
+            return hw_ref, np.zeros(3)
         err = attitude_error(rotation, float(self.reference.heading(t)))
         decay = np.exp(-np.outer(times - t, kp))  # (N+1, 3)
-        corr = (decay * (kp * err)) @ self.inertia.T
-        return (np.zeros((len(times), 3)) if hw_ref is None else hw_ref) - corr, err
+        return hw_ref - (decay * (kp * err)) @ self.inertia.T, err
 
     def payload_arm(self, t: float, com: np.ndarray, payload_point: np.ndarray | None) -> np.ndarray:
         """p_theta - c at the knots [m] world: measured now, rotated with the planned heading."""
