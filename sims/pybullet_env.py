@@ -395,6 +395,7 @@ class HumanoidEnv:
             # state
             self.time = 0.0
             self.step_count = 0
+            self.step_wall_s = 0.0  # [s] wall time spent in p.stepSimulation
             self.tau = np.zeros(self.jmap.n)  # applied (clipped), Pinocchio order
             self.tau_cmd = np.zeros(self.jmap.n)
             self.clipped = np.zeros(self.jmap.n, dtype=bool)
@@ -554,7 +555,9 @@ class HumanoidEnv:
                 physicsClientId=c,
             )
             self._apply_external_forces()
+            t0 = _time.perf_counter()
             p.stepSimulation(physicsClientId=c)
+            self.step_wall_s += _time.perf_counter() - t0  # [s] wall time inside PyBullet's own stepping
             self.step_count += 1
             self.time = self.step_count * self.dt
             self._contact_cache = None

@@ -14,6 +14,7 @@ of the CoM) is unknown to the controller: it only sees theta_hat.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -306,6 +307,7 @@ class PybulletPlant:
         self.held_axes = np.array([a in sc.pybullet.hold_adaptation_axes for a in "xyz"])
         self.held_ticks = 0
         self.wbc_ms: list[float] = []
+        self.wbc_wall_s = 0.0  # [s] wall time in the whole-body controller (build + solve)
         self.contact_err: list[float] = []
         self.q, self.v = q, v
         self.rotation = pin.Quaternion(q[3:7]).toRotationMatrix()
@@ -410,7 +412,9 @@ class PybulletPlant:
             external_moments=((wbc.model.frames[wbc.base_id].name, self.moment_hat),) if np.any(self.moment_hat) else (),
             payload_moment=np.cross(self.p_theta - x[0:3], self.theta_hat) + self.moment_hat,
         )
+        t_wbc = time.perf_counter()
         res = wbc.compute(q, v, cmd)
+        self.wbc_wall_s += time.perf_counter() - t_wbc
         if i % self.mpc_every == 0:  # where each foot is and where the swing wanted it (nan in stance) [m]
             self._log.record(
                 foot_z=[wbc.data.oMf[fid].translation[2] for fid in wbc.sole_ids],
@@ -434,6 +438,10 @@ class PybulletPlant:
 
     def elapsed(self) -> float:
         return self.run.env.time
+
+    def wall_parts(self) -> dict[str, float]:
+        """Wall time [s] so far in PyBullet's own stepping and in the whole-body controller."""
+        return {"pybullet_step": self.run.env.step_wall_s, "wbc": self.wbc_wall_s}
 
     def finish(self, summary: dict[str, Any], wall_s: float, out_dir: Path | None) -> None:
         env, wbc_ms, contact_err = self.run.env, self.wbc_ms, self.contact_err

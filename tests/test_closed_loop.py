@@ -53,6 +53,12 @@ def test_stand_with_payload_converges(tmp_path: Path) -> None:
     log = np.load(tmp_path / "log.npz")
     for key in ("t", "com", "com_ref", "forces", "theta_hat", "lyapunov_rate", "eta_margin", "lyapunov_slack", "solve_ms"):
         assert len(log[key]) == 150, key
+    # where the wall time went, per simulated second: the parts add up to the total
+    split = s["wall_s_per_sim_s"]
+    assert set(split) == {"mpc", "plant", "rest", "total"}, split
+    assert split["mpc"] > 0 and split["plant"] > 0
+    assert split["mpc"] + split["plant"] + split["rest"] == pytest.approx(split["total"])
+    assert split["total"] == pytest.approx(s["wall_time_s"] / s["duration_s"])
     # the Lyapunov constraint holds at every tick where its slack is unused
     unused = log["lyapunov_slack"] <= 1e-6
     assert np.all(log["lyapunov_rate"][unused] <= 1e-6 * max(1.0, np.abs(log["lyapunov_rate"]).max()))

@@ -218,3 +218,36 @@ def test_footstep_bounds_open_outwards_for_each_foot() -> None:
     cols = L.d(np.arange(S)[:, None], np.arange(2))
     np.testing.assert_allclose(prob.lb[cols], [[-0.1, -0.05], [-0.1, -0.12]])
     np.testing.assert_allclose(prob.ub[cols], [[0.1, 0.12], [0.1, 0.05]])
+
+
+def test_reduced_problem_comes_stage_by_stage_and_multistage_piqp_agrees() -> None:
+    """The solver sees f(k), u_s(k), x(k+1) for k = 0..N-1, then delta and slacks; each
+    constraint row sits at its first variable's stage; piqp's multistage KKT solver
+    gives the general LDL's solution."""
+    from acmpc.qp import QPSettings, make_backend
+
+    rng = np.random.default_rng(5)
+    N, S = 6, 2
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS, SOLES)
+    tick = random_tick(rng, N, S)
+    lin = lin_at(qp, random_point(qp, tick, rng), tick)
+    red = qp.build(tick, lin)
+    L = qp.layout
+    stage = np.full(L.n, float(N))
+    for k in range(N):
+        stage[L.f(k, np.arange(L.P)[:, None], np.arange(3)).ravel()] = k
+        stage[L.u(k, np.arange(3))] = k
+        stage[L.x(k + 1, np.arange(9))] = k
+    s = stage[red.cols]
+    assert np.all(np.diff(s) >= 0), "columns out of stage order"
+    assert set(s[s < N]) == set(range(N))
+    for M in (red.problem.A, red.problem.G):
+        M = M.tocsr()
+        first = [s[M.indices[M.indptr[i] : M.indptr[i + 1]]].min() for i in range(M.shape[0]) if M.indptr[i + 1] > M.indptr[i]]
+        assert np.all(np.diff(first) >= 0), "rows out of stage order"
+    x = {}
+    for kkt in ("sparse_ldlt", "sparse_multistage"):
+        r = make_backend("piqp", QPSettings(eps_abs=1e-9, kkt_solver=kkt)).solve(red.problem)
+        assert r.status.value == "solved", (kkt, r.message)
+        x[kkt] = r.x
+    np.testing.assert_allclose(x["sparse_multistage"], x["sparse_ldlt"], atol=1e-5 * max(1.0, np.abs(x["sparse_ldlt"]).max()))

@@ -37,6 +37,10 @@ def test_stand_then_two_steps_with_a_box(box_two_steps) -> None:
     assert s["distance_m"] > 0.1
     assert s["theta_rel_err"] <= 0.1, s["theta_rel_err"]  # the box's weight, estimated through the arms
     assert s["com_height_err_final_m"] <= 0.005
+    split = s["wall_s_per_sim_s"]  # physics, whole-body QP, MPC, the rest: they add up to the wall time
+    assert set(split) == {"mpc", "pybullet_step", "wbc", "rest", "total"}, split
+    assert min(split["mpc"], split["pybullet_step"], split["wbc"]) > 0
+    assert split["mpc"] + split["pybullet_step"] + split["wbc"] + split["rest"] == pytest.approx(split["total"])
 
 
 def test_held_adaptation_is_logged_and_counted(tmp_path: Path) -> None:

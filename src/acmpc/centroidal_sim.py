@@ -8,6 +8,7 @@ plus explicit force) is unknown to the controller: it only sees the state.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,7 @@ class CentroidalPlant:
         self.t = 0.0
         self._theta = np.zeros(3)
         self._offset_w = np.zeros(3)
+        self._advance_s = 0.0  # [s] wall time integrating the plant
 
     def meta(self) -> dict[str, Any]:
         return dict(plant_rate_hz=self.setup.scenario.plant.rate_hz)
@@ -60,6 +62,16 @@ class CentroidalPlant:
         self.forces = out.forces
 
     def advance(self, i: int, t: float) -> bool:
+        t0 = time.perf_counter()
+        fell = self._advance(t)
+        self._advance_s += time.perf_counter() - t0
+        return fell
+
+    def wall_parts(self) -> dict[str, float]:
+        """Wall time [s] so far integrating the plant (contacts, push, RK4)."""
+        return {"plant": self._advance_s}
+
+    def _advance(self, t: float) -> bool:
         setup, sc = self.setup, self.setup.scenario
         x = self.x
         active, points = setup.controller.current_contacts(t)

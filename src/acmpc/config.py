@@ -20,6 +20,7 @@ from .adaptation import AdaptiveGains
 from .attitude import AttitudeGains
 from .exceptions import ConfigError
 from .mpc import MpcSettings
+from .qp.types import KKT_SOLVERS
 from .planning import WalkCommand
 from .wbc import WbcSettings
 
@@ -136,9 +137,13 @@ class SolverConfig:
     eps_abs: float = 1e-6
     warm_start: bool = True
     dense: bool = False
+    # piqp's KKT solver; the MPC's QP comes stage by stage, which "sparse_multistage" exploits
+    kkt_solver: str = "sparse_multistage"
 
     def __post_init__(self) -> None:
         _positive("eps_abs", self.eps_abs)
+        if self.kkt_solver not in KKT_SOLVERS:
+            raise ConfigError("solver.kkt_solver", f"got {self.kkt_solver!r}, allowed: {', '.join(KKT_SOLVERS)}")
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ below counts feet.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -68,11 +69,11 @@ class ContactSet:
     def n_surfaces(self) -> int:
         return len(self.surfaces)
 
-    @property
+    @cached_property
     def n_points(self) -> int:
         return sum(s.n_points for s in self.surfaces)
 
-    @property
+    @cached_property
     def groups(self) -> tuple[tuple[int, ...], ...]:
         """Point indices of each surface, e.g. ((0, 1, 2, 3), (4, 5, 6, 7)) for two soles."""
         out, k = [], 0
@@ -83,8 +84,11 @@ class ContactSet:
 
     def slice(self, surface: int) -> slice:
         """The points of surface ``surface`` in the flat point list."""
-        g = self.groups[surface]
-        return slice(g[0], g[-1] + 1)
+        return self._slices[surface]
+
+    @cached_property
+    def _slices(self) -> tuple[slice, ...]:
+        return tuple(slice(g[0], g[-1] + 1) for g in self.groups)
 
     def surface_of_point(self) -> np.ndarray:
         """(n_points,) surface index of each point."""

@@ -19,6 +19,7 @@ from .adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, lyapunov_r
 from .attitude import AttitudeGains, MomentEstimator, attitude_error
 from .contacts import ContactSet
 from .exceptions import ConfigError
+from .model import cross
 from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
 from .planning import ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk
 from .qp import QPBackend, QPStatus
@@ -77,6 +78,7 @@ class TickOutput:
     active: np.ndarray  # (P,) bool
     points: np.ndarray  # (P, 3) [m] world contact-point positions at this tick
     info: TickInfo
+    yaw: np.ndarray | None = None  # (P,) [rad] yaw of each point's contact surface at this tick (None: not computed)
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,7 @@ def payload_com_shift(theta_hat: np.ndarray, arm: np.ndarray, mass: float) -> np
     m g - theta_hat_z the expected normal force (a load ahead of the CoM moves
     the CoM back).  Zero when theta_hat is zero (the nominal controller).
     """
-    tau = np.cross(arm, theta_hat)
+    tau = cross(arm, theta_hat)
     fz = max(mass * 9.81 - float(theta_hat[2]), 0.2 * mass * 9.81)
     return np.array([-tau[1] / fz, tau[0] / fz, 0.0])
 
@@ -526,8 +528,7 @@ class AdaptiveMpcController:
             moment_hat=tau_hat,
             attitude_err=att_err,
         )
-        _, points = self.current_contacts(t)
-        return TickOutput(forces=forces, active=active0.copy(), points=points, info=info)
+        return TickOutput(forces=forces, active=active0.copy(), points=contacts.points[0].copy(), info=info, yaw=contacts.yaw[0].copy())
 
     def _invalid_state(self, t: float, t_tick: float, com_ref: np.ndarray) -> TickOutput:
         """A non-finite measurement: no estimate update, no QP; the shifted previous plan is applied."""

@@ -26,6 +26,18 @@ import numpy as np
 GRAVITY = np.array([0.0, 0.0, -9.81])  # [m/s^2] world frame
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis of (..., 3) arrays (the same arithmetic as ``np.cross``, without its
+    axis handling, which costs ~10x the product on small arrays)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 @dataclass(frozen=True)
 class ContactForces:
     """Forces at contact points, world frame.
@@ -45,7 +57,7 @@ class ContactForces:
     def torque_about(self, point: np.ndarray) -> np.ndarray:
         """Sum of active (p_j - point) x f_j [N m]."""
         f = self.forces * self.active[:, None]
-        return np.cross(self.points - point, f).sum(axis=0)
+        return cross(self.points - point, f).sum(axis=0)
 
 
 @dataclass(frozen=True)
@@ -71,7 +83,7 @@ def centroidal_rate(
     dx[6:9] = contacts.torque_about(c)
     if disturbance is not None:
         dx[3:6] += disturbance.force
-        dx[6:9] += np.cross(disturbance.point - c, disturbance.force)
+        dx[6:9] += cross(disturbance.point - c, disturbance.force)
     return dx
 
 
@@ -91,17 +103,44 @@ def rk4_step(
     fixed at ``disturbance.point``.
     """
 
-    def rate(xs: np.ndarray) -> np.ndarray:
-        d = disturbance
-        if d is not None and disturbance_offset is not None:
-            d = Disturbance(d.force, xs[0:3] + disturbance_offset)
-        return centroidal_rate(xs, mass, contacts, d)
+    # With forces and points held, the rate is affine in the state:
+    #   c' = h_l / m,  h_l' = F + m g,  h_w' = T0 - c x Fc,
+    # with T0 = sum p_j x f_j (+ the disturbance's constant part) and Fc the
+    # forces whose arm is measured from the CoM; the four RK4 stages then
+    # cost scalar arithmetic only (same stages as `centroidal_rate`).
+    f = contacts.forces * contacts.active[:, None]
+    F = f.sum(axis=0)
+    T0 = cross(contacts.points, f).sum(axis=0)
+    Fc = F.copy()
+    g_total = F + mass * GRAVITY
+    if disturbance is not None:
+        g_total = g_total + disturbance.force
+        if disturbance_offset is not None:  # p_theta - c = offset: a constant torque
+            T0 = T0 + cross(disturbance_offset, disturbance.force)
+        else:  # (p - c) x theta = p x theta - c x theta
+            T0 = T0 + cross(disturbance.point, disturbance.force)
+            Fc = Fc + disturbance.force
+    fx, fy, fz = (float(v) for v in Fc)
+    tx, ty, tz = (float(v) for v in T0)
+    gx, gy, gz = (float(v) for v in g_total)
+    inv_m = 1.0 / mass
 
-    k1 = rate(x)
-    k2 = rate(x + 0.5 * dt * k1)
-    k3 = rate(x + 0.5 * dt * k2)
-    k4 = rate(x + dt * k3)
-    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    def rate(xs: list[float]) -> list[float]:
+        cx, cy, cz = xs[0], xs[1], xs[2]
+        return [
+            xs[3] * inv_m, xs[4] * inv_m, xs[5] * inv_m,
+            gx, gy, gz,
+            tx - (cy * fz - cz * fy), ty - (cz * fx - cx * fz), tz - (cx * fy - cy * fx),
+        ]
+
+    x0 = [float(v) for v in x]
+    h = 0.5 * dt
+    k1 = rate(x0)
+    k2 = rate([a + h * b for a, b in zip(x0, k1)])
+    k3 = rate([a + h * b for a, b in zip(x0, k2)])
+    k4 = rate([a + dt * b for a, b in zip(x0, k3)])
+    w = dt / 6.0
+    return np.array([a + w * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x0, k1, k2, k3, k4)])
 
 
 def euler_step(

@@ -33,7 +33,7 @@ import qpsolvers
 
 from .adaptation import AdaptiveGains
 from .exceptions import ConfigError
-from .model import GRAVITY
+from .model import GRAVITY, cross
 from .sparse import SparsePattern
 
 ETA_REFERENCES = ("turn", "zero")
@@ -355,20 +355,34 @@ class Layout:
 
 @dataclass
 class ReducedQP:
-    """The problem handed to the solver, and which layout columns it keeps."""
+    """The problem handed to the solver, and which layout columns it keeps.
+
+    ``cols`` lists the kept full-layout columns in the solver's order (stage
+    by stage: f(k), u_s(k), x(k+1) for k = 0..N-1, then the footstep
+    adjustments and slacks), so variable i of the problem is layout column
+    ``cols[i]``.
+    """
 
     problem: qpsolvers.Problem
-    keep: np.ndarray  # (n,) bool over the full layout
+    cols: np.ndarray  # (n_reduced,) int, full-layout column of each problem variable
+    n_full: int
+
+    @property
+    def keep(self) -> np.ndarray:
+        """(n_full,) bool: the layout columns the problem keeps."""
+        mask = np.zeros(self.n_full, bool)
+        mask[self.cols] = True
+        return mask
 
     def expand(self, x: np.ndarray) -> np.ndarray:
         """Full-layout decision vector (dropped entries zero)."""
-        z = np.zeros(self.keep.size)
-        z[self.keep] = x
+        z = np.zeros(self.n_full)
+        z[self.cols] = x
         return z
 
     def restrict(self, z: np.ndarray) -> np.ndarray:
         """Full-layout vector -> this problem's variables (for warm starts)."""
-        return z[self.keep]
+        return z[self.cols]
 
 
 @dataclass
@@ -410,6 +424,15 @@ class MpcQP:
         self.beta = gains.beta_vec
         self._build_patterns()
         self._hessian_pattern()
+        # stage order of the columns: f(k), u_s(k), x(k+1) for k = 0..N-1, then delta and slacks
+        key = np.full(L.n, N + 1.0)
+        kk = np.arange(N)
+        key[L.x(kk[:, None] + 1, np.arange(9))] = kk[:, None] + 0.7
+        key[L.f(kk[:, None, None], np.arange(P)[None, :, None], np.arange(3))] = kk[:, None, None] + 0.1
+        key[L.u(kk[:, None], np.arange(3))] = kk[:, None] + 0.3
+        self._col_order = np.argsort(key, kind="stable")
+        self._a_row_order = self._A.row_order(key)
+        self._g_row_order = self._G.row_order(key)
         diag = np.eye(3, dtype=bool)
         self._skew_diag_mask = np.broadcast_to(diag, (N, P, 3, 3)).copy()  # structural zeros of S(a)
         self._all_eq_rows = np.ones(L.n_eq, bool)
@@ -580,6 +603,9 @@ class MpcQP:
         keep[L.d(np.arange(L.S)[:, None], np.arange(2))] = con.slot_used[:, None]
         rows = np.ones(L.n_in, bool)
         rows[: 4 * L.P * L.N] = np.repeat(con.active.ravel(), 4)
+        cols = self._col_order[keep[self._col_order]]
+        g_rows = self._g_row_order[rows[self._g_row_order]]
+        a_rows = self._a_row_order
         on_slot = np.zeros((L.N, L.S), bool)
         kk, jj = np.nonzero(con.slot >= 0)
         on_slot[kk, con.slot[kk, jj]] = True
@@ -589,16 +615,16 @@ class MpcQP:
             "hw_d": np.broadcast_to(~on_slot[:, :, None, None], (L.N, L.S, 3, 2)),
         }
         problem = qpsolvers.Problem(
-            self._Ppat.submatrix(keep, keep),
-            q[keep],
-            self._G.submatrix(rows, keep),
-            h[rows],
-            self._A.submatrix(self._all_eq_rows, keep, drop),
-            b,
-            lb[keep],
-            ub[keep],
+            self._Ppat.submatrix(cols, cols),
+            q[cols],
+            self._G.submatrix(g_rows, cols),
+            h[g_rows],
+            self._A.submatrix(a_rows, cols, drop),
+            b[a_rows],
+            lb[cols],
+            ub[cols],
         )
-        return ReducedQP(problem=problem, keep=keep)
+        return ReducedQP(problem=problem, cols=cols, n_full=L.n)
 
     def build_full(self, tick: TickInput, lin: Linearization) -> qpsolvers.Problem:
         """The QP on the fixed layout: ``min 1/2 z'Pz + q'z  s.t.  Gz <= h, Az = b, lb <= z <= ub``."""
@@ -649,7 +675,7 @@ class MpcQP:
         dyn = b[: 9 * N].reshape(N, 9)
         dyn[:, 3:6] = dt * (m * GRAVITY + theta_p)
         # torque of the estimated payload (p_theta - c) x theta, arm held constant per knot
-        dyn[:, 6:9] = dt * np.cross(tick.payload_arm, theta_p)
+        dyn[:, 6:9] = dt * cross(tick.payload_arm, theta_p)
         if tick.moment_hat is not None:
             dyn[:, 6:9] += dt * np.asarray(tick.moment_hat, float)
         # constant of the bilinear linearisation: dt * sum_j S(f_bar) (R E delta_bar - c_bar)
@@ -818,7 +844,7 @@ class MpcQP:
         res = np.zeros((N, 9))
         for k in range(N):
             c, hl, hw = X[k, 0:3], X[k, 3:6], X[k, 6:9]
-            torque = np.cross(pts[k] - c, F[k]).sum(0) + np.cross(tick.payload_arm[k], theta_p)
+            torque = cross(pts[k] - c, F[k]).sum(0) + cross(tick.payload_arm[k], theta_p)
             if tick.moment_hat is not None:
                 torque = torque + tick.moment_hat
             nxt = np.concatenate([c + dt * hl / m, hl + dt * (F[k].sum(0) + m * GRAVITY + theta_p), hw + dt * torque])

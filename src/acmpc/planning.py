@@ -311,6 +311,11 @@ class ContactPlan:
         if any(not fs for fs in self._per_foot):
             raise ConfigError("plan", "every foot needs an initial footstep")
         self._starts = tuple([f.t_start for f in fs] for fs in self._per_foot)
+        # per foot: (t_start (n,), yaw (n,), t_end (n,)) arrays for the vectorised lookups
+        self._arrays = tuple(
+            (np.array(st, float), np.array([f.yaw for f in fs], float), np.array([f.t_end for f in fs], float))
+            for st, fs in zip(self._starts, self._per_foot)
+        )
 
     def _check_foot(self, foot: int) -> int:
         if isinstance(foot, bool) or not isinstance(foot, (int, np.integer)) or not 0 <= foot < self.n_feet:
@@ -401,10 +406,17 @@ class ContactPlan:
         """Yaw [rad] of ``foot`` at times t [s]: stance yaw, or the minimum-jerk swing yaw."""
         foot = self._check_foot(foot)
         fs = self._per_foot[foot]
-        tt = np.atleast_1d(np.asarray(t, dtype=float))
-        starts = np.asarray(self._starts[foot])
-        yaws = np.array([f.yaw for f in fs])
-        ends = np.array([f.t_end for f in fs])
+        if np.ndim(t) == 0:  # scalar: no arrays
+            t = float(t)
+            i = self._last_started(foot, t)
+            prev = fs[i]
+            if t < prev.t_end or i + 1 >= len(fs):
+                return float(prev.yaw)
+            nxt = fs[i + 1]
+            s = min(max((t - prev.t_end) / (nxt.t_start - prev.t_end), 0.0), 1.0)
+            return float(prev.yaw + s**3 * (10.0 - 15.0 * s + 6.0 * s * s) * (nxt.yaw - prev.yaw))
+        tt = np.asarray(t, dtype=float).reshape(-1)
+        starts, yaws, ends = self._arrays[foot]
         i = np.clip(np.searchsorted(starts, tt, side="right") - 1, 0, len(fs) - 1)
         out = yaws[i].copy()
         swing = (tt >= ends[i]) & (i + 1 < len(fs))
@@ -414,7 +426,7 @@ class ContactPlan:
             s = np.clip((tt[swing] - ends[j]) / span, 0.0, 1.0)
             m = s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
             out[swing] = yaws[j] + m * (yaws[j + 1] - yaws[j])
-        return out if np.ndim(t) else float(out[0])
+        return out.reshape(np.shape(t))
 
 
 # --------------------------------------------------------------------------

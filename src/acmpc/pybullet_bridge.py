@@ -29,6 +29,8 @@ from typing import Sequence
 import numpy as np
 import pinocchio as pin
 
+from .model import cross
+
 __all__ = [
     "JointMap",
     "PyBulletState",
@@ -90,11 +92,6 @@ def quat_conjugate(a: Sequence[float]) -> np.ndarray:
     return np.array([-a[0], -a[1], -a[2], a[3]], dtype=float)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """3-D cross product (np.cross is ~10x slower on single vectors)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
 def _canonical(quat: np.ndarray) -> np.ndarray:
     quat = np.asarray(quat, dtype=float)
     quat = quat / np.linalg.norm(quat)
@@ -132,7 +129,7 @@ def base_from_inertial(
     r_world = R_B @ r  # inertial origin minus base origin, world
     p_B = p_I - r_world
     w = np.asarray(ang_vel_world, dtype=float)
-    v_B = np.asarray(lin_vel_world, dtype=float) - _cross(w, r_world)
+    v_B = np.asarray(lin_vel_world, dtype=float) - cross(w, r_world)
     q_base = np.empty(7)
     q_base[0:3] = p_B
     q_base[3:7] = matrix_to_quat(R_B)
@@ -162,7 +159,7 @@ def inertial_from_base(
     p_I = q_base[0:3] + r_world
     quat_I = _canonical(quat_multiply(quat_B, np.asarray(local_inertial_orn, dtype=float)))
     w = R_B @ v_base[3:6]
-    v_I = R_B @ v_base[0:3] + _cross(w, r_world)
+    v_I = R_B @ v_base[0:3] + cross(w, r_world)
     return p_I, quat_I, v_I, w
 
 

@@ -62,6 +62,8 @@ class Plant(Protocol):
 
     def elapsed(self) -> float: ...  # simulated time so far [s]
 
+    def wall_parts(self) -> dict[str, float]: ...  # wall time [s] so far in the plant's own parts (e.g. physics, whole-body QP)
+
     def finish(self, summary: dict[str, Any], wall_s: float, out_dir: Path | None) -> None: ...  # plant fields, video
 
     def close(self) -> None: ...
@@ -82,6 +84,7 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
     partial = True
     error: str | None = None
     pending = list(sc.schedule)  # command changes still to come (build_setup checked that the robot replans)
+    mpc_s = 0.0  # [s] wall time in the controller's MPC ticks
     wall0 = time.perf_counter()
     try:
         for i in range(plant.n_steps):
@@ -92,10 +95,12 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
                     ctrl.replan(t, dataclasses.replace(ctrl.command, forward_speed=change.forward_speed, lateral_speed=change.lateral_speed,
                                                        yaw_rate=change.yaw_rate, n_steps=change.n_steps), reason="schedule")
                 inp = plant.mpc_inputs(t)
+                t_mpc = time.perf_counter()
                 out = ctrl.step(t, inp.x, payload_point=inp.payload_point, adapt=inp.adapt,
                                 force_deficit=inp.force_deficit, rotation=inp.rotation)
+                mpc_s += time.perf_counter() - t_mpc
                 com_plan, _, _ = ctrl.reference.sample(t)
-                yaw = ctrl.horizon_contacts(t).yaw[0]
+                yaw = out.yaw if out.yaw is not None else ctrl.horizon_contacts(t).yaw[0]
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
                 theta_true = true_disturbance(sc, t) + sc.push.force_at(t, setup.push_start_s)
                 log.record_tick(out, inp.x, com_plan, theta_true, viol)
@@ -116,6 +121,7 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
             bar.close()
         wall = time.perf_counter() - wall0
         summary = log.summary(fell=fell, wall_time_s=wall, duration_s=plant.elapsed(), partial=partial, error=error)
+        summary["wall_s_per_sim_s"] = wall_split(wall, plant.elapsed(), mpc_s, plant.wall_parts())
         if ctrl.replans:
             summary["replans"] = ctrl.replans  # every replan: time, reason, command, the next footsteps
         try:
@@ -125,3 +131,14 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
         finally:
             plant.close()
     return summary
+
+
+def wall_split(wall_s: float, sim_s: float, mpc_s: float, plant_parts: dict[str, float]) -> dict[str, float | None]:
+    """Wall seconds per simulated second: the MPC ticks, each of the plant's parts, the rest (log, glue), the total."""
+    if sim_s <= 0:
+        return {"total": None}
+    out: dict[str, float | None] = {"mpc": mpc_s / sim_s}
+    out.update({k: v / sim_s for k, v in plant_parts.items()})
+    out["rest"] = (wall_s - mpc_s - sum(plant_parts.values())) / sim_s
+    out["total"] = wall_s / sim_s
+    return out

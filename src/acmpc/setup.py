@@ -72,6 +72,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
                 eps_abs=sc.solver.eps_abs,
                 warm_start=sc.solver.warm_start,
                 dense=sc.solver.dense,
+                kkt_solver=sc.solver.kkt_solver,
                 time_limit_s=1e-3 * sc.mpc.time_budget_ms if sc.mpc.time_budget_ms > 0 else None,
             ),
         )

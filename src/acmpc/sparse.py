@@ -54,30 +54,53 @@ class SparsePattern:
         return self._full.assemble(self.values)
 
     def submatrix(self, rows: np.ndarray, cols: np.ndarray, drop: dict[str, np.ndarray] | None = None) -> sp.csc_matrix:
-        """The current values restricted to boolean ``rows`` x ``cols``, renumbered.
+        """The current values restricted to ``rows`` x ``cols``, renumbered.
 
-        ``drop`` maps block names to boolean masks (broadcast to the block's
-        value shape) of entries known to be zero at this tick; they leave the
-        pattern.  Sub-patterns are cached by their masks, so a schedule that
-        repeats costs one ``bincount`` per matrix.
+        ``rows`` and ``cols`` are boolean masks (kept in their natural order)
+        or integer index arrays listing the kept rows / columns in the order
+        they take in the result (e.g. stage by stage, which lets a multistage
+        KKT solver see the block structure).  ``drop`` maps block names to
+        boolean masks (broadcast to the block's value shape) of entries known
+        to be zero at this tick; they leave the pattern.  Sub-patterns are
+        cached by their selections, so a schedule that repeats costs one
+        ``bincount`` per matrix.
         """
         drop = drop or {}
-        key = rows.tobytes() + cols.tobytes() + b"".join(k.encode() + np.asarray(v).tobytes() for k, v in sorted(drop.items()))
+        key = rows.tobytes() + b"|" + cols.tobytes() + b"".join(k.encode() + np.asarray(v).tobytes() for k, v in sorted(drop.items()))
         st = self._sub_cache.get(key)
         if st is None:
-            ok = rows[self._all_rows] & cols[self._all_cols]
+            new_row = _renumber(rows, self.shape[0])
+            new_col = _renumber(cols, self.shape[1])
+            ok = (new_row[self._all_rows] >= 0) & (new_col[self._all_cols] >= 0)
             for name, mask in drop.items():
                 sl = self._slices[name]
                 ok[sl] &= ~np.asarray(mask, bool).ravel()  # mask has the block's value shape
             sel = np.flatnonzero(ok)
-            new_row = np.cumsum(rows) - 1
-            new_col = np.cumsum(cols) - 1
-            shape = (int(rows.sum()), int(cols.sum()))
+            shape = (int((new_row >= 0).sum()), int((new_col >= 0).sum()))
             st = _csc_structure(new_row[self._all_rows[sel]], new_col[self._all_cols[sel]], shape, sel)
             if len(self._sub_cache) > 4096:
                 self._sub_cache.clear()
             self._sub_cache[key] = st
         return st.assemble(self.values)
+
+    def row_order(self, col_key: np.ndarray) -> np.ndarray:
+        """Rows sorted by the smallest ``col_key`` among their structural entries (ties keep row order).
+
+        With ``col_key`` the stage of each column, this puts each constraint
+        row in the stage of its first variable."""
+        first = np.full(self.shape[0], np.inf)
+        np.minimum.at(first, self._all_rows, np.asarray(col_key, float)[self._all_cols])
+        return np.argsort(first, kind="stable")
+
+
+def _renumber(sel: np.ndarray, size: int) -> np.ndarray:
+    """New index of each of ``size`` entries (-1: dropped) for a boolean mask or an ordered index array."""
+    sel = np.asarray(sel)
+    if sel.dtype == bool:
+        return np.where(sel, np.cumsum(sel) - 1, -1)
+    out = np.full(size, -1, np.int64)
+    out[sel] = np.arange(sel.size)
+    return out
 
 
 class _Structure:

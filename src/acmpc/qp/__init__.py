@@ -78,9 +78,10 @@ from __future__ import annotations
 from .canonical import residual_scale
 from .registry import PERSISTENT_BACKENDS, available_backends, make_backend
 from .backend import QPBackend
-from .types import QPResult, QPSettings, QPStatus
+from .types import KKT_SOLVERS, QPResult, QPSettings, QPStatus
 
 __all__ = [
+    "KKT_SOLVERS",
     "PERSISTENT_BACKENDS",
     "QPBackend",
     "QPResult",

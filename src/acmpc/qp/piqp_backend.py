@@ -52,6 +52,11 @@ class _PIQPBackend(_PersistentBackend):
         s.eps_abs = self.settings.eps_abs
         s.eps_rel = self.settings.eps_rel
         s.verbose = False
+        if not self._dense:
+            s.kkt_solver = getattr(piqp.KKTSolver, self.settings.kkt_solver)
+        # an update keeps the pattern (the same MPC schedule): keep the setup's Ruiz scaling
+        # instead of recomputing it (about a third of the update's cost; same solutions to eps)
+        s.preconditioner_reuse_on_update = True
         if self.settings.max_iter is not None:
             s.max_iter = int(self.settings.max_iter)
         solver.setup(

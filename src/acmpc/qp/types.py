@@ -9,6 +9,10 @@ import numpy as np
 
 from ..exceptions import ConfigError
 
+# piqp's sparse KKT solvers (piqp.KKTSolver)
+KKT_SOLVERS = ("sparse_ldlt", "sparse_ldlt_eq_cond", "sparse_ldlt_ineq_cond", "sparse_ldlt_cond", "sparse_multistage")
+
+
 class QPStatus(enum.Enum):
     """Outcome of one QP solve."""
 
@@ -56,6 +60,9 @@ class QPSettings:
     warm_start: bool = True
     dense: bool = False  # dense matrices (forced for dense-only solvers)
     residual_tol: float = 1e-5  # x rejected above residual_tol * max(1, |h|_inf, |b|_inf)
+    # piqp's sparse KKT solver ("sparse_multistage" exploits a problem whose variables come stage by
+    # stage, as the MPC's do); other backends ignore it
+    kkt_solver: str = "sparse_ldlt"
 
     def __post_init__(self) -> None:
         def bad(field: str, msg: str) -> ConfigError:
@@ -71,3 +78,5 @@ class QPSettings:
             raise bad("time_limit_s", f"must be None or > 0, got {self.time_limit_s!r}")
         if not (np.isfinite(self.residual_tol) and self.residual_tol > 0):
             raise bad("residual_tol", f"must be a finite number > 0, got {self.residual_tol!r}")
+        if self.kkt_solver not in KKT_SOLVERS:
+            raise bad("kkt_solver", f"got {self.kkt_solver!r}, allowed: {', '.join(KKT_SOLVERS)}")

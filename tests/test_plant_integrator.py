@@ -1,0 +1,48 @@
+"""The plant's RK4 step (`acmpc.model.rk4_step`) against RK4 written on `centroidal_rate`."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from acmpc.model import ContactForces, Disturbance, centroidal_rate, rk4_step
+
+
+def _rk4_reference(x, dt, mass, contacts, disturbance, offset):
+    def rate(xs):
+        d = disturbance
+        if d is not None and offset is not None:
+            d = Disturbance(d.force, xs[0:3] + offset)
+        return centroidal_rate(xs, mass, contacts, d)
+
+    k1 = rate(x)
+    k2 = rate(x + 0.5 * dt * k1)
+    k3 = rate(x + 0.5 * dt * k2)
+    k4 = rate(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("moving", [True, False, None])
+def test_rk4_step_matches_the_rate_function(seed: int, moving: bool | None):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 10))
+    x = np.concatenate([rng.normal(0, 1, 3) + [0, 0, 0.9], rng.normal(0, 5, 3), rng.normal(0, 2, 3)])
+    contacts = ContactForces(points=rng.normal(0, 0.5, (n, 3)), forces=rng.normal(0, 200, (n, 3)), active=rng.random(n) < 0.7)
+    dist = None if moving is None else Disturbance(rng.normal(0, 100, 3), rng.normal(0, 0.5, 3))
+    offset = rng.normal(0, 0.3, 3) if moving else None
+    dt = float(rng.uniform(1e-4, 0.02))
+    got = rk4_step(x, dt, 90.0, contacts, dist, disturbance_offset=offset)
+    want = _rk4_reference(x, dt, 90.0, contacts, dist, offset)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-11)
+    # a step that moves: the test is not trivially satisfied by returning x
+    assert np.max(np.abs(got - x)) > 1e-6
+
+
+def test_cross_matches_numpy():
+    rng = np.random.default_rng(0)
+    from acmpc.model import cross
+
+    a, b = rng.normal(size=(4, 5, 3)), rng.normal(size=(5, 3))
+    np.testing.assert_array_equal(cross(a, b), np.cross(a, b))
+    np.testing.assert_array_equal(cross(a[0, 0], b[1]), np.cross(a[0, 0], b[1]))
