@@ -437,7 +437,10 @@ def run_qp_set(source: str, set_name: str, problems, refs, backends, eps: float,
         else:
             idx = list(range(len(problems)))
         for mode, start in variants(name):
-            settings = QPSettings(eps_abs=eps, warm_start=(start == "warm"), dense=(mode == "dense"), time_limit_s=time_limit_s)
+            # the MPC's own QPs come stage by stage: piqp solves them with its multistage KKT solver,
+            # as the controller does; other problems get piqp's general sparse LDL
+            kkt = "sparse_multistage" if source == "recorded" else "sparse_ldlt"
+            settings = QPSettings(eps_abs=eps, warm_start=(start == "warm"), dense=(mode == "dense"), time_limit_s=time_limit_s, kkt_solver=kkt)
             t_wall = time.perf_counter()
             backend = None
             prev_x = None

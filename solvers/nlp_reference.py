@@ -455,8 +455,9 @@ def compare_recorded(
         if not files:
             continue
         qp = mpc_for_config(config)
-        main_backend = make_backend(backend, QPSettings(eps_abs=eps, warm_start=True))
-        sqp_backend = make_backend(backend, QPSettings(eps_abs=eps, warm_start=True))
+        settings = QPSettings(eps_abs=eps, warm_start=True, kkt_solver="sparse_multistage")  # as the controller runs piqp
+        main_backend = make_backend(backend, settings)
+        sqp_backend = make_backend(backend, settings)
         prev: np.ndarray | None = None
         sampled = 0
         for i, f in enumerate(files):
