@@ -112,3 +112,24 @@ def test_controller_reference_feeds_back_the_attitude_and_estimates_the_moment()
     plain = build_setup(load_scenario(cfg, ["attitude.kp=[0, 0, 0]", "attitude.gamma=[0, 0, 0]"])).controller.step(0.0, setup.x0, rotation=R)
     np.testing.assert_allclose(plain.info.hw_ref, 0.0, atol=1e-12)
     np.testing.assert_allclose(plain.info.moment_hat, 0.0)
+
+
+def test_attitude_momentum_turns_with_the_heading() -> None:
+    """The feedback uses the inertia of the turned robot: rotating the error and the heading by psi
+    rotates the result by psi (a robot that has turned 90 deg rolls with its roll inertia)."""
+    from acmpc.attitude import attitude_momentum
+
+    inertia = np.array([[0.2, 0.01, 0.0], [0.01, 0.9, 0.02], [0.0, 0.02, 1.0]])  # roll axis softer than pitch
+    kp = np.array([8.0, 8.0, 2.0])
+    dts = np.linspace(0.0, 1.0, 11)
+    err = np.array([0.05, -0.02, 0.01])
+    at0 = attitude_momentum(err, kp, dts, inertia, np.zeros(11))
+    np.testing.assert_allclose(at0[0], inertia @ (kp * err))
+    for psi in (0.7, np.pi / 2, -2.0):
+        c, s = np.cos(psi), np.sin(psi)
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        got = attitude_momentum(Rz @ err, kp, dts, inertia, np.full(11, psi))
+        np.testing.assert_allclose(got, at0 @ Rz.T, atol=1e-12)
+    # at 90 deg a pure roll error (about the body's x = world y) meets the roll inertia, 0.2, not the pitch one
+    roll = attitude_momentum(np.array([0.0, 0.1, 0.0]), kp, dts[:1], inertia, np.array([np.pi / 2]))[0]
+    assert abs(roll[1] - 0.2 * 8.0 * 0.1) < 1e-12

@@ -75,6 +75,23 @@ def attitude_error(rotation: np.ndarray, heading: float) -> np.ndarray:
     return np.asarray(pin.log3(np.asarray(rotation, float) @ rz.T), float)
 
 
+def attitude_momentum(err: np.ndarray, kp: np.ndarray, dt_knots: np.ndarray, inertia: np.ndarray, headings: np.ndarray) -> np.ndarray:
+    """I_k kp e_R exp(-kp dt_k) [kg m^2/s] (K, 3), world: what the attitude feedback subtracts from hw_ref.
+
+    err (3,) [rad] e_R now; kp (3,) [1/s]; dt_knots (K,) [s] knot times from now;
+    inertia (3, 3) [kg m^2] the centroidal inertia at heading 0 (world axes), turned
+    with the planned heading of each knot, headings (K,) [rad]:
+    I_k = Rz(psi_k) I Rz(psi_k)^T (a robot that has turned 90 deg rolls with
+    its roll inertia, not its pitch inertia).
+    """
+    c, s = np.cos(headings), np.sin(headings)
+    R = np.zeros((len(headings), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    I_k = R @ np.asarray(inertia, float) @ R.transpose(0, 2, 1)
+    decay = np.exp(-np.outer(dt_knots, kp))  # (K, 3)
+    return np.einsum("kab,kb->ka", I_k, decay * (kp * np.asarray(err, float)))
+
+
 class MomentEstimator:
     """tau_hat [N m] (world): ``update(eta, dt)`` integrates gamma * eta, eta = h_w - hw_ref [kg m^2/s]."""
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, lyapunov_rate, tracking_errors, tracking_force
-from .attitude import AttitudeGains, MomentEstimator, attitude_error
+from .attitude import AttitudeGains, MomentEstimator, attitude_error, attitude_momentum
 from .contacts import ContactSet
 from .exceptions import ConfigError
 from .model import cross
@@ -170,7 +170,8 @@ class AdaptiveMpcController:
         self.recorder = None  # optional callable(t, tick, lin, problem, x, status, solve_ms), e.g. acmpc.record.QPRecorder
         self.com_shift = np.zeros(3)  # [m] world, added to the CoM reference
         self.yaw_inertia = float(yaw_inertia)  # [kg m^2] centroidal I_zz: the turn's angular-momentum reference
-        self.inertia = np.diag([0.0, 0.0, self.yaw_inertia]) if inertia is None else np.asarray(inertia, float)  # [kg m^2] centroidal, world
+        # [kg m^2] centroidal, world axes at heading 0 (turned with the planned heading where used)
+        self.inertia = np.diag([0.0, 0.0, self.yaw_inertia]) if inertia is None else np.asarray(inertia, float)
         self.attitude = attitude if attitude is not None else AttitudeGains()
         self.moments = MomentEstimator(self.attitude)
         self.feet = feet  # what the planner needs of the robot (replanning)
@@ -351,9 +352,9 @@ class AdaptiveMpcController:
             hw_ref = np.zeros((len(times), 3))  # the moment estimate and the attitude feedback need a reference
         if rotation is None or not np.any(kp > 0):
             return hw_ref, np.zeros(3)
-        err = attitude_error(rotation, float(self.reference.heading(t)))
-        decay = np.exp(-np.outer(times - t, kp))  # (N+1, 3)
-        return hw_ref - (decay * (kp * err)) @ self.inertia.T, err
+        headings = np.atleast_1d(self.reference.heading(times))
+        err = attitude_error(rotation, float(headings[0]))
+        return hw_ref - attitude_momentum(err, kp, times - t, self.inertia, headings), err
 
     def payload_arm(self, t: float, com: np.ndarray, payload_point: np.ndarray | None) -> np.ndarray:
         """p_theta - c at the knots [m] world: measured now, rotated with the planned heading."""
