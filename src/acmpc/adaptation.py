@@ -35,16 +35,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .exceptions import ConfigError
+from .validation import vector
 from .model import GRAVITY
 
 
 def _vec3(value, name: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape == ():
-        arr = np.full(3, float(arr))
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise ConfigError(name, f"expected a number or a list of 3 finite numbers, got {value!r}")
-    return arr
+    return vector(value, 3, name)
 
 
 @dataclass(frozen=True)

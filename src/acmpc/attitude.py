@@ -28,15 +28,12 @@ import numpy as np
 import pinocchio as pin
 
 from .exceptions import ConfigError
+from .model import rot_z
+from .validation import vector
 
 
-def _vec3(value, name: str, lo: float = 0.0) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape == ():
-        arr = np.full(3, float(arr))
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)) or np.any(arr < lo):
-        raise ConfigError(name, f"expected a number or a list of 3 finite numbers >= {lo:g}, got {value!r}")
-    return arr
+def _vec3(value, name: str) -> np.ndarray:
+    return vector(value, 3, name, lo=0.0)
 
 
 @dataclass(frozen=True)
@@ -70,9 +67,7 @@ class AttitudeGains:
 
 def attitude_error(rotation: np.ndarray, heading: float) -> np.ndarray:
     """e_R = log(R Rz(heading)^T) [rad] (3,), world axes: how far the body is rotated from upright at the heading."""
-    c, s = np.cos(heading), np.sin(heading)
-    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return np.asarray(pin.log3(np.asarray(rotation, float) @ rz.T), float)
+    return np.asarray(pin.log3(np.asarray(rotation, float) @ rot_z(float(heading)).T), float)
 
 
 def attitude_momentum(err: np.ndarray, kp: np.ndarray, dt_knots: np.ndarray, inertia: np.ndarray, headings: np.ndarray) -> np.ndarray:
@@ -84,9 +79,7 @@ def attitude_momentum(err: np.ndarray, kp: np.ndarray, dt_knots: np.ndarray, ine
     I_k = Rz(psi_k) I Rz(psi_k)^T (a robot that has turned 90 deg rolls with
     its roll inertia, not its pitch inertia).
     """
-    c, s = np.cos(headings), np.sin(headings)
-    R = np.zeros((len(headings), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    R = rot_z(np.asarray(headings, float))
     I_k = R @ np.asarray(inertia, float) @ R.transpose(0, 2, 1)
     decay = np.exp(-np.outer(dt_knots, kp))  # (K, 3)
     return np.einsum("kab,kb->ka", I_k, decay * (kp * np.asarray(err, float)))

@@ -19,16 +19,10 @@ from .adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, lyapunov_r
 from .attitude import AttitudeGains, MomentEstimator, attitude_error, attitude_momentum
 from .contacts import ContactSet
 from .exceptions import ConfigError
-from .model import cross
+from .model import cross, rot_z  # rot_z: also imported from here by the sims
 from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
 from .planning import ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk
 from .qp import QPBackend, QPStatus
-
-
-def rot_z(yaw: float) -> np.ndarray:
-    """Rotation about the world z axis by ``yaw`` [rad]."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass

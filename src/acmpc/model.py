@@ -19,11 +19,24 @@ the MPC predicts with forward Euler (`euler_step`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 GRAVITY = np.array([0.0, 0.0, -9.81])  # [m/s^2] world frame
+
+
+def rot_z(yaw):
+    """Rotation about the world z axis by ``yaw`` [rad]: (3, 3), or (..., 3, 3) for an array of yaws."""
+    if np.ndim(yaw) == 0:
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    yaw = np.asarray(yaw, dtype=float)
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.zeros(yaw.shape + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1.0
+    return out
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -33,6 +33,7 @@ import qpsolvers
 
 from .adaptation import AdaptiveGains
 from .exceptions import ConfigError
+from .validation import vector
 from .model import GRAVITY, cross
 from .sparse import SparsePattern
 
@@ -72,14 +73,7 @@ def _enum(cls, value, name: str):
 
 
 def _pos_vec(value, n: int, name: str, allow_zero: bool = True) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape == ():
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-        raise ConfigError(name, f"expected a number or a list of {n} finite numbers, got {value!r}")
-    if np.any(arr < 0) or (not allow_zero and np.any(arr == 0)):
-        raise ConfigError(name, f"must be {'>=' if allow_zero else '>'} 0, got {arr.tolist()}")
-    return arr
+    return vector(value, n, name, lo=0.0, allow_lo=allow_zero)
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,7 @@ except ImportError:  # pragma: no cover - then the backend layer's solver is use
 
 from .contacts import ContactSet
 from .exceptions import ConfigError
+from .model import rot_z
 from .qp import QPBackend, QPSettings, QPStatus, make_backend
 
 
@@ -140,11 +141,6 @@ class WbcOutput:
     solve_ms: float
     limits_relaxed: bool = False  # the joint-limit bounds made the QP infeasible and were dropped this tick
     at_limit: np.ndarray | None = None  # (nv - 6,) bool: joints whose position-limit bound is active (within 1e-6)
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _rot_y(a: float) -> np.ndarray:
@@ -304,7 +300,7 @@ class WholeBodyController:
             if len(groups[foot]) == 1:  # a point foot: position only
                 task(J[:3], a_lin - drift[:3], s.w_swing)
                 continue
-            R_des = _rot_z(tgt.yaw)
+            R_des = rot_z(tgt.yaw)
             e_rot = R_des @ pin.log3(R_des.T @ oMf.rotation) * -1.0
             a_ang = s.kp_swing * e_rot + s.kd_swing * (np.array([0.0, 0.0, tgt.yaw_rate]) - vel[3:])
             task(J, np.concatenate([a_lin, a_ang]) - drift, s.w_swing)
@@ -319,12 +315,12 @@ class WholeBodyController:
         c, sn = np.cos(cmd.heading), np.sin(cmd.heading)
         pitch_moment = float(-sn * cmd.payload_moment[0] + c * cmd.payload_moment[1])
         lean = float(np.clip(s.torso_lean_per_Nm * pitch_moment, 0.0, s.torso_lean_max))
-        R_des = _rot_z(cmd.heading) @ _rot_y(-lean)
+        R_des = rot_z(cmd.heading) @ _rot_y(-lean)
         e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
         task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_torso)
         if s.w_pelvis > 0:  # pelvis: upright, planned heading (without it the pelvis yaws off the feet in turns)
             J, drift, vel, oMf = self._frame(self.base_id, v)
-            R_des = _rot_z(cmd.heading)
+            R_des = rot_z(cmd.heading)
             e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
             task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_pelvis)
         # posture (joints only)
@@ -358,7 +354,7 @@ class WholeBodyController:
         for slot, foot in enumerate(stance_feet):
             R = self.data.oMf[self.sole_ids[foot]].rotation
             if len(groups[foot]) == 1:
-                R = _rot_z(float(np.arctan2(R[1, 0], R[0, 0])))
+                R = rot_z(float(np.arctan2(R[1, 0], R[0, 0])))
             tx, ty, nz = R[:, 0], R[:, 1], R[:, 2]
             pyramid.append(np.vstack([tx - self.mu_bar * nz, -tx - self.mu_bar * nz, ty - self.mu_bar * nz, -ty - self.mu_bar * nz, -nz]))
         n_pts = nf // 3
