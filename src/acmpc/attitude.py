@@ -9,7 +9,8 @@ This module closes the rotational loop the same way the CoM loop is closed,
 on small angles::
 
     e_R   = log(R R_d^T)                      [rad]  world, R_d = Rz(planned heading)
-    hw_ref = hw_turn - I kp e_R               [kg m^2/s] the MPC's angular-momentum reference
+    hw_ref = hw_turn - I_k kp e_R             [kg m^2/s] the MPC's angular-momentum reference,
+                                              I_k = Rz(psi_k) I Rz(psi_k)^T at the knot's planned heading
     tau_hat_dot = gamma (h_w - hw_ref)        [N m / s]  projected onto |tau_hat_i| <= moment_max
 
 The MPC predicts with ``h_w_dot = sum (p_j - c) x f_j + (p_theta - c) x theta_hat

@@ -33,9 +33,9 @@ import qpsolvers
 
 from .adaptation import AdaptiveGains
 from .exceptions import ConfigError
-from .validation import vector
 from .model import GRAVITY, cross
 from .sparse import SparsePattern
+from .validation import vector
 
 ETA_REFERENCES = ("turn", "zero")
 INF = np.inf
