@@ -44,7 +44,7 @@ import pinocchio as pin
 import pybullet as p
 import pybullet_data
 
-from acmpc.controller import rot_z
+from acmpc.model import cross, rot_z
 from acmpc.exceptions import ConfigError
 from acmpc.pybullet_bridge import (
     StateBridge,
@@ -102,7 +102,7 @@ class Contact:
         """Moment of the contact forces about ``point`` [N m], world."""
         if not len(self.forces):
             return np.zeros(3)
-        return np.cross(self.points - np.asarray(point, dtype=float), self.forces).sum(axis=0)
+        return cross(self.points - np.asarray(point, dtype=float), self.forces).sum(axis=0)
 
     @property
     def cop(self) -> np.ndarray | None:
@@ -730,7 +730,7 @@ class HumanoidEnv:
         R_box = quat_to_matrix(q_box)
         # velocity: mean of the attachment frames' velocities
         vel = np.mean(
-            [np.array(s[6]) + np.cross(np.array(s[7]), fp - np.array(s[0])) for s, fp in zip(states, frame_pos)], axis=0
+            [np.array(s[6]) + cross(np.array(s[7]), fp - np.array(s[0])) for s, fp in zip(states, frame_pos)], axis=0
         )
         ang = np.mean([np.array(s[7]) for s in states], axis=0)
         cs = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
@@ -884,7 +884,7 @@ class HumanoidEnv:
             rows = [r for r in contacts if r[0] in group]
             name, pts, fs, fn = self._pack(self.foot_link_names[side], rows)
             sole = np.array(self.data.oMf[self._sole_fid[side]].translation)
-            torque = np.cross(pts - sole, fs).sum(axis=0) if len(fs) else np.zeros(3)
+            torque = cross(pts - sole, fs).sum(axis=0) if len(fs) else np.zeros(3)
             out[side] = FootContact(name, pts, fs, fn, side, self.sole_frames[side], sole, torque)
         return out
 

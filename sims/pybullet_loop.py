@@ -26,9 +26,8 @@ from acmpc.runner import MpcInputs, run_closed_loop
 from acmpc.setup import Setup, build_setup
 from acmpc.config import Scenario
 from acmpc.contacts import ContactSet, ContactSurface
-from acmpc.controller import rot_z
 from acmpc.exceptions import ConfigError
-from acmpc.model import GRAVITY
+from acmpc.model import GRAVITY, cross, rot_z
 from acmpc.robot import QuadrupedParams, centroidal_state
 from acmpc.runlog import RunLog
 from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
@@ -410,7 +409,7 @@ class PybulletPlant:
             ),
             external=_external_estimate(run, sc, self.theta_hat, self.p_theta),
             external_moments=((wbc.model.frames[wbc.base_id].name, self.moment_hat),) if np.any(self.moment_hat) else (),
-            payload_moment=np.cross(self.p_theta - x[0:3], self.theta_hat) + self.moment_hat,
+            payload_moment=cross(self.p_theta - x[0:3], self.theta_hat) + self.moment_hat,
         )
         t_wbc = time.perf_counter()
         res = wbc.compute(q, v, cmd)

@@ -72,8 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         tracemalloc.start()
     from acmpc.centroidal_sim import build_setup
     from acmpc.config import load_scenario
-    from acmpc.controller import rot_z
-    from acmpc.model import GRAVITY, ContactForces, Disturbance, rk4_step
+    from acmpc.model import GRAVITY, ContactForces, Disturbance, rk4_step, rot_z
 
     total_s = 60.0 * args.minutes
     T_step = 0.8

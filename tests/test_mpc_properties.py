@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from acmpc.adaptation import AdaptiveGains
-from acmpc.controller import rot_z
+from acmpc.model import rot_z
 from acmpc.mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, TickInput
 from acmpc.qp import QPSettings, QPStatus, make_backend
 

@@ -19,7 +19,7 @@ import pytest
 pytest.importorskip("pybullet")
 
 from acmpc.config import load_scenario  # noqa: E402
-from acmpc.controller import rot_z  # noqa: E402
+from acmpc.model import rot_z  # noqa: E402
 from acmpc_sims.pybullet_loop import _payload_point, build_pybullet  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .exceptions import ConfigError
-from .validation import vector
 from .model import GRAVITY
+from .validation import vector
 
 
 def _vec3(value, name: str) -> np.ndarray:

@@ -14,8 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .controller import rot_z
-from .model import ContactForces, Disturbance, rk4_step
+from .model import ContactForces, Disturbance, rk4_step, rot_z
 from .runlog import RunLog
 from .runner import MpcInputs, run_closed_loop
 from .setup import Setup, build_setup, payload_offset, robot_contacts, run_meta, true_disturbance

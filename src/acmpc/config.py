@@ -20,8 +20,8 @@ from .adaptation import AdaptiveGains
 from .attitude import AttitudeGains
 from .exceptions import ConfigError
 from .mpc import MpcSettings
-from .qp.types import KKT_SOLVERS
 from .planning import WalkCommand
+from .qp.types import KKT_SOLVERS
 from .wbc import WbcSettings
 
 SIM_KINDS = ("centroidal", "pybullet")

@@ -19,7 +19,7 @@ from .adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, lyapunov_r
 from .attitude import AttitudeGains, MomentEstimator, attitude_error, attitude_momentum
 from .contacts import ContactSet
 from .exceptions import ConfigError
-from .model import cross, rot_z  # rot_z: also imported from here by the sims
+from .model import cross, rot_z
 from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
 from .planning import ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk
 from .qp import QPBackend, QPStatus

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from .controller import TickOutput, rot_z
+from .controller import TickOutput
+from .model import rot_z
 
 SLACK_TOL = 1e-6  # a slack above this counts as used [same units as the constraint]
 
