@@ -185,9 +185,9 @@ def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | Non
     pos[2] += sole_z
     if nxt is not None:
         delta = ctrl.step_adjustments.get(nxt.index, np.zeros(2))
-        prev_end = max((s.t_end for s in plan.footsteps if s.foot == foot and s.t_end <= t + 1e-9), default=t)
-        T = max(nxt.t_start - prev_end, 1e-3)
-        b, bd = _min_jerk((t - prev_end) / T)
+        phase, T = plan.swing_phase(foot, t)  # the plan's swing phase (continuous through a step-timing change)
+        T = max(T, 1e-3)
+        b, bd = _min_jerk(phase)
         shift = rot_z(nxt.yaw)[:, :2] @ delta
         pos += b * shift
         vel += bd / T * shift

@@ -114,7 +114,11 @@ class ControllerConfig:
     (see `acmpc.controller.payload_com_shift`); ``recovery``: replan the walk
     from the measured CoM when a push moves the capture point more than
     ``recovery_threshold_m`` [m] off the plan's, with at least
-    ``recovery_min_steps`` steps (`acmpc.controller.RecoverySettings`)."""
+    ``recovery_min_steps`` steps (`acmpc.controller.RecoverySettings`);
+    ``step_timing``: land the swing in progress earlier (and shorten the next double
+    and single support) when a two-step capture model says the planned timing
+    cannot catch the measured capture point, with the ``step_timing_*`` limits
+    (`acmpc.step_timing.StepTimingSettings`; two-foot walks only)."""
 
     adaptive: bool = True
     stability_constraints: bool = True
@@ -122,11 +126,28 @@ class ControllerConfig:
     recovery: bool = True
     recovery_threshold_m: float = 0.05
     recovery_min_steps: int = 2
+    step_timing: bool = True
+    step_timing_margin_m: float = 0.01  # [m] capture deficit that triggers a change
+    step_timing_min_remaining_s: float = 0.12  # [s] earliest touchdown from now
+    step_timing_min_swing_s: float = 0.3  # [s] shortest whole swing
+    step_timing_min_double_support_s: float = 0.05  # [s]
+    step_timing_min_single_support_s: float = 0.4  # [s] the stance foot's shortest next swing
 
     def __post_init__(self) -> None:
         from .controller import RecoverySettings
 
         RecoverySettings(self.recovery, self.recovery_threshold_m, self.recovery_min_steps)  # validates
+        self.step_timing_settings()  # validates
+
+    def step_timing_settings(self):
+        """The `acmpc.step_timing.StepTimingSettings` these fields describe."""
+        from .step_timing import StepTimingSettings
+
+        return StepTimingSettings(
+            enabled=self.step_timing, margin_m=self.step_timing_margin_m, min_remaining_s=self.step_timing_min_remaining_s,
+            min_swing_s=self.step_timing_min_swing_s, min_double_support_s=self.step_timing_min_double_support_s,
+            min_single_support_s=self.step_timing_min_single_support_s,
+        )
 
 
 @dataclass(frozen=True)

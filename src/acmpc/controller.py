@@ -21,8 +21,9 @@ from .contacts import ContactSet
 from .exceptions import ConfigError
 from .model import cross, rot_z
 from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
-from .planning import ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk
+from .planning import ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk, retime_walk
 from .qp import QPBackend, QPStatus
+from .step_timing import Region, StepTimingSettings, choose_double_support, choose_single_support
 
 
 @dataclass
@@ -132,6 +133,7 @@ class AdaptiveMpcController:
         recovery: RecoverySettings | None = None,
         inertia: np.ndarray | None = None,
         attitude: AttitudeGains | None = None,
+        step_timing: StepTimingSettings | None = None,
     ):
         self.mass = float(mass)
         self.contacts = contacts  # surface i is the plan's foot i
@@ -173,6 +175,8 @@ class AdaptiveMpcController:
         self.recovery = recovery if recovery is not None else RecoverySettings(enabled=False)
         self._recovering_until = -math.inf  # [s] no new recovery before the first recovery step has landed
         self.replans: list[dict] = []  # what each replan did (time, reason, command, first new footstep)
+        self.step_timing = step_timing if step_timing is not None else StepTimingSettings()
+        self.retimes: list[dict] = []  # each step-timing change (time, foot, old / new touchdown, deficits)
 
     # ----------------------------------------------------------- contacts
     def horizon_contacts(self, t: float) -> HorizonContacts:
@@ -324,6 +328,90 @@ class AdaptiveMpcController:
         first = next((f for f in self.plan.footsteps if f.index >= first_new), None)
         self._recovering_until = first.t_start if first is not None else t
 
+    def _sole_box(self, foot: int) -> tuple[np.ndarray, np.ndarray]:
+        """Local (x, y) lower and upper corners [m] of ``foot``'s contact points about its centre."""
+        pts = self.contacts.surfaces[foot].points[:, :2]
+        return pts.min(axis=0), pts.max(axis=0)
+
+    def _reach(self, step: Footstep) -> Region:
+        """Where the MPC may put ``step``'s centre: its plan plus the step bounds (19), mirrored for a right foot."""
+        s = self.settings
+        lo = np.array(s.step_lower, float)
+        hi = np.array(s.step_upper, float)
+        if self._foot_side[step.foot] < 0:
+            lo[1], hi[1] = -s.step_upper[1], -s.step_lower[1]
+        return Region(np.asarray(step.position[:2], float), float(step.yaw), lo, hi)
+
+    def _sole(self, step: Footstep) -> Region:
+        """The contact region of ``step`` where it stands (landed, else planned)."""
+        centre, yaw = self.footholds.place(step)
+        lo, hi = self._sole_box(step.foot)
+        return Region(np.asarray(centre[:2], float), float(yaw), lo, hi)
+
+    def _adapt_step_timing(self, t: float, x: np.ndarray) -> None:
+        """Step-timing adaptation (`acmpc.step_timing`): after a push, land the swing in progress earlier,
+        or in double support lift the next foot earlier; shorter double supports and swings after it."""
+        if not self.step_timing.enabled or self.plan.n_feet != 2:
+            return
+        eps = 1e-9
+        plan = self.plan
+        now = plan.stance(t + eps)
+        omega = math.sqrt(9.81 / self.reference.com_height)
+        xi = x[0:2] + x[3:5] / self.mass / omega
+        lo, hi = self._sole_box(0)
+        swinging = [f for f, st in enumerate(now) if st is None]
+        if len(swinging) == 1:
+            foot = swinging[0]
+            land = plan.next_footstep(foot, t + eps)
+            stance = now[1 - foot]
+            if land is None or land.index in self.footholds.landed:
+                return  # landed early (measured contact): nothing to retime
+            lift = max(f.t_end for f in plan.footsteps_of(foot) if f.t_end <= t + eps)
+            nxt = plan.next_footstep(1 - foot, t + eps)
+            has_next = nxt is not None and math.isfinite(stance.t_end)
+            ds = stance.t_end - land.t_start if has_next else 1.0  # (unused when the walk ends with this step)
+            ss = nxt.t_start - stance.t_end if has_next else 1.0
+            choice = choose_single_support(
+                self.step_timing, t, xi, self.reference.com_height, self._sole(stance), self._reach(land), lo, hi,
+                self._reach(nxt) if has_next else None, lift, land.t_start, ds, ss)
+            if choice is None:
+                return
+            moves = [(land.t_start, choice.event_s)]
+            if has_next:
+                lift2 = choice.event_s + choice.durations_s[0]
+                moves += [(stance.t_end, lift2), (nxt.t_start, lift2 + choice.durations_s[1])]
+            phase, first = "single_support", land
+        elif not swinging:
+            ends = [(st.t_end, f) for f, st in enumerate(now) if math.isfinite(st.t_end)]
+            if not ends:
+                return  # standing: nothing planned to retime
+            lift, foot = min(ends)
+            land = plan.next_footstep(foot, t + eps)
+            if land is None:
+                return
+            stance = now[1 - foot]
+            ds_start = max(st.t_start for st in now)
+            nxt = plan.next_footstep(1 - foot, t + eps)
+            has_next = nxt is not None and math.isfinite(stance.t_end)
+            ds2 = stance.t_end - land.t_start if has_next else 1.0
+            ss2 = nxt.t_start - stance.t_end if has_next else 1.0
+            choice = choose_double_support(
+                self.step_timing, t, xi, self.reference.com_height, self._sole(now[foot]), self._sole(stance),
+                self._reach(land), lo, hi, self._reach(nxt) if has_next else None, ds_start, lift,
+                land.t_start - lift, ds2, ss2)
+            if choice is None:
+                return
+            moves = [(lift, choice.event_s), (land.t_start, choice.event_s + choice.durations_s[0])]
+            phase, first = "double_support", land
+        else:
+            return
+        if all(new > old - 0.02 for old, new in moves):
+            return  # not worth a change
+        self.plan, self.reference = retime_walk(self.plan, self.reference, t, moves)
+        self.retimes.append(dict(t=float(t), phase=phase, foot=int(foot), footstep=int(first.index),
+                                 events_s=[(float(a), float(b)) for a, b in moves],
+                                 deficit_m=(float(choice.deficit_planned_m), float(choice.deficit_m))))
+
     # ----------------------------------------------------------- tick
     def angular_momentum_reference(self, times: np.ndarray) -> np.ndarray | None:
         """hw_ref (len(times), 3) [kg m^2/s] world: (0, 0, I_zz d heading/dt), the momentum of the planned turn.
@@ -386,6 +474,7 @@ class AdaptiveMpcController:
         feedback of `acmpc.attitude` (ignored with zero ``attitude.kp``)."""
         t_tick = time.perf_counter()
         if np.all(np.isfinite(x)):
+            self._adapt_step_timing(t, x)
             self._recover_if_pushed(t, x)
         s = self.settings
         N, dt = s.horizon, s.dt

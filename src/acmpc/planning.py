@@ -298,12 +298,17 @@ class ContactPlan:
 
     footsteps: all footsteps (including the two initial stance footsteps,
     t_start = 0) sorted by t_start then foot; duration [s]: end of the final
-    stand.
+    stand.  ``anchors``: swings retimed while in progress (`retime_swing`),
+    landing footstep index -> (t_r [s], s_r): from t_r on that swing's phase
+    runs linearly from s_r to 1 at its (new) touchdown, so the swing foot's
+    path stays continuous.
     """
 
-    def __init__(self, footsteps: tuple[Footstep, ...], duration: float, n_feet: int | None = None):
+    def __init__(self, footsteps: tuple[Footstep, ...], duration: float, n_feet: int | None = None,
+                 anchors: dict[int, tuple[float, float]] | None = None):
         self.footsteps: tuple[Footstep, ...] = tuple(footsteps)
         self.duration: float = float(duration)
+        self.anchors: dict[int, tuple[float, float]] = dict(anchors or {})
         self.n_feet: int = int(n_feet) if n_feet is not None else 1 + max(f.foot for f in self.footsteps)
         self._per_foot: tuple[list[Footstep], ...] = tuple(
             [f for f in self.footsteps if f.foot == foot] for foot in range(self.n_feet)
@@ -315,6 +320,12 @@ class ContactPlan:
         self._arrays = tuple(
             (np.array(st, float), np.array([f.yaw for f in fs], float), np.array([f.t_end for f in fs], float))
             for st, fs in zip(self._starts, self._per_foot)
+        )
+        # per foot: (t_r (n,), s_r (n,)) of each footstep's landing swing (t_r = inf: not retimed)
+        self._anchor_arrays = tuple(
+            (np.array([self.anchors.get(f.index, (math.inf, 0.0))[0] for f in fs], float),
+             np.array([self.anchors.get(f.index, (math.inf, 0.0))[1] for f in fs], float))
+            for fs in self._per_foot
         )
 
     def _check_foot(self, foot: int) -> int:
@@ -367,6 +378,30 @@ class ContactPlan:
         """Footsteps whose t_start lies in (t0, t1] [s], in index order."""
         return [f for f in self.footsteps if t0 < f.t_start <= t1]
 
+    def _phase(self, prev: Footstep, nxt: Footstep, t: float) -> tuple[float, float]:
+        """(s in [0, 1], span [s]) of the swing from ``prev`` to ``nxt`` at time t: s = (t - lift-off) / span,
+        or after a retime at t_r (``anchors``) s = s_r + (t - t_r) / span with span = (touchdown - t_r) / (1 - s_r)."""
+        anchor = self.anchors.get(nxt.index)
+        if anchor is None or t < anchor[0]:
+            if anchor is None:
+                span = nxt.t_start - prev.t_end
+            else:  # before the retime: the swing's old duration
+                span = (anchor[0] - prev.t_end) / anchor[1] if anchor[1] > 0 else nxt.t_start - prev.t_end
+            return min(max((t - prev.t_end) / span, 0.0), 1.0), span
+        t_r, s_r = anchor
+        span = (nxt.t_start - t_r) / (1.0 - s_r)
+        return min(max(s_r + (t - t_r) / span, 0.0), 1.0), span
+
+    def swing_phase(self, foot: int, t: float) -> tuple[float, float] | None:
+        """(phase s in [0, 1], span [s], so ds/dt = 1 / span) of ``foot``'s swing at time t; None in contact."""
+        foot = self._check_foot(foot)
+        fs = self._per_foot[foot]
+        i = self._last_started(foot, t)
+        prev = fs[i]
+        if t < prev.t_end or t < 0.0 or i + 1 >= len(fs):
+            return None
+        return self._phase(prev, fs[i + 1], t)
+
     def swing_trajectory(
         self, foot: int, t: float, height: float = 0.05
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
@@ -385,8 +420,7 @@ class ContactPlan:
         if t < prev.t_end or t < 0.0 or i + 1 >= len(fs):
             return None
         nxt = fs[i + 1]
-        span = nxt.t_start - prev.t_end  # [s] swing duration
-        s = min(max((t - prev.t_end) / span, 0.0), 1.0)
+        s, span = self._phase(prev, nxt, t)  # span [s]: the swing's duration (1 / phase rate)
         m, dm, ddm = _min_jerk(s)
         b, db, ddb = _bump(s)
         dxy = nxt.position[:2] - prev.position[:2]
@@ -413,7 +447,7 @@ class ContactPlan:
             if t < prev.t_end or i + 1 >= len(fs):
                 return float(prev.yaw)
             nxt = fs[i + 1]
-            s = min(max((t - prev.t_end) / (nxt.t_start - prev.t_end), 0.0), 1.0)
+            s = self._phase(prev, nxt, t)[0]
             return float(prev.yaw + s**3 * (10.0 - 15.0 * s + 6.0 * s * s) * (nxt.yaw - prev.yaw))
         tt = np.asarray(t, dtype=float).reshape(-1)
         starts, yaws, ends = self._arrays[foot]
@@ -424,6 +458,14 @@ class ContactPlan:
             j = i[swing]
             span = starts[j + 1] - ends[j]
             s = np.clip((tt[swing] - ends[j]) / span, 0.0, 1.0)
+            if self.anchors:  # retimed swings (`_phase`)
+                t_r, s_r = self._anchor_arrays[foot][0][j + 1], self._anchor_arrays[foot][1][j + 1]
+                tsw = tt[swing]
+                before = np.isfinite(t_r) & (tsw < t_r) & (s_r > 0)
+                after = np.isfinite(t_r) & (tsw >= t_r)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    s = np.where(before, np.clip((tsw - ends[j]) * s_r / (t_r - ends[j]), 0.0, 1.0), s)
+                    s = np.where(after, np.clip(s_r + (tsw - t_r) * (1.0 - s_r) / (starts[j + 1] - t_r), 0.0, 1.0), s)
             m = s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
             out[swing] = yaws[j] + m * (yaws[j + 1] - yaws[j])
         return out.reshape(np.shape(t))
@@ -745,7 +787,7 @@ def replan_walk(
     else:
         t_last_touch = t_land if t_land is not None else tq
     duration = t_last_touch + Fraction(cmd.final_stand_s)
-    new_plan = ContactPlan(footsteps, float(duration))
+    new_plan = ContactPlan(footsteps, float(duration), anchors={k: a for k, a in plan.anchors.items() if k < n_old})
 
     # ZMP knots from t
     def centre(fs_entry) -> np.ndarray:
@@ -779,8 +821,17 @@ def replan_walk(
     knots.append((t_last_touch + ds, mid))
     new_t = np.array([float(k[0]) for k in knots])
     new_xy = np.array([k[1] for k in knots], dtype=float)
+    return new_plan, _continue_reference(reference, t, new_t, new_xy, float(duration), float(feet.com_height), new_plan,
+                                         com_state, preview_s)
 
-    # CoM reference: old samples before t0, preview control from t0 on (the same grid)
+
+def _continue_reference(
+    reference: ComReference, t: float, new_t: np.ndarray, new_xy: np.ndarray, duration: float, com_height: float,
+    plan: ContactPlan, com_state: tuple[np.ndarray, np.ndarray] | None, preview_s: float,
+) -> ComReference:
+    """The CoM reference of a changed walk: ``reference``'s samples before t [s], then preview control (same
+    grid) from its state at t (or ``com_state`` = (position, velocity) [m, m/s] world) on the ZMP knots
+    (new_t [s], new_xy (., 2) [m]) that replace the old ones from new_t[0] on; samples to duration + preview_s."""
     dt = reference.dt
     k0 = int(math.ceil((t - reference.times[0]) / dt - 1e-9))
     t0 = reference.times[0] + k0 * dt
@@ -789,24 +840,74 @@ def replan_walk(
         x0 = np.stack([c[:2], v[:2], a[:2]])
     else:
         x0 = np.stack([np.asarray(com_state[0], float)[:2], np.asarray(com_state[1], float)[:2], np.zeros(2)])
-    t_last = float(duration) + preview_s
+    t_last = duration + preview_s
     n_samples = max(int(math.ceil((t_last - t0) / dt - 1e-9)) + 1, 2)
     n_prev = int(math.ceil(preview_s / dt - 1e-9))
     t_ref = t0 + np.arange(n_samples + n_prev) * dt
     ref = np.stack([np.interp(t_ref, new_t, new_xy[:, i]) for i in (0, 1)], axis=-1)
     origin = x0[0].copy()
     x0[0] -= origin
-    states = _preview_control(ref - origin, x0, n_samples, dt, float(feet.com_height), preview_s, Q_ZMP, R_JERK)
+    states = _preview_control(ref - origin, x0, n_samples, dt, com_height, preview_s, Q_ZMP, R_JERK)
     states[:, 0, :] += origin
     keep = min(k0, len(reference.times))
     times = np.concatenate([reference.times[:keep], t0 + np.arange(n_samples) * dt])
-    pos = np.concatenate([reference.position[:keep], np.column_stack([states[:, 0, :], np.full(n_samples, feet.com_height)])])
+    pos = np.concatenate([reference.position[:keep], np.column_stack([states[:, 0, :], np.full(n_samples, com_height)])])
     vel = np.concatenate([reference.velocity[:keep], np.column_stack([states[:, 1, :], np.zeros(n_samples)])])
     acc = np.concatenate([reference.acceleration[:keep], np.column_stack([states[:, 2, :], np.zeros(n_samples)])])
     before = reference.zmp_knot_times < new_t[0] - 1e-12
     zmp_t = np.concatenate([reference.zmp_knot_times[before], new_t])
     zmp_xy = np.concatenate([reference.zmp_knots[before], new_xy])
-    return new_plan, ComReference(times, pos, vel, acc, zmp_t, zmp_xy, feet.com_height, new_plan)
+    return ComReference(times, pos, vel, acc, zmp_t, zmp_xy, com_height, plan)
+
+
+def retime_walk(
+    plan: ContactPlan,
+    reference: ComReference,
+    t: float,
+    moves: list[tuple[float, float]],
+    preview_s: float = PREVIEW_S,
+) -> tuple[ContactPlan, ComReference]:
+    """Step-timing adaptation at time t [s]: the plan's contact events (lift-offs, touchdowns) at the times
+    ``moves[i][0]`` [s] move to ``moves[i][1]`` [s] (both increasing, all later than t); every later event moves
+    with the last one, so the rest of the walk keeps its timing.  Footstep positions and yaws do not change.
+
+    A swing in progress whose touchdown moves keeps a continuous path (`ContactPlan.anchors`).  The ZMP knots
+    after t move with the events (the piecewise-linear time warp through (t, t) and ``moves``), and the CoM
+    reference is re-run by preview control from the old reference's state at t (`replan_walk`'s scheme), so
+    the reference stays continuous."""
+    eps = 1e-9
+    if not moves:
+        raise ConfigError("moves", "expected at least one (old, new) event time")
+    old_t = np.array([t] + [float(m[0]) for m in moves])
+    new_ev = np.array([t] + [float(m[1]) for m in moves])
+    if not (np.all(np.isfinite(old_t)) and np.all(np.isfinite(new_ev)) and np.all(np.diff(old_t) > 0) and np.all(np.diff(new_ev) > 0)):
+        raise ConfigError("moves", f"event times must be finite, later than t = {t!r} s and increasing, got {moves!r}")
+    shift = new_ev[-1] - old_t[-1]
+
+    def warp(tau: float) -> float:
+        if not math.isfinite(tau) or tau <= t + eps:
+            return tau
+        if tau >= old_t[-1]:
+            return tau + shift
+        return float(np.interp(tau, old_t, new_ev))
+
+    anchors = dict(plan.anchors)
+    for foot in range(plan.n_feet):
+        if plan.contact(foot, t + eps) is None:  # a swing in progress
+            land = plan.next_footstep(foot, t + eps)
+            if land is not None and warp(land.t_start) != land.t_start:
+                anchors[land.index] = (float(t), float(plan.swing_phase(foot, t)[0]))
+    footsteps = tuple(
+        f if f.t_start <= t + eps and not (math.isfinite(f.t_end) and f.t_end > t + eps) else
+        Footstep(foot=f.foot, position=f.position, yaw=f.yaw, t_start=warp(f.t_start), t_end=warp(f.t_end), index=f.index)
+        for f in plan.footsteps
+    )
+    new_plan = ContactPlan(footsteps, warp(plan.duration), plan.n_feet, anchors)
+    later = reference.zmp_knot_times > t + eps
+    new_t = np.concatenate([[t], [warp(float(k)) for k in reference.zmp_knot_times[later]]])
+    new_xy = np.concatenate([reference.zmp(t)[None, :], reference.zmp_knots[later]])
+    return new_plan, _continue_reference(reference, t, new_t, new_xy, new_plan.duration, reference.com_height, new_plan,
+                                         None, preview_s)
 
 
 def _timing_plan(cmd: WalkCommand) -> ContactPlan:

@@ -124,6 +124,8 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
         summary["wall_s_per_sim_s"] = wall_split(wall, plant.elapsed(), mpc_s, plant.wall_parts())
         if ctrl.replans:
             summary["replans"] = ctrl.replans  # every replan: time, reason, command, the next footsteps
+        if ctrl.step_timing.enabled:
+            summary["step_retimes"] = ctrl.retimes  # every step-timing change: time, foot, touchdown old -> new, deficits
         try:
             plant.finish(summary, wall, out_dir)
             if out_dir is not None:

@@ -96,6 +96,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         feet=feet,
         command=sc.walk,
         recovery=RecoverySettings(sc.controller.recovery, sc.controller.recovery_threshold_m, sc.controller.recovery_min_steps),
+        step_timing=sc.controller.step_timing_settings(),
     )
     duration = sc.duration_s if sc.duration_s > 0 else plan.duration
     c0, _, _ = reference.sample(0.0)

@@ -1,0 +1,256 @@
+"""Step-timing adaptation for two-foot walks: when to land the swing in progress after a push.
+
+The MPC moves footsteps within bounds (19) but not in time.  A push that drives the
+capture point (divergent component of motion, DCM) xi = c + c_dot / omega past the
+stance foot's outer edge cannot be caught by the swing foot, which lands on the other
+side: only the stance foot's own next step can, and the fixed timing lifts it a whole
+swing and double support later.  This module scores the plan's timing with a
+two-step LIPM capture model and picks, from a grid, an earlier touchdown, a shorter
+double support and a shorter next swing when they leave the DCM closer to the
+feet's reach (`acmpc.planning.retime_swing` applies the choice).
+
+Model (world xy, omega = sqrt(g / com_height)); a *region* is a rectangle in a
+footstep's frame (centre, yaw, local lower / upper corners):
+
+1. single support on the stance sole B0 with the CoP at the point of B0 nearest the
+   DCM: xi1 = p0 + (xi - p0) e^(omega T1) at the touchdown, T1 from now;
+2. the swing foot lands, centre within its reach R1 (planned footstep + the MPC's
+   step bounds); the step alone captures if xi1 lies in the convex hull of B0 and
+   R1 + sole (deficit d1 = distance to that hull);
+3. else double support and the next single support (T2 = ds + ss) on the landed
+   sole, its centre the point of R1 nearest xi1 and the CoP the point of that sole
+   nearest xi1: xi2 = p1 + (xi1 - p1) e^(omega T2); the stance foot's next step
+   captures if xi2 lies in the hull of that sole and its own reach + sole (d2).
+
+deficit = min(d1, d2) [m], 0 when the plan catches the DCM.  The timing is changed
+only when the planned timing's deficit exceeds ``margin_m`` and a candidate lowers
+it by at least ``margin_m`` (the smallest deficit; ties to the later, longer
+timing), so an undisturbed walk keeps its plan exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .exceptions import ConfigError
+
+GRAVITY_ACC = 9.81  # [m/s^2]
+
+
+@dataclass(frozen=True)
+class StepTimingSettings:
+    """``enabled``: adapt the timing of two-foot walks; ``margin_m`` [m]: deficit that triggers (and the
+    least improvement that justifies) a change; ``min_remaining_s`` [s]: the earliest touchdown from now;
+    ``min_swing_s`` [s]: the shortest whole swing (lift-off to touchdown); ``min_double_support_s`` [s]:
+    the shortest double support after the touchdown; ``min_single_support_s`` [s]: the stance foot's
+    shortest next swing; ``candidates``: touchdown times tried between the earliest and the planned one."""
+
+    enabled: bool = False
+    margin_m: float = 0.01
+    min_remaining_s: float = 0.12
+    min_swing_s: float = 0.3
+    min_double_support_s: float = 0.05
+    min_single_support_s: float = 0.4
+    candidates: int = 8
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ConfigError("step_timing", f"must be true or false, got {self.enabled!r}")
+        for name in ("margin_m", "min_remaining_s", "min_swing_s", "min_double_support_s", "min_single_support_s"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"step_timing_{name}", f"must be a number > 0, got {v!r}")
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 2:
+            raise ConfigError("step_timing_candidates", f"must be an integer >= 2, got {self.candidates!r}")
+
+
+@dataclass(frozen=True)
+class Region:
+    """A rectangle in a footstep's frame: world centre (2,) [m], yaw [rad], local corners lo, hi (2,) [m]."""
+
+    centre: np.ndarray
+    yaw: float
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def _axes(self) -> np.ndarray:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return np.array([[c, -s], [s, c]])
+
+    def clamp(self, p: np.ndarray) -> np.ndarray:
+        """The point of the region nearest p (2,) [m] world."""
+        R = self._axes()
+        local = np.clip(R.T @ (np.asarray(p, float) - self.centre), self.lo, self.hi)
+        return self.centre + R @ local
+
+    def corners(self) -> np.ndarray:
+        """(4, 2) [m] world corners."""
+        lo, hi = self.lo, self.hi
+        local = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+        return self.centre + local @ self._axes().T
+
+    def moved(self, centre: np.ndarray) -> "Region":
+        return Region(np.asarray(centre, float), self.yaw, self.lo, self.hi)
+
+    def grown(self, lo: np.ndarray, hi: np.ndarray) -> "Region":
+        """Minkowski sum with the local box [lo, hi] (a reach plus a sole)."""
+        return Region(self.centre, self.yaw, self.lo + np.asarray(lo, float), self.hi + np.asarray(hi, float))
+
+
+def _hull(points: np.ndarray) -> np.ndarray:
+    """Convex hull (counter-clockwise, (k, 2)) of 2-D points (Andrew's monotone chain)."""
+    pts = sorted(map(tuple, np.asarray(points, float)))
+
+    def half(seq):
+        out: list = []
+        for p in seq:
+            while len(out) >= 2 and (out[-1][0] - out[-2][0]) * (p[1] - out[-2][1]) - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0]) <= 0:
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = half(pts), half(reversed(pts))
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def hull_distance(p: np.ndarray, points: np.ndarray) -> float:
+    """Distance [m] from p (2,) to the convex hull of ``points`` (k, 2); 0 inside."""
+    q = hull_nearest(p, points)
+    return float(np.hypot(*(np.asarray(p, float) - q)))
+
+
+def capture_deficit(
+    xi: np.ndarray, omega: float, stance: Region, landing_reach: Region, sole_lo: np.ndarray, sole_hi: np.ndarray,
+    next_reach: Region | None, t1: float, t2: float,
+) -> float:
+    """The two-step model's deficit [m] (module docstring): stance sole ``stance``, the swing foot's centre
+    reach ``landing_reach``, the sole's local box (sole_lo, sole_hi) about its centre, the stance foot's next
+    centre reach ``next_reach`` (None: the walk ends with this step), touchdown in t1 [s], then t2 [s] of double
+    and single support."""
+    p0 = stance.clamp(xi)
+    xi1 = p0 + (xi - p0) * math.exp(omega * t1)
+    reach1 = landing_reach.grown(sole_lo, sole_hi)
+    d1 = hull_distance(xi1, np.vstack([stance.corners(), reach1.corners()]))
+    if d1 == 0.0 or next_reach is None:
+        return d1
+    landed = Region(landing_reach.clamp(xi1), landing_reach.yaw, np.asarray(sole_lo, float), np.asarray(sole_hi, float))
+    p1 = landed.clamp(xi1)
+    xi2 = p1 + (xi1 - p1) * math.exp(omega * t2)
+    d2 = hull_distance(xi2, np.vstack([landed.corners(), next_reach.grown(sole_lo, sole_hi).corners()]))
+    return min(d1, d2)
+
+
+def hull_nearest(p: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The point of the convex hull of ``points`` (k, 2) nearest p (2,) [m] (p itself inside)."""
+    hull = _hull(points)
+    p = np.asarray(p, float)
+    n = len(hull)
+    inside = True
+    best, arg = math.inf, p
+    for i in range(n):
+        a, b = hull[i], hull[(i + 1) % n]
+        e = b - a
+        if e[0] * (p[1] - a[1]) - e[1] * (p[0] - a[0]) < 0:
+            inside = False
+        ee = float(e @ e)
+        u = 0.0 if ee == 0 else min(max(float((p - a) @ e) / ee, 0.0), 1.0)
+        q = a + u * e
+        d = float(np.hypot(*(p - q)))
+        if d < best:
+            best, arg = d, q
+    return p.copy() if inside else arg
+
+
+@dataclass(frozen=True)
+class TimingChoice:
+    """A retime: the next event (touchdown in single support, lift-off in double support) [s], absolute;
+    the durations after it [s] (single support: double support, next swing; double support: the swing);
+    deficits [m] of the planned and the chosen timing."""
+
+    event_s: float
+    durations_s: tuple[float, ...]
+    deficit_planned_m: float
+    deficit_m: float
+
+
+def _best(candidates, deficit, d_plan: float, margin: float) -> tuple[float, tuple] | None:
+    """The candidate (first = latest, longest) with the smallest deficit, if it beats the plan by ``margin``."""
+    best = None
+    for cand in candidates:
+        d = deficit(*cand)
+        if best is None or d < best[0] - 1e-4:
+            best = (d, cand)
+    if best is None or best[0] > d_plan - margin:
+        return None
+    return best
+
+
+def choose_single_support(
+    settings: StepTimingSettings, t: float, xi: np.ndarray, com_height: float, stance: Region, landing_reach: Region,
+    sole_lo: np.ndarray, sole_hi: np.ndarray, next_reach: Region | None,
+    lift_off_s: float, touchdown_s: float, double_support_s: float, single_support_s: float,
+) -> TimingChoice | None:
+    """In single support at time t [s]: the timing to switch to (None: keep the plan).
+
+    xi (2,) [m]: the measured DCM (world); lift_off_s / touchdown_s [s]: the swing in progress's planned
+    times; double_support_s / single_support_s [s]: the planned double support after it and the stance
+    foot's next swing (ignored without ``next_reach``)."""
+    omega = math.sqrt(GRAVITY_ACC / com_height)
+    xi = np.asarray(xi, float)
+    t1_plan = touchdown_s - t
+
+    def deficit(t1: float, ds: float, ss: float) -> float:
+        return capture_deficit(xi, omega, stance, landing_reach, sole_lo, sole_hi, next_reach, t1, ds + ss)
+
+    d_plan = deficit(t1_plan, double_support_s, single_support_s)
+    if d_plan <= settings.margin_m:
+        return None
+    t1_min = max(settings.min_remaining_s, lift_off_s + settings.min_swing_s - t)
+    t1s = np.linspace(t1_plan, t1_min, settings.candidates) if t1_min < t1_plan - 1e-3 else np.array([t1_plan])
+    dss = (double_support_s, min(settings.min_double_support_s, double_support_s)) if next_reach is not None else (double_support_s,)
+    sss = (single_support_s, min(settings.min_single_support_s, single_support_s)) if next_reach is not None else (single_support_s,)
+    best = _best([(float(t1), ds, ss) for t1 in t1s for ds in dss for ss in sss], deficit, d_plan, settings.margin_m)
+    if best is None:
+        return None
+    d, (t1, ds, ss) = best
+    return TimingChoice(t + t1, (ds, ss), d_plan, d)
+
+
+def choose_double_support(
+    settings: StepTimingSettings, t: float, xi: np.ndarray, com_height: float, lifting: Region, stance: Region,
+    landing_reach: Region, sole_lo: np.ndarray, sole_hi: np.ndarray, next_reach: Region | None,
+    double_support_start_s: float, lift_off_s: float, single_support_s: float, next_double_support_s: float,
+    next_single_support_s: float,
+) -> TimingChoice | None:
+    """In double support at time t [s]: when the next foot should lift and how long it should swing (None:
+    keep the plan).
+
+    ``lifting``: the sole that lifts next (at lift_off_s [s], planned swing single_support_s [s], landing
+    within ``landing_reach``); ``stance``: the sole that stays; until the lift-off the CoP is the point of the
+    two soles' hull nearest the DCM; then the single-support model (`capture_deficit`) with the stance foot's
+    next step (``next_reach``, after next_double_support_s + next_single_support_s [s])."""
+    omega = math.sqrt(GRAVITY_ACC / com_height)
+    xi = np.asarray(xi, float)
+    both = np.vstack([lifting.corners(), stance.corners()])
+    p = hull_nearest(xi, both)
+
+    def deficit(t_lift: float, ss: float) -> float:
+        xi_l = p + (xi - p) * math.exp(omega * t_lift)
+        return capture_deficit(xi_l, omega, stance, landing_reach, sole_lo, sole_hi, next_reach, ss,
+                               next_double_support_s + next_single_support_s)
+
+    tl_plan = lift_off_s - t
+    d_plan = deficit(tl_plan, single_support_s)
+    if d_plan <= settings.margin_m:
+        return None
+    tl_min = max(0.0, double_support_start_s + settings.min_double_support_s - t)
+    tls = np.linspace(tl_plan, tl_min, settings.candidates) if tl_min < tl_plan - 1e-3 else np.array([tl_plan])
+    sss = (single_support_s, min(max(settings.min_single_support_s, settings.min_swing_s), single_support_s))
+    best = _best([(float(tl), ss) for tl in tls for ss in sss], deficit, d_plan, settings.margin_m)
+    if best is None:
+        return None
+    d, (tl, ss) = best
+    return TimingChoice(t + max(tl, 1e-3), (ss,), d_plan, d)

@@ -1,0 +1,181 @@
+"""Step-timing adaptation: the capture model's geometry, the timing choice, the plan retime and the controller hook."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acmpc.centroidal_sim import build_setup
+from acmpc.config import load_scenario
+from acmpc.exceptions import ConfigError
+from acmpc.planning import FeetGeometry, WalkCommand, plan_walk, retime_walk
+from acmpc.step_timing import (
+    Region,
+    StepTimingSettings,
+    capture_deficit,
+    choose_double_support,
+    choose_single_support,
+    hull_distance,
+    hull_nearest,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SOLE_LO, SOLE_HI = np.array([-0.1, -0.05]), np.array([0.1, 0.05])
+OMEGA = math.sqrt(9.81 / 0.87)
+ON = StepTimingSettings(enabled=True)
+
+
+def _sole(x: float, y: float) -> Region:
+    return Region(np.array([x, y]), 0.0, SOLE_LO, SOLE_HI)
+
+
+def _reach_left(x: float, y: float) -> Region:
+    return Region(np.array([x, y]), 0.0, np.array([-0.1, -0.05]), np.array([0.1, 0.1]))
+
+
+def _reach_right(x: float, y: float) -> Region:
+    return Region(np.array([x, y]), 0.0, np.array([-0.1, -0.1]), np.array([0.1, 0.05]))
+
+
+def test_hull_distance_and_nearest_point() -> None:
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [0.5, 0.5]])
+    assert hull_distance(np.array([0.3, 0.7]), square) == 0.0
+    assert hull_distance(np.array([2.0, 0.5]), square) == pytest.approx(1.0)
+    assert hull_distance(np.array([2.0, 2.0]), square) == pytest.approx(math.sqrt(2.0))
+    np.testing.assert_allclose(hull_nearest(np.array([0.5, -3.0]), square), [0.5, 0.0])
+
+
+def test_region_clamp_and_corners_follow_the_yaw() -> None:
+    r = Region(np.array([1.0, 2.0]), 0.5 * math.pi, np.array([-0.1, -0.05]), np.array([0.1, 0.05]))
+    # the local x axis points along world +y
+    np.testing.assert_allclose(r.clamp(np.array([1.0, 5.0])), [1.0, 2.1], atol=1e-12)
+    np.testing.assert_allclose(r.clamp(np.array([3.0, 2.0])), [1.05, 2.0], atol=1e-12)  # local y = world -x
+    assert r.corners().shape == (4, 2)
+
+
+def test_deficit_zero_for_an_undisturbed_step_and_growing_with_a_push_towards_the_stance_foot() -> None:
+    # single support on the left foot (y = +0.1), the right foot lands 0.2 m ahead at y = -0.1
+    stance, land, nxt = _sole(0.0, 0.1), _reach_right(0.2, -0.1), _reach_left(0.4, 0.1)
+    calm = capture_deficit(np.array([0.05, 0.04]), OMEGA, stance, land, SOLE_LO, SOLE_HI, nxt, 0.3, 0.8)
+    assert calm == 0.0
+    pushed = np.array([0.05, 0.17])  # the DCM past the left sole's outer edge (y = 0.15)
+    d_late = capture_deficit(pushed, OMEGA, stance, land, SOLE_LO, SOLE_HI, nxt, 0.4, 0.8)
+    d_early = capture_deficit(pushed, OMEGA, stance, land, SOLE_LO, SOLE_HI, nxt, 0.15, 0.45)
+    assert d_late > 0.05
+    assert 0.0 <= d_early < d_late
+
+
+def test_choose_single_support_keeps_the_plan_unless_it_cannot_catch_the_dcm() -> None:
+    stance, land, nxt = _sole(0.0, 0.1), _reach_right(0.2, -0.1), _reach_left(0.4, 0.1)
+    args = (SOLE_LO, SOLE_HI, nxt, 1.0, 1.6, 0.2, 0.6)  # lift-off 1.0 s, touchdown 1.6 s, ds 0.2, next swing 0.6
+    assert choose_single_support(ON, 1.2, np.array([0.05, 0.04]), 0.87, stance, land, *args) is None
+    choice = choose_single_support(ON, 1.2, np.array([0.05, 0.17]), 0.87, stance, land, *args)
+    assert choice is not None
+    assert 1.2 + ON.min_remaining_s - 1e-9 <= choice.event_s < 1.6
+    assert choice.deficit_m <= choice.deficit_planned_m - ON.margin_m
+    ds, ss = choice.durations_s
+    assert ON.min_double_support_s <= ds <= 0.2 and ON.min_single_support_s <= ss <= 0.6
+
+
+def test_choose_double_support_lifts_earlier_when_the_dcm_runs_towards_the_swing_side() -> None:
+    # both feet down (left lifts next at 2.0 s); the DCM already beyond the right foot, towards the left's landing
+    lifting, stance = _sole(0.0, 0.1), _sole(0.0, -0.1)
+    land, nxt = _reach_left(0.2, 0.1), _reach_right(0.4, -0.1)
+    # undisturbed: before the lift-off the DCM has moved onto the stance foot's inner side
+    calm = choose_double_support(ON, 1.9, np.array([0.05, -0.04]), 0.87, lifting, stance, land, SOLE_LO, SOLE_HI, nxt,
+                                 1.8, 2.0, 0.6, 0.2, 0.6)
+    assert calm is None
+    choice = choose_double_support(ON, 1.9, np.array([0.05, 0.2]), 0.87, lifting, stance, land, SOLE_LO, SOLE_HI, nxt,
+                                   1.8, 2.0, 0.6, 0.2, 0.6)
+    assert choice is not None and choice.event_s < 2.0 and choice.deficit_m < choice.deficit_planned_m
+
+
+def test_settings_name_the_bad_field() -> None:
+    with pytest.raises(ConfigError, match="step_timing_min_swing_s"):
+        StepTimingSettings(min_swing_s=-1.0)
+    with pytest.raises(ConfigError, match="step_timing_candidates"):
+        StepTimingSettings(candidates=1)
+    with pytest.raises(ConfigError, match="step_timing_margin_m"):
+        load_scenario(ROOT / "configs" / "walk.toml", ["controller.step_timing_margin_m=0"])
+
+
+def _walk():
+    feet = FeetGeometry(foot_spacing=0.2, sole_half_extents=(0.1, 0.05), com_height=0.87)
+    return plan_walk(WalkCommand(forward_speed=0.2, yaw_rate=0.1, n_steps=6), feet)
+
+
+def test_retime_moves_the_events_and_keeps_the_swing_and_the_reference_continuous() -> None:
+    plan, ref = _walk()
+    lift = sorted(f.t_end for f in plan.footsteps if math.isfinite(f.t_end))[0]
+    t = lift + 0.25
+    foot = next(f for f in range(2) if plan.contact(f, t) is None)
+    land = plan.next_footstep(foot, t)
+    stance = plan.contact(1 - foot, t)
+    nxt = plan.next_footstep(1 - foot, t)
+    new_td = land.t_start - 0.2
+    moves = [(land.t_start, new_td), (stance.t_end, new_td + 0.05), (nxt.t_start, new_td + 0.05 + 0.4)]
+    new_plan, new_ref = retime_walk(plan, ref, t, moves)
+    shift = moves[-1][1] - moves[-1][0]
+    by_index = {f.index: f for f in new_plan.footsteps}
+    assert by_index[land.index].t_start == pytest.approx(new_td)
+    assert by_index[stance.index].t_end == pytest.approx(new_td + 0.05)
+    for f in plan.footsteps:  # positions kept; later events shifted by the last move
+        g = by_index[f.index]
+        np.testing.assert_array_equal(g.position, f.position)
+        assert g.yaw == f.yaw
+        if f.t_start > nxt.t_start + 1e-9:
+            assert g.t_start == pytest.approx(f.t_start + shift)
+        if f.t_start <= t:
+            assert g.t_start == f.t_start
+    assert new_plan.duration == pytest.approx(plan.duration + shift)
+    # the swing foot's path is continuous at t and lands at the new touchdown
+    before = plan.swing_trajectory(foot, t)
+    after = new_plan.swing_trajectory(foot, t)
+    np.testing.assert_allclose(after[0], before[0], atol=1e-12)
+    assert new_plan.swing_trajectory(foot, new_td - 1e-6)[0][2] == pytest.approx(0.0, abs=1e-6)
+    assert new_plan.contact(foot, new_td + 1e-6) is by_index[land.index]
+    assert new_plan.swing_phase(foot, t)[0] == pytest.approx(plan.swing_phase(foot, t)[0])
+    # the yaw's vector and scalar paths agree on the retimed swing
+    ts = np.linspace(t - 0.1, new_td, 7)
+    np.testing.assert_allclose(new_plan.foot_yaw(foot, ts), [new_plan.foot_yaw(foot, float(x)) for x in ts], atol=1e-12)
+    # the CoM reference is unchanged before t and continuous after it
+    c0, v0, _ = ref.sample(t)
+    c1, v1, _ = new_ref.sample(t)
+    np.testing.assert_allclose(c1, c0, atol=1e-9)
+    np.testing.assert_allclose(v1, v0, atol=1e-9)
+    assert np.all(np.diff(new_ref.zmp_knot_times) >= 0)
+
+
+def test_retime_rejects_bad_moves() -> None:
+    plan, ref = _walk()
+    with pytest.raises(ConfigError, match="moves"):
+        retime_walk(plan, ref, 2.0, [(2.5, 1.5)])
+    with pytest.raises(ConfigError, match="moves"):
+        retime_walk(plan, ref, 2.0, [])
+
+
+def test_controller_retimes_a_pushed_swing_and_leaves_an_undisturbed_one() -> None:
+    sc = load_scenario(ROOT / "configs" / "walk.toml", ["controller.step_timing=true", "output.progress=false"])
+    ctrl = build_setup(sc).controller
+    plan = ctrl.plan
+    lift = sorted(f.t_end for f in plan.footsteps if math.isfinite(f.t_end))[0]
+    t = lift + 0.2
+    c, v, _ = ctrl.reference.sample(t)
+    x = np.concatenate([c, ctrl.mass * v, np.zeros(3)])
+    ctrl._adapt_step_timing(t, x)
+    assert ctrl.retimes == [] and ctrl.plan is plan
+    foot = next(f for f in range(2) if plan.contact(f, t) is None)
+    stance = plan.contact(1 - foot, t)
+    side = ctrl._foot_side[stance.foot]
+    # 0.4 m/s sideways towards the stance foot's outside: the DCM leaves the stance sole
+    pushed = x.copy()
+    pushed[4] += side * 0.4 * ctrl.mass
+    ctrl._adapt_step_timing(t, pushed)
+    assert len(ctrl.retimes) == 1
+    r = ctrl.retimes[0]
+    assert r["phase"] == "single_support" and r["foot"] == foot
+    assert r["events_s"][0][1] < r["events_s"][0][0]
+    assert ctrl.plan.next_footstep(foot, t).t_start == pytest.approx(r["events_s"][0][1])
