@@ -94,6 +94,29 @@ def test_push_in_single_support_with_front_load_setup(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_sideways_push_is_caught_by_step_timing() -> None:
+    """Push-sweep seed 1 trial 6: 150 N for 0.2 s to the right at 2.0 s, the left foot 39 % into its
+    swing (the push drives the capture point towards the stance foot).  With fixed step timing and
+    10 cm outward footstep bounds the robot falls; with step-timing adaptation (the swing lands
+    earlier, the next lift-off and swing come sooner) and 20 cm outwards it walks on."""
+    from acmpc.campaign import CampaignSpec, trial_overrides, trial_specs
+
+    spec = next(
+        s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=7, sim="pybullet", seed=1,
+                                            kinds=("push_lateral",), push_levels=(150.0,), controllers=("adaptive",),
+                                            overrides=("walk.n_steps=6",), body_mass_kg=90.27))
+        if s["trial"] == 6
+    )
+    sc = load_scenario(spec["config"], trial_overrides(spec))
+    assert abs(np.linalg.norm(sc.push.force) - 150.0) < 0.1 and sc.controller.step_timing
+    s = run_pybullet(build_pybullet(sc), None, video=False)
+    assert not s["fell"], s
+    assert s["step_retimes"], "the push should have changed the step timing"
+    fixed = load_scenario(spec["config"], [*trial_overrides(spec), "controller.step_timing=false", "mpc.step_upper=[0.1, 0.1]"])
+    assert run_pybullet(build_pybullet(fixed), None, video=False)["fell"], "with fixed timing this push topples the robot"
+
+
+@pytest.mark.slow
 def test_heavy_front_load_on_a_turning_walk() -> None:
     """Campaign seed 1 trial 0, front load 22.57 kg, turning at 0.18 rad/s with a 37 N push: it fell
     (arms and pelvis driven into their joint stops, the MPC pulling the yaw momentum of the turn to

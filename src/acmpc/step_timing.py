@@ -22,7 +22,8 @@ footstep's frame (centre, yaw, local lower / upper corners):
    nearest xi1: xi2 = p1 + (xi1 - p1) e^(omega T2); the stance foot's next step
    captures if xi2 lies in the hull of that sole and its own reach + sole (d2).
 
-deficit = min(d1, d2) [m], 0 when the plan catches the DCM.  The timing is changed
+deficit = min(d1, d2) [m], 0 when the plan catches the DCM (by default only its sideways part
+counts: `StepTimingSettings.lateral_only`).  The timing is changed
 only when the planned timing's deficit exceeds ``margin_m`` and a candidate lowers
 it by at least ``margin_m`` (the smallest deficit; ties to the later, longer
 timing), so an undisturbed walk keeps its plan exactly.
@@ -46,7 +47,9 @@ class StepTimingSettings:
     least improvement that justifies) a change; ``min_remaining_s`` [s]: the earliest touchdown from now;
     ``min_swing_s`` [s]: the shortest whole swing (lift-off to touchdown); ``min_double_support_s`` [s]:
     the shortest double support after the touchdown; ``min_single_support_s`` [s]: the stance foot's
-    shortest next swing; ``candidates``: touchdown times tried between the earliest and the planned one."""
+    shortest next swing; ``candidates``: touchdown times tried between the earliest and the planned one;
+    ``lateral_only``: count only the deficit across the feet (sideways pushes; forwards and backwards
+    the long soles, the step bounds and the MPC's angular momentum catch pushes the LIPM model calls lost)."""
 
     enabled: bool = False
     margin_m: float = 0.01
@@ -55,6 +58,7 @@ class StepTimingSettings:
     min_double_support_s: float = 0.05
     min_single_support_s: float = 0.4
     candidates: int = 8
+    lateral_only: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -63,6 +67,8 @@ class StepTimingSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
                 raise ConfigError(f"step_timing_{name}", f"must be a number > 0, got {v!r}")
+        if not isinstance(self.lateral_only, bool):
+            raise ConfigError("step_timing_lateral_only", f"must be true or false, got {self.lateral_only!r}")
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 2:
             raise ConfigError("step_timing_candidates", f"must be an integer >= 2, got {self.candidates!r}")
 
@@ -116,30 +122,32 @@ def _hull(points: np.ndarray) -> np.ndarray:
     return np.array(lower[:-1] + upper[:-1])
 
 
-def hull_distance(p: np.ndarray, points: np.ndarray) -> float:
-    """Distance [m] from p (2,) to the convex hull of ``points`` (k, 2); 0 inside."""
-    q = hull_nearest(p, points)
-    return float(np.hypot(*(np.asarray(p, float) - q)))
+def hull_distance(p: np.ndarray, points: np.ndarray, axis: np.ndarray | None = None) -> float:
+    """Distance [m] from p (2,) to the convex hull of ``points`` (k, 2); 0 inside.  With a unit
+    ``axis`` (2,): only the offset's component along it (e.g. sideways)."""
+    d = np.asarray(p, float) - hull_nearest(p, points)
+    return float(abs(d @ axis)) if axis is not None else float(np.hypot(*d))
 
 
 def capture_deficit(
     xi: np.ndarray, omega: float, stance: Region, landing_reach: Region, sole_lo: np.ndarray, sole_hi: np.ndarray,
-    next_reach: Region | None, t1: float, t2: float,
+    next_reach: Region | None, t1: float, t2: float, lateral_only: bool = False,
 ) -> float:
     """The two-step model's deficit [m] (module docstring): stance sole ``stance``, the swing foot's centre
     reach ``landing_reach``, the sole's local box (sole_lo, sole_hi) about its centre, the stance foot's next
     centre reach ``next_reach`` (None: the walk ends with this step), touchdown in t1 [s], then t2 [s] of double
-    and single support."""
+    and single support; ``lateral_only``: count only the deficit across the stance foot (its local y)."""
+    axis = np.array([-math.sin(stance.yaw), math.cos(stance.yaw)]) if lateral_only else None
     p0 = stance.clamp(xi)
     xi1 = p0 + (xi - p0) * math.exp(omega * t1)
     reach1 = landing_reach.grown(sole_lo, sole_hi)
-    d1 = hull_distance(xi1, np.vstack([stance.corners(), reach1.corners()]))
+    d1 = hull_distance(xi1, np.vstack([stance.corners(), reach1.corners()]), axis)
     if d1 == 0.0 or next_reach is None:
         return d1
     landed = Region(landing_reach.clamp(xi1), landing_reach.yaw, np.asarray(sole_lo, float), np.asarray(sole_hi, float))
     p1 = landed.clamp(xi1)
     xi2 = p1 + (xi1 - p1) * math.exp(omega * t2)
-    d2 = hull_distance(xi2, np.vstack([landed.corners(), next_reach.grown(sole_lo, sole_hi).corners()]))
+    d2 = hull_distance(xi2, np.vstack([landed.corners(), next_reach.grown(sole_lo, sole_hi).corners()]), axis)
     return min(d1, d2)
 
 
@@ -203,7 +211,7 @@ def choose_single_support(
     t1_plan = touchdown_s - t
 
     def deficit(t1: float, ds: float, ss: float) -> float:
-        return capture_deficit(xi, omega, stance, landing_reach, sole_lo, sole_hi, next_reach, t1, ds + ss)
+        return capture_deficit(xi, omega, stance, landing_reach, sole_lo, sole_hi, next_reach, t1, ds + ss, settings.lateral_only)
 
     d_plan = deficit(t1_plan, double_support_s, single_support_s)
     if d_plan <= settings.margin_m:
@@ -240,7 +248,7 @@ def choose_double_support(
     def deficit(t_lift: float, ss: float) -> float:
         xi_l = p + (xi - p) * math.exp(omega * t_lift)
         return capture_deficit(xi_l, omega, stance, landing_reach, sole_lo, sole_hi, next_reach, ss,
-                               next_double_support_s + next_single_support_s)
+                               next_double_support_s + next_single_support_s, settings.lateral_only)
 
     tl_plan = lift_off_s - t
     d_plan = deficit(tl_plan, single_support_s)
