@@ -392,15 +392,20 @@ class ContactPlan:
         span = (nxt.t_start - t_r) / (1.0 - s_r)
         return min(max(s_r + (t - t_r) / span, 0.0), 1.0), span
 
-    def swing_phase(self, foot: int, t: float) -> tuple[float, float] | None:
-        """(phase s in [0, 1], span [s], so ds/dt = 1 / span) of ``foot``'s swing at time t; None in contact."""
+    def _swing(self, foot: int, t: float) -> tuple[Footstep, Footstep] | None:
+        """(lift-off footstep, landing footstep) of ``foot``'s swing at time t [s]; None in contact."""
         foot = self._check_foot(foot)
         fs = self._per_foot[foot]
         i = self._last_started(foot, t)
         prev = fs[i]
         if t < prev.t_end or t < 0.0 or i + 1 >= len(fs):
             return None
-        return self._phase(prev, fs[i + 1], t)
+        return prev, fs[i + 1]
+
+    def swing_phase(self, foot: int, t: float) -> tuple[float, float] | None:
+        """(phase s in [0, 1], span [s], so ds/dt = 1 / span) of ``foot``'s swing at time t; None in contact."""
+        swing = self._swing(foot, t)
+        return None if swing is None else self._phase(*swing, t)
 
     def swing_trajectory(
         self, foot: int, t: float, height: float = 0.05
@@ -413,13 +418,10 @@ class ContactPlan:
         swing phase in [0, 1] (peak ``height`` [m] mid-swing, zero velocity and
         acceleration at both ends).  None if the foot is in contact at t.
         """
-        foot = self._check_foot(foot)
-        fs = self._per_foot[foot]
-        i = self._last_started(foot, t)
-        prev = fs[i]
-        if t < prev.t_end or t < 0.0 or i + 1 >= len(fs):
+        swing = self._swing(foot, t)
+        if swing is None:
             return None
-        nxt = fs[i + 1]
+        prev, nxt = swing
         s, span = self._phase(prev, nxt, t)  # span [s]: the swing's duration (1 / phase rate)
         m, dm, ddm = _min_jerk(s)
         b, db, ddb = _bump(s)
