@@ -299,6 +299,11 @@ class AdaptiveMpcController:
         swinging = sum(1 for ft in range(self.plan.n_feet) if self.plan.contact(ft, t + 1e-9) is None)
         return sum(1 for f in self.plan.footsteps if f.t_start > t + 1e-9) - swinging
 
+    def capture_point(self, x: np.ndarray) -> np.ndarray:
+        """The measured capture point (DCM) c + c_dot / omega [m], world xy, omega = sqrt(g / com_height)."""
+        omega = math.sqrt(9.81 / self.reference.com_height)
+        return x[0:2] + x[3:5] / self.mass / omega
+
     def _recover_if_pushed(self, t: float, x: np.ndarray) -> None:
         """Capture-point recovery (`RecoverySettings`): add steps when the capture point left the plan's near the walk's end."""
         r = self.recovery
@@ -306,7 +311,7 @@ class AdaptiveMpcController:
             return
         omega = math.sqrt(9.81 / self.reference.com_height)
         c_ref, v_ref, _ = self.reference.sample(t)
-        xi = x[0:2] + x[3:5] / self.mass / omega
+        xi = self.capture_point(x)
         xi_ref = (c_ref + self.com_shift)[:2] + v_ref[:2] / omega
         err = xi - xi_ref
         if float(np.hypot(*err)) <= r.threshold_m:
@@ -348,6 +353,14 @@ class AdaptiveMpcController:
         lo, hi = self._sole_box(step.foot)
         return Region(np.asarray(centre[:2], float), float(yaw), lo, hi)
 
+    def _after_landing(self, t: float, stance: Footstep, land: Footstep) -> tuple[Footstep | None, float, float]:
+        """After ``land`` touches down: the stance foot's next footstep (None: the walk ends with this step),
+        the double support [s] before it lifts and its swing [s] (1.0 placeholders, unused, without one)."""
+        nxt = self.plan.next_footstep(stance.foot, t + 1e-9)
+        if nxt is None or not math.isfinite(stance.t_end):
+            return None, 1.0, 1.0
+        return nxt, stance.t_end - land.t_start, nxt.t_start - stance.t_end
+
     def _adapt_step_timing(self, t: float, x: np.ndarray) -> None:
         """Step-timing adaptation (`acmpc.step_timing`): after a push, land the swing in progress earlier,
         or in double support lift the next foot earlier; shorter double supports and swings after it."""
@@ -356,8 +369,7 @@ class AdaptiveMpcController:
         eps = 1e-9
         plan = self.plan
         now = plan.stance(t + eps)
-        omega = math.sqrt(9.81 / self.reference.com_height)
-        xi = x[0:2] + x[3:5] / self.mass / omega
+        xi = self.capture_point(x)
         lo, hi = self._sole_box(0)
         swinging = [f for f, st in enumerate(now) if st is None]
         if len(swinging) == 1:
@@ -367,17 +379,14 @@ class AdaptiveMpcController:
             if land is None or land.index in self.footholds.landed:
                 return  # landed early (measured contact): nothing to retime
             lift = max(f.t_end for f in plan.footsteps_of(foot) if f.t_end <= t + eps)
-            nxt = plan.next_footstep(1 - foot, t + eps)
-            has_next = nxt is not None and math.isfinite(stance.t_end)
-            ds = stance.t_end - land.t_start if has_next else 1.0  # (unused when the walk ends with this step)
-            ss = nxt.t_start - stance.t_end if has_next else 1.0
+            nxt, ds, ss = self._after_landing(t, stance, land)
             choice = choose_single_support(
                 self.step_timing, t, xi, self.reference.com_height, self._sole(stance), self._reach(land), lo, hi,
-                self._reach(nxt) if has_next else None, lift, land.t_start, ds, ss)
+                self._reach(nxt) if nxt is not None else None, lift, land.t_start, ds, ss)
             if choice is None:
                 return
             moves = [(land.t_start, choice.event_s)]
-            if has_next:
+            if nxt is not None:
                 lift2 = choice.event_s + choice.durations_s[0]
                 moves += [(stance.t_end, lift2), (nxt.t_start, lift2 + choice.durations_s[1])]
             phase, first = "single_support", land
@@ -391,13 +400,10 @@ class AdaptiveMpcController:
                 return
             stance = now[1 - foot]
             ds_start = max(st.t_start for st in now)
-            nxt = plan.next_footstep(1 - foot, t + eps)
-            has_next = nxt is not None and math.isfinite(stance.t_end)
-            ds2 = stance.t_end - land.t_start if has_next else 1.0
-            ss2 = nxt.t_start - stance.t_end if has_next else 1.0
+            nxt, ds2, ss2 = self._after_landing(t, stance, land)
             choice = choose_double_support(
                 self.step_timing, t, xi, self.reference.com_height, self._sole(now[foot]), self._sole(stance),
-                self._reach(land), lo, hi, self._reach(nxt) if has_next else None, ds_start, lift,
+                self._reach(land), lo, hi, self._reach(nxt) if nxt is not None else None, ds_start, lift,
                 land.t_start - lift, ds2, ss2)
             if choice is None:
                 return

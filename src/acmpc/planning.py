@@ -298,7 +298,7 @@ class ContactPlan:
 
     footsteps: all footsteps (including the two initial stance footsteps,
     t_start = 0) sorted by t_start then foot; duration [s]: end of the final
-    stand.  ``anchors``: swings retimed while in progress (`retime_swing`),
+    stand.  ``anchors``: swings retimed while in progress (`retime_walk`),
     landing footstep index -> (t_r [s], s_r): from t_r on that swing's phase
     runs linearly from s_r to 1 at its (new) touchdown, so the swing foot's
     path stays continuous.

@@ -37,8 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .exceptions import ConfigError
-
-GRAVITY_ACC = 9.81  # [m/s^2]
+from .planning import GRAVITY_ACC
 
 
 @dataclass(frozen=True)
@@ -97,9 +96,6 @@ class Region:
         lo, hi = self.lo, self.hi
         local = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
         return self.centre + local @ self._axes().T
-
-    def moved(self, centre: np.ndarray) -> "Region":
-        return Region(np.asarray(centre, float), self.yaw, self.lo, self.hi)
 
     def grown(self, lo: np.ndarray, hi: np.ndarray) -> "Region":
         """Minkowski sum with the local box [lo, hi] (a reach plus a sole)."""
