@@ -425,6 +425,27 @@ def test_replanning_after_the_walk_adds_steps_in_place() -> None:
     np.testing.assert_allclose(c_end, 0.5 * (last_l.position[:2] + last_r.position[:2]), atol=1e-3)
 
 
+def test_replanning_starts_from_where_the_feet_landed() -> None:
+    """A footstep that landed 15 cm outwards of its plan (the MPC caught a push with it): the steps a replan adds
+    start from the landed foot, the kept footsteps keep their plan, and the walk ends centred on the moved feet."""
+    plan, ref = plan_walk(WalkCommand(n_steps=4), FEET)
+    t = plan.duration - 1.0  # standing after the walk
+    last = max(plan.footsteps, key=lambda f: (f.t_start, f.index))
+    moved = np.asarray(last.position, float) + np.array([0.03, 0.15 if last.foot == 0 else -0.15, 0.0])
+    cmd = WalkCommand(n_steps=2, forward_speed=0.0, initial_stand_s=0.2)
+    plain, _ = replan_walk(plan, ref, t, cmd, FEET, first_foot=1 - last.foot)
+    p2, r2 = replan_walk(plan, ref, t, cmd, FEET, first_foot=1 - last.foot, footholds={last.index: (moved, last.yaw)})
+    for f in plan.footsteps:  # the kept footsteps keep their plan
+        np.testing.assert_array_equal(p2.footsteps[f.index].position, f.position)
+    new, new_plain = p2.footsteps[len(plan.footsteps):], plain.footsteps[len(plan.footsteps):]
+    shift = moved[:2] - np.asarray(last.position[:2])
+    for a, b in zip(new, new_plain):
+        np.testing.assert_allclose(a.position[:2], b.position[:2] + shift, atol=1e-12)
+    c_end = r2.sample(p2.duration + 1.0)[0][:2]
+    np.testing.assert_allclose(c_end, 0.5 * (new[0].position[:2] + new[1].position[:2]), atol=1e-3)
+    assert abs(c_end[1] - r2.sample(t)[0][1]) > 0.05  # the CoM reference goes to the moved feet
+
+
 # ---------------------------------------------------------------- trot
 
 

@@ -179,3 +179,25 @@ def test_controller_retimes_a_pushed_swing_and_leaves_an_undisturbed_one() -> No
     assert r["phase"] == "single_support" and r["foot"] == foot
     assert r["events_s"][0][1] < r["events_s"][0][0]
     assert ctrl.plan.next_footstep(foot, t).t_start == pytest.approx(r["events_s"][0][1])
+
+
+def test_capture_point_counts_the_angular_momentum_of_a_push_high_on_the_trunk() -> None:
+    """An impulse J [N s] along +y at h [m] above the CoM gives c_dot = J / m and h_w = (-h J, 0, 0): the
+    angular capture point lies h J / (m z omega) further along the push than the linear one."""
+    sc = load_scenario(ROOT / "configs" / "walk.toml", ["output.progress=false"])
+    ctrl = build_setup(sc).controller
+    m, z = ctrl.mass, ctrl.reference.com_height
+    omega = math.sqrt(9.81 / z)
+    J, h = 30.0, 0.4
+    x = np.zeros(9)
+    x[0:3] = (0.1, -0.02, z)
+    x[4] = J
+    x[6] = -h * J
+    linear = ctrl.capture_point(x)
+    np.testing.assert_allclose(linear, [0.1, -0.02 + J / m / omega], atol=1e-12)
+    angular = ctrl.capture_point(x, angular=True)
+    np.testing.assert_allclose(angular - linear, [0.0, h * J / (m * z * omega)], atol=1e-12)
+    x[6], x[7] = 0.0, 2.0  # pitch momentum tips the robot forwards (+x)
+    np.testing.assert_allclose(ctrl.capture_point(x, angular=True) - ctrl.capture_point(x), [2.0 / (m * z * omega), 0.0], atol=1e-12)
+    with pytest.raises(ConfigError, match="step_timing_angular_momentum"):
+        StepTimingSettings(angular_momentum=1)

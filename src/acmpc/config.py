@@ -133,6 +133,7 @@ class ControllerConfig:
     step_timing_min_double_support_s: float = 0.05  # [s]
     step_timing_min_single_support_s: float = 0.4  # [s] the stance foot's shortest next swing
     step_timing_lateral_only: bool = True  # only a sideways capture deficit counts
+    step_timing_angular_momentum: bool = True  # the capture point counts the angular momentum to take out
 
     def __post_init__(self) -> None:
         from .controller import RecoverySettings
@@ -148,6 +149,7 @@ class ControllerConfig:
             enabled=self.step_timing, margin_m=self.step_timing_margin_m, min_remaining_s=self.step_timing_min_remaining_s,
             min_swing_s=self.step_timing_min_swing_s, min_double_support_s=self.step_timing_min_double_support_s,
             min_single_support_s=self.step_timing_min_single_support_s, lateral_only=self.step_timing_lateral_only,
+            angular_momentum=self.step_timing_angular_momentum,
         )
 
 

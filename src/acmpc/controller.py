@@ -281,7 +281,7 @@ class AdaptiveMpcController:
         n_kept = sum(1 for f in self.plan.footsteps if f.t_start <= t + 1e-9) + \
             sum(1 for ft in range(self.plan.n_feet) if self.plan.contact(ft, t + 1e-9) is None and self.plan.next_footstep(ft, t + 1e-9) is not None)
         self.plan, self.reference = replan_walk(self.plan, self.reference, t, command, self.feet,
-                                                com_state=com_state, first_foot=first_foot)
+                                                com_state=com_state, first_foot=first_foot, footholds=self.footholds.landed)
         for idx in [i for i in self.step_adjustments if i >= n_kept]:
             del self.step_adjustments[idx]
         self._corner_cache = {k: v for k, v in self._corner_cache.items() if k[0] < n_kept}
@@ -299,10 +299,18 @@ class AdaptiveMpcController:
         swinging = sum(1 for ft in range(self.plan.n_feet) if self.plan.contact(ft, t + 1e-9) is None)
         return sum(1 for f in self.plan.footsteps if f.t_start > t + 1e-9) - swinging
 
-    def capture_point(self, x: np.ndarray) -> np.ndarray:
-        """The measured capture point (DCM) c + c_dot / omega [m], world xy, omega = sqrt(g / com_height)."""
-        omega = math.sqrt(9.81 / self.reference.com_height)
-        return x[0:2] + x[3:5] / self.mass / omega
+    def capture_point(self, x: np.ndarray, angular: bool = False) -> np.ndarray:
+        """The measured capture point (DCM) c + c_dot / omega [m], world xy, omega = sqrt(g / z), z = com_height.
+
+        ``angular``: of the momentum about the ground below the CoM, c_dot + (h_wy, -h_wx) / (m z): the angular
+        momentum the contacts must take out (a push high on the trunk tips the robot too) moves the capture
+        point as the linear momentum it has to be traded against would."""
+        z = self.reference.com_height
+        omega = math.sqrt(9.81 / z)
+        v = x[3:5] / self.mass
+        if angular:
+            v = v + np.array([x[7], -x[6]]) / (self.mass * z)
+        return x[0:2] + v / omega
 
     def _recover_if_pushed(self, t: float, x: np.ndarray) -> None:
         """Capture-point recovery (`RecoverySettings`): add steps when the capture point left the plan's near the walk's end."""
@@ -369,7 +377,7 @@ class AdaptiveMpcController:
         eps = 1e-9
         plan = self.plan
         now = plan.stance(t + eps)
-        xi = self.capture_point(x)
+        xi = self.capture_point(x, angular=self.step_timing.angular_momentum)
         lo, hi = self._sole_box(0)
         swinging = [f for f, st in enumerate(now) if st is None]
         if len(swinging) == 1:

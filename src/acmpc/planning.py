@@ -66,7 +66,9 @@ ZMP).  The reference is padded with its final value; the samples cover
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
@@ -716,6 +718,7 @@ def replan_walk(
     step_offset: np.ndarray | None = None,
     first_foot: int | None = None,
     preview_s: float = PREVIEW_S,
+    footholds: Mapping[int, tuple[np.ndarray, float]] | None = None,
 ) -> tuple[ContactPlan, ComReference]:
     """Continue a walk from time t [s] with a new command (online replanning).
 
@@ -734,7 +737,10 @@ def replan_walk(
     the module's scheme from t on; the CoM reference is re-run by preview
     control from the old reference's state at t, or from ``com_state`` =
     (position, velocity) [m, m/s] world (the measured CoM), and is unchanged
-    before t.  The final stand lasts ``cmd.final_stand_s``.
+    before t.  The final stand lasts ``cmd.final_stand_s``.  ``footholds`` maps a kept footstep's index
+    to where it actually touched down (centre [m] world, yaw [rad]; `acmpc.controller.Footholds`):
+    the new steps and the ZMP reference start from there, not from its plan (a footstep the MPC
+    moved far to catch a push re-anchors the rest of the walk); the kept footsteps keep their plan.
     """
     cmd.validate()
     feet.validate()
@@ -761,11 +767,19 @@ def replan_walk(
         first_lift = tq + Fraction(cmd.initial_stand_s)
         swing = first_foot if first_foot in (LEFT, RIGHT) else min((LEFT, RIGHT), key=lambda f: (latest[f].t_start, f))
     # the virtual body pose of the most recent footstep (the one it was placed from: the module's scheme)
+    footholds = {} if footholds is None else footholds
+
+    def where(f: Footstep) -> tuple[np.ndarray, float]:
+        if f.index in footholds:
+            centre, yaw = footholds[f.index]
+            return np.asarray(centre, float)[:2].copy(), float(yaw)
+        return np.asarray(f.position[:2], float), float(f.yaw)
+
+    placed: list = [(f.foot, *where(f), Fraction(f.t_start).limit_denominator(10**6)) for f in kept]
     last = max(latest.values(), key=lambda f: (f.t_start, f.index))
     half = feet.foot_spacing / 2.0
-    body = np.asarray(last.position[:2], float) - _rot(last.yaw) @ np.array([0.0, half if last.foot == LEFT else -half])
-    body_yaw = float(last.yaw)
-    placed: list = [(f.foot, np.asarray(f.position[:2], float), f.yaw, Fraction(f.t_start).limit_denominator(10**6)) for f in kept]
+    _, last_xy, body_yaw, _ = placed[last.index]
+    body = last_xy - _rot(body_yaw) @ np.array([0.0, half if last.foot == LEFT else -half])
     n_old = len(placed)
     lift_offs = _advance_steps(cmd, feet, body, body_yaw, swing, placed, first_lift, step_offset)
 
@@ -779,7 +793,7 @@ def replan_walk(
         ends[last_of_foot[foot]] = float(lift)
         last_of_foot[foot] = j
     footsteps = tuple(
-        kept[j] if j < n_old and ends[j] == kept[j].t_end else
+        (kept[j] if ends[j] == kept[j].t_end else dataclasses.replace(kept[j], t_end=ends[j])) if j < n_old else
         Footstep(foot=f, position=_frozen3(xy), yaw=float(yaw), t_start=float(ts), t_end=ends[j], index=j)
         for j, (f, xy, yaw, ts) in enumerate(placed)
     )
@@ -819,7 +833,7 @@ def replan_walk(
         if j < len(placed) - 1:
             knots.append((landed[3] + ds, centre(landed)))
             stance = landed
-    mid = 0.5 * (np.asarray(footsteps[last_of_foot[LEFT]].position[:2]) + np.asarray(footsteps[last_of_foot[RIGHT]].position[:2]))
+    mid = 0.5 * (centre(placed[last_of_foot[LEFT]]) + centre(placed[last_of_foot[RIGHT]]))
     knots.append((t_last_touch + ds, mid))
     new_t = np.array([float(k[0]) for k in knots])
     new_xy = np.array([k[1] for k in knots], dtype=float)

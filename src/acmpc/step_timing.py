@@ -48,7 +48,9 @@ class StepTimingSettings:
     the shortest double support after the touchdown; ``min_single_support_s`` [s]: the stance foot's
     shortest next swing; ``candidates``: touchdown times tried between the earliest and the planned one;
     ``lateral_only``: count only the deficit across the feet (sideways pushes; forwards and backwards
-    the long soles, the step bounds and the MPC's angular momentum catch pushes the LIPM model calls lost)."""
+    the long soles, the step bounds and the MPC's angular momentum catch pushes the LIPM model calls lost);
+    ``angular_momentum``: the DCM includes the centroidal angular momentum the contacts must take out
+    (`acmpc.controller.AdaptiveMpcController.capture_point`)."""
 
     enabled: bool = False
     margin_m: float = 0.01
@@ -58,6 +60,7 @@ class StepTimingSettings:
     min_single_support_s: float = 0.4
     candidates: int = 8
     lateral_only: bool = True
+    angular_momentum: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -66,6 +69,8 @@ class StepTimingSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
                 raise ConfigError(f"step_timing_{name}", f"must be a number > 0, got {v!r}")
+        if not isinstance(self.angular_momentum, bool):
+            raise ConfigError("step_timing_angular_momentum", f"must be true or false, got {self.angular_momentum!r}")
         if not isinstance(self.lateral_only, bool):
             raise ConfigError("step_timing_lateral_only", f"must be true or false, got {self.lateral_only!r}")
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 2:
