@@ -21,7 +21,7 @@ from .contacts import ContactSet
 from .exceptions import ConfigError
 from .model import cross, rot_z
 from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
-from .planning import ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk, retime_walk
+from .planning import GRAVITY_ACC, ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk, retime_walk
 from .qp import QPBackend, QPStatus
 from .step_timing import Region, StepTimingSettings, choose_double_support, choose_single_support
 
@@ -299,6 +299,10 @@ class AdaptiveMpcController:
         swinging = sum(1 for ft in range(self.plan.n_feet) if self.plan.contact(ft, t + 1e-9) is None)
         return sum(1 for f in self.plan.footsteps if f.t_start > t + 1e-9) - swinging
 
+    def _omega(self) -> float:
+        """The LIPM's natural frequency sqrt(g / com_height) [1/s] of the current reference."""
+        return math.sqrt(GRAVITY_ACC / self.reference.com_height)
+
     def capture_point(self, x: np.ndarray, angular: bool = False) -> np.ndarray:
         """The measured capture point (DCM) c + c_dot / omega [m], world xy, omega = sqrt(g / z), z = com_height.
 
@@ -306,7 +310,7 @@ class AdaptiveMpcController:
         momentum the contacts must take out (a push high on the trunk tips the robot too) moves the capture
         point as the linear momentum it has to be traded against would."""
         z = self.reference.com_height
-        omega = math.sqrt(9.81 / z)
+        omega = self._omega()
         v = x[3:5] / self.mass
         if angular:
             v = v + np.array([x[7], -x[6]]) / (self.mass * z)
@@ -317,7 +321,7 @@ class AdaptiveMpcController:
         r = self.recovery
         if not r.enabled or self.feet is None or self.command is None or t < self._recovering_until:
             return
-        omega = math.sqrt(9.81 / self.reference.com_height)
+        omega = self._omega()
         c_ref, v_ref, _ = self.reference.sample(t)
         xi = self.capture_point(x)
         xi_ref = (c_ref + self.com_shift)[:2] + v_ref[:2] / omega
