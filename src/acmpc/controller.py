@@ -153,6 +153,11 @@ class AdaptiveMpcController:
         self.deficit = DeficitFilter(gains.k2_vec, self.mass)
         self.footholds = Footholds()
         self._corner_cache: dict[tuple[int, bool], tuple[np.ndarray, float]] = {}
+        self._footholds_version = 0  # bumped by `land`: the cached horizon contacts depend on the landed feet
+        self._hc_plan: ContactPlan | None = None  # the plan, footsteps per foot, key and value of the last
+        self._hc_steps: list[list[Footstep]] = []  # `horizon_contacts` (recomputed when the key changes)
+        self._hc_key: tuple | None = None
+        self._hc_value: HorizonContacts | None = None
         self.payload_offset = None if payload_offset is None else np.asarray(payload_offset, float)
         self.step_adjustments: dict[int, np.ndarray] = {}  # footstep index -> latest delta (2,) [m]
         self._prev: QPSolutionView | None = None
@@ -180,9 +185,22 @@ class AdaptiveMpcController:
 
     # ----------------------------------------------------------- contacts
     def horizon_contacts(self, t: float) -> HorizonContacts:
-        """Contact schedule and geometry at the knots t + k dt, k = 0..N-1."""
+        """Contact schedule and geometry at the knots t + k dt, k = 0..N-1.
+
+        The result depends on t only through which footstep each foot stands on at each knot and which of
+        them are still to land; it is cached on that (and on the plan and the landed footholds), so its
+        arrays are shared between ticks and read-only."""
         s = self.settings
         N, S = s.horizon, s.step_slots
+        plan = self.plan
+        tk = t + s.dt * np.arange(N) + 1e-9
+        lookups = [plan.contacts_at(foot, tk) for foot in range(plan.n_feet)]
+        steps = [plan.footsteps_of(foot) for foot in range(plan.n_feet)] if self._hc_plan is not plan else self._hc_steps
+        used = {steps[foot][int(i)] for foot, (idx, on) in enumerate(lookups) for i in np.unique(idx[on])}
+        adjustable = frozenset(st.index for st in used if st.t_start > t + 1e-9 and st.index not in self.footholds.landed)
+        key = (self._footholds_version, adjustable, b"".join(idx.tobytes() + on.tobytes() for idx, on in lookups))
+        if self._hc_plan is plan and self._hc_key == key:
+            return self._hc_value
         P = self.contacts.n_points
         active = np.zeros((N, P), bool)
         points = np.zeros((N, P, 3))
@@ -193,13 +211,12 @@ class AdaptiveMpcController:
         slot_footstep = np.full(S, -1, int)
         slot_side = np.ones(S)
         for k in range(N):
-            tk = t + k * s.dt + 1e-9
-            for foot, step in enumerate(self.plan.stance(tk)):
-                if step is None:
+            for foot, (idx, on) in enumerate(lookups):
+                if not on[k]:
                     continue
+                step = steps[foot][int(idx[k])]
                 cols = self.contacts.slice(foot)
-                adjustable = step.t_start > t + 1e-9 and step.index not in self.footholds.landed
-                if adjustable:
+                if step.index in adjustable:
                     if step.index not in slot_of and len(slot_of) < S:
                         sidx = len(slot_of)
                         slot_of[step.index] = sidx
@@ -208,8 +225,8 @@ class AdaptiveMpcController:
                         slot_side[sidx] = self._foot_side[step.foot]
                     slot[k, cols] = slot_of.get(step.index, -1)
                 active[k, cols] = True
-                points[k, cols], yaw[k, cols] = self._corner_points(step, planned=adjustable)
-        return HorizonContacts(
+                points[k, cols], yaw[k, cols] = self._corner_points(step, planned=step.index in adjustable)
+        value = HorizonContacts(
             active=active,
             points=points,
             yaw=yaw,
@@ -219,6 +236,10 @@ class AdaptiveMpcController:
             slot_footstep=slot_footstep,
             slot_side=slot_side,
         )
+        for a in (active, points, yaw, slot, slot_yaw, value.slot_used, slot_footstep, slot_side):
+            a.setflags(write=False)
+        self._hc_plan, self._hc_steps, self._hc_key, self._hc_value = plan, steps, key, value
+        return value
 
     def _corner_points(self, step: Footstep, planned: bool) -> tuple[np.ndarray, float]:
         """World contact points (k, 3) [m] and yaw [rad] of a footstep, planned or as landed (cached)."""
@@ -255,6 +276,7 @@ class AdaptiveMpcController:
         """Record where ``step`` touched down (centre [m] world, yaw [rad])."""
         self.footholds.landed[step.index] = (np.asarray(centre, float).copy(), float(yaw))
         self._corner_cache.pop((step.index, True), None)
+        self._footholds_version += 1
 
     # ----------------------------------------------------------- replanning
     def replan(
@@ -431,36 +453,52 @@ class AdaptiveMpcController:
                                  deficit_m=(float(choice.deficit_planned_m), float(choice.deficit_m))))
 
     # ----------------------------------------------------------- tick
-    def angular_momentum_reference(self, times: np.ndarray) -> np.ndarray | None:
+    def _headings(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(planned heading [rad], its rate [rad/s]) at ``times`` [s], from one lookup of the plan.
+
+        The rate is the central difference over +-1 ms (smooth: minimum-jerk swing yaws)."""
+        eps = 1e-3
+        n = len(times)
+        h = np.atleast_1d(self.reference.heading(np.concatenate([times, times + eps, times - eps])))
+        return h[:n], (h[n : 2 * n] - h[2 * n :]) / (2 * eps)
+
+    def angular_momentum_reference(self, times: np.ndarray, heading_rate: np.ndarray | None = None) -> np.ndarray | None:
         """hw_ref (len(times), 3) [kg m^2/s] world: (0, 0, I_zz d heading/dt), the momentum of the planned turn.
 
         None with ``mpc.eta_reference = "zero"`` (the seed's eta = h_w) or no yaw inertia.
+        ``heading_rate`` [rad/s] at ``times``: already looked up (`_headings`), else computed here.
         """
         if self.settings.eta_reference != "turn" or self.yaw_inertia <= 0.0:
             return None
-        eps = 1e-3  # [s] central difference of the planned heading (smooth: minimum-jerk swing yaws)
-        rate = (np.atleast_1d(self.reference.heading(times + eps)) - np.atleast_1d(self.reference.heading(times - eps))) / (2 * eps)
+        rate = self._headings(times)[1] if heading_rate is None else heading_rate
         out = np.zeros((len(times), 3))
         out[:, 2] = self.yaw_inertia * rate
         return out
 
-    def _attitude_reference(self, t: float, times: np.ndarray, rotation: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray]:
-        """(hw_ref (N+1, 3) or None, e_R (3,)): the turn's momentum minus I kp e_R, decaying as exp(-kp (t_k - t))."""
-        hw_ref = self.angular_momentum_reference(times)
+    def _attitude_reference(
+        self, t: float, times: np.ndarray, rotation: np.ndarray | None, headings: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> tuple[np.ndarray | None, np.ndarray]:
+        """(hw_ref (N+1, 3) or None, e_R (3,)): the turn's momentum minus I kp e_R, decaying as exp(-kp (t_k - t)).
+
+        ``headings``: `_headings(times)` if already looked up."""
+        heading, rate = self._headings(times) if headings is None else headings
+        hw_ref = self.angular_momentum_reference(times, rate)
         kp = self.attitude.kp_vec
         if hw_ref is None and (self.moments.enabled or (rotation is not None and np.any(kp > 0))):
             hw_ref = np.zeros((len(times), 3))  # the moment estimate and the attitude feedback need a reference
         if rotation is None or not np.any(kp > 0):
             return hw_ref, np.zeros(3)
-        headings = np.atleast_1d(self.reference.heading(times))
-        err = attitude_error(rotation, float(headings[0]))
-        return hw_ref - attitude_momentum(err, kp, times - t, self.inertia, headings), err
+        err = attitude_error(rotation, float(heading[0]))
+        return hw_ref - attitude_momentum(err, kp, times - t, self.inertia, heading), err
 
-    def payload_arm(self, t: float, com: np.ndarray, payload_point: np.ndarray | None) -> np.ndarray:
-        """p_theta - c at the knots [m] world: measured now, rotated with the planned heading."""
+    def payload_arm(self, t: float, com: np.ndarray, payload_point: np.ndarray | None, heading: np.ndarray | None = None) -> np.ndarray:
+        """p_theta - c at the knots [m] world: measured now, rotated with the planned heading.
+
+        ``heading`` [rad] at the knots t + k dt, k = 0..N-1 (at least N values), if already looked up."""
         N, dt = self.settings.horizon, self.settings.dt
-        times = t + dt * np.arange(N)
-        heading = np.atleast_1d(self.reference.heading(times))
+        if heading is None:
+            heading = np.atleast_1d(self.reference.heading(t + dt * np.arange(N)))
+        heading = heading[:N]
         if payload_point is not None:
             arm0 = np.asarray(payload_point, float) - com
         elif self.payload_offset is not None:
@@ -507,7 +545,8 @@ class AdaptiveMpcController:
         if not np.all(np.isfinite(x)) or (payload_point is not None and not np.all(np.isfinite(payload_point))):
             return self._invalid_state(t, t_tick, com_ref[0])
         t_part = clock()
-        arm = self.payload_arm(t, x[0:3], payload_point)
+        headings = self._headings(times)
+        arm = self.payload_arm(t, x[0:3], payload_point, headings[0])
         com_ref = com_ref + self.com_shift  # shift chosen last tick (theta_hat changes slowly)
         ref_s += clock() - t_part
         t_part = clock()
@@ -522,7 +561,7 @@ class AdaptiveMpcController:
         u_t = tracking_force(z1, z2, acc_ref[0], theta_hat, m, k1, k2)
         adapt_s = clock() - t_part
         t_part = clock()
-        hw_ref, att_err = self._attitude_reference(t, times, rotation)
+        hw_ref, att_err = self._attitude_reference(t, times, rotation, headings)
         tau_hat = self.moments.tau_hat.copy()
         if self.moments.enabled and self.estimator.enabled and hw_ref is not None:
             tau_hat = self.moments.update(np.where(mask, x[6:9] - hw_ref[0], 0.0), self.period)
@@ -677,7 +716,11 @@ class AdaptiveMpcController:
             tau = (t - self._prev_t) / dt  # knots elapsed since the previous solution
             grid = np.arange(N + 1)
             q = np.clip(grid + tau, 0, N)
-            states = np.column_stack([np.interp(q, grid, prev.states[:, i]) for i in range(9)])
+            # linear interpolation of the knots at q (np.interp's arithmetic, all 9 components at once)
+            i0 = np.minimum(q.astype(int), N - 1)
+            w = (q - i0)[:, None]
+            a, b = prev.states[i0], prev.states[i0 + 1]
+            states = np.where(q[:, None] >= N, prev.states[N], (b - a) * w + a)
             com = states[:N, 0:3]
             com[0] = tick.x0[0:3]
             h_lin = states[:N, 3:6]

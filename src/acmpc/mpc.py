@@ -263,6 +263,16 @@ def skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _write_skew(out: np.ndarray, v: np.ndarray) -> None:
+    """out[...] = S(v) off the diagonal (out (..., 3, 3), v (..., 3)); the diagonal is left as it is."""
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+
+
 def yaw_planar(yaw: np.ndarray) -> np.ndarray:
     """R(yaw) E: the world displacement of a footstep frame (dx, dy) shift, (..., 3, 2)."""
     c, s = np.cos(yaw), np.sin(yaw)
@@ -438,6 +448,13 @@ class MpcQP:
         self._q_const = np.zeros(L.n)
         self._q_const[L.off_sv : L.off_sv + L.n_lyap] = settings.w_slack_lyapunov
         self._q_const[L.off_se : L.off_se + L.n_eta_slack] = settings.w_slack_eta
+        self._reduction_cache: dict[bytes, tuple] = {}
+        self._hessian_active: bytes | None = None  # the schedule P's values were last written for
+        self._w_rate0 = np.zeros(P)
+        self._mu_bar = settings.mu_bar
+        self._schedule_key: bytes | None = None  # `_schedule_terms`: the schedule G's pyramids were written for
+        self._schedule_value: tuple[np.ndarray, ...] = ()
+        self._polyhedral = settings.eta_form_enum is EtaForm.POLYHEDRAL
 
     # ------------------------------------------------------------------ pattern
     def _build_patterns(self) -> None:
@@ -562,7 +579,13 @@ class MpcQP:
         self._Ppat = P
 
     def _hessian(self, active: np.ndarray) -> np.ndarray:
-        """Write P's values for this tick's schedule; return the rate weight of knot 0 per corner (for q)."""
+        """Write P's values for this tick's schedule; return the rate weight of knot 0 per corner (for q).
+
+        P depends only on which corners are active: written again only when that changed."""
+        key = active.tobytes()
+        if key == self._hessian_active:
+            return self._w_rate0
+        self._hessian_active = key
         wr = self.settings.w_force_rate
         N = self.layout.N
         act = active.astype(float)
@@ -579,7 +602,8 @@ class MpcQP:
             off = np.broadcast_to((-2.0 * w[1:])[:, :, None], (N - 1, self.layout.P, 3))
             P.set("rate_lo", off)
             P.set("rate_hi", off)
-        return w[0]
+        self._w_rate0 = w[0].copy()
+        return self._w_rate0
 
     # ------------------------------------------------------------------ build
     def build(self, tick: TickInput, lin: Linearization) -> "ReducedQP":
@@ -587,19 +611,38 @@ class MpcQP:
 
         Solvers factor what they are given, explicit zeros included: the
         reduced problem is 2-3x faster to solve than the fixed-layout one.
-        The reduced matrices are assembled straight from the value blocks.
+        The reduced matrices are assembled straight from the value blocks;
+        which rows and columns they keep depends only on the contact schedule
+        and is cached on it.
         """
         q, h, b, lb, ub = self._fill(tick, lin)
+        key, cols, g_rows, a_rows, drop = self._reduction(tick.contacts)
+        problem = qpsolvers.Problem(
+            self._Ppat.submatrix(cols, cols, key=key),
+            q[cols],
+            self._G.submatrix(g_rows, cols, key=key),
+            h[g_rows],
+            self._A.submatrix(a_rows, cols, drop, key=key),
+            b[a_rows],
+            lb[cols],
+            ub[cols],
+        )
+        return ReducedQP(problem=problem, cols=cols, n_full=self.layout.n)
+
+    def _reduction(self, con: HorizonContacts) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """(key, kept columns, kept inequality rows, equality rows, structural zeros of A) for a schedule (cached)."""
+        key = con.active.tobytes() + con.slot.astype(np.int64).tobytes() + np.asarray(con.slot_used, bool).tobytes()
+        hit = self._reduction_cache.get(key)
+        if hit is not None:
+            return hit
         L = self.layout
-        con = tick.contacts
         keep = np.ones(L.n, bool)
         keep[self._fidx] = con.active[:, :, None]
-        keep[L.d(np.arange(L.S)[:, None], np.arange(2))] = con.slot_used[:, None]
+        keep[L.d(np.arange(L.S)[:, None], np.arange(2))] = np.asarray(con.slot_used, bool)[:, None]
         rows = np.ones(L.n_in, bool)
         rows[: 4 * L.P * L.N] = np.repeat(con.active.ravel(), 4)
         cols = self._col_order[keep[self._col_order]]
         g_rows = self._g_row_order[rows[self._g_row_order]]
-        a_rows = self._a_row_order
         on_slot = np.zeros((L.N, L.S), bool)
         kk, jj = np.nonzero(con.slot >= 0)
         on_slot[kk, con.slot[kk, jj]] = True
@@ -608,17 +651,11 @@ class MpcQP:
             "hw_c": self._skew_diag_mask[0, 0][None].repeat(L.N - 1, 0),
             "hw_d": np.broadcast_to(~on_slot[:, :, None, None], (L.N, L.S, 3, 2)),
         }
-        problem = qpsolvers.Problem(
-            self._Ppat.submatrix(cols, cols),
-            q[cols],
-            self._G.submatrix(g_rows, cols),
-            h[g_rows],
-            self._A.submatrix(a_rows, cols, drop),
-            b[a_rows],
-            lb[cols],
-            ub[cols],
-        )
-        return ReducedQP(problem=problem, cols=cols, n_full=L.n)
+        hit = (key, cols, g_rows, self._a_row_order, drop)
+        if len(self._reduction_cache) > 1024:
+            self._reduction_cache.clear()
+        self._reduction_cache[key] = hit
+        return hit
 
     def build_full(self, tick: TickInput, lin: Linearization) -> qpsolvers.Problem:
         """The QP on the fixed layout: ``min 1/2 z'Pz + q'z  s.t.  Gz <= h, Az = b, lb <= z <= ub``."""
@@ -629,7 +666,7 @@ class MpcQP:
         """Write this tick's values into the patterns of P, A, G; return (q, h, b, lb, ub)."""
         s = self.settings
         L = self.layout
-        N, S = L.N, L.S
+        N, S, P = L.N, L.S, L.P
         m, dt = self.mass, s.dt
         k1, k2 = self.k1, self.k2
         con = tick.contacts
@@ -639,31 +676,33 @@ class MpcQP:
         c0, hl0, hw0 = x0[0:3], x0[3:6], x0[6:9]
 
         # linearisation of (p_j - c) x f_j
-        p_bar = con.points.copy()
         dslot = con.slot
         has_slot = dslot >= 0
-        if np.any(has_slot):
+        any_slot = bool(has_slot.any())
+        shift_bar = np.zeros((N, P, 3))  # R E delta_bar at slotted corners, else 0
+        if any_slot:
             planar = yaw_planar(con.slot_yaw)  # (S, 3, 2)
             shift = np.einsum("sab,sb->sa", planar, lin.delta)  # (S, 3)
-            p_bar[has_slot] += shift[dslot[has_slot]]
+            shift_bar[has_slot] = shift[dslot[has_slot]]
+        p_bar = con.points + shift_bar
         a_bar = p_bar - lin.com[:, None, :]  # (N, P, 3)
         f_bar = lin.forces * act[:, :, None]
-        S_a = skew(a_bar)  # (N, P, 3, 3)
-        S_f = skew(f_bar)  # (N, P, 3, 3)
 
         A = self._A
-        A.set("hl_f", np.broadcast_to((-dt * act)[:, :, None], (N, L.P, 3)))
-        A.set("hw_f", -dt * act[:, :, None, None] * S_a)
-        sum_Sf = S_f.sum(axis=1)  # (N, 3, 3) (inactive already zero)
-        A.set("hw_c", -dt * sum_Sf[1:])
-        # delta coupling: + dt * sum_{j on slot s} S(f_bar_j) R_s E
-        if np.any(has_slot):
-            contrib = np.einsum("kjab,kjbc->kjac", S_f, planar[np.where(has_slot, dslot, 0)])  # (N, P, 3, 2)
+        A.set("hl_f", np.broadcast_to((-dt * act)[:, :, None], (N, P, 3)))
+        _write_skew(A.block("hw_f").reshape(N, P, 3, 3), (-dt * act)[:, :, None] * a_bar)  # -dt act S(a_bar)
+        f_sum = f_bar.sum(axis=1)  # (N, 3) (inactive already zero)
+        _write_skew(A.block("hw_c").reshape(N - 1, 3, 3), -dt * f_sum[1:])  # -dt sum_j S(f_bar)
+        # delta coupling: + dt * sum_{j on slot s} S(f_bar_j) R_s E = dt [F_s x (R_s e_x), F_s x (R_s e_y)]
+        hw_d = A.block("hw_d").reshape(N, S, 3, 2)
+        if any_slot:
             onehot = (dslot[:, :, None] == np.arange(S)).astype(float)  # (N, P, S), zero where no slot
-            A.set("hw_d", dt * np.einsum("kjac,kjs->ksac", contrib, onehot))
+            f_slot = dt * np.einsum("kjs,kja->ksa", onehot, f_bar)  # (N, S, 3)
+            hw_d[..., 0] = cross(f_slot, planar[None, :, :, 0])
+            hw_d[..., 1] = cross(f_slot, planar[None, :, :, 1])
         else:
-            A.set("hw_d", 0.0)
-        A.set("us_f", np.broadcast_to(-act[:, :, None], (N, L.P, 3)))
+            hw_d[:] = 0.0
+        A.set("us_f", np.broadcast_to(-act[:, :, None], (N, P, 3)))
 
         b = np.zeros(L.n_eq)
         dyn = b[: 9 * N].reshape(N, 9)
@@ -673,12 +712,11 @@ class MpcQP:
         if tick.moment_hat is not None:
             dyn[:, 6:9] += dt * np.asarray(tick.moment_hat, float)
         # constant of the bilinear linearisation: dt * sum_j S(f_bar) (R E delta_bar - c_bar)
-        shift_bar = p_bar - con.points  # R E delta_bar at slotted corners, else 0
-        dyn[:, 6:9] += dt * np.einsum("kjab,kjb->ka", S_f, shift_bar - lin.com[:, None, :])
+        dyn[:, 6:9] += dt * cross(f_bar, shift_bar - lin.com[:, None, :]).sum(axis=1)
         # knot 0: the measured state and c(0) are constants
         dyn[0, 0:3] += c0 + dt * hl0 / m
         dyn[0, 3:6] += hl0
-        dyn[0, 6:9] += hw0 + dt * sum_Sf[0] @ c0
+        dyn[0, 6:9] += hw0 + dt * cross(f_sum[0], c0)
         # u_s definitions: u_s - F - m k1 k2 c - (k1+k2) h_l = -u0
         u0 = (
             m * k1 * k2 * tick.com_ref[:N]
@@ -692,14 +730,9 @@ class MpcQP:
 
         # inequalities
         G = self._G
-        mu_bar = s.mu_bar
-        # rows (+-(c f_x + s f_y), +-(-s f_x + c f_y)) - mu_bar f_z <= 0: the pyramid in the yawed sole frame
-        cy, sy = np.cos(con.yaw)[:, :, None, None], np.sin(con.yaw)[:, :, None, None]
-        pyr = cy * _PYR_COS + sy * _PYR_SIN - mu_bar * _PYR_NORMAL
-        pyr *= act[:, :, None, None]  # inactive corner: row 0 z <= 1, never binding
-        G.set("pyramid", pyr)
+        h_pyr, lb, ub = self._schedule_terms(con)
         h = np.zeros(L.n_in)
-        h[: 4 * L.P * N] = np.repeat((1.0 - act).ravel(), 4)
+        h[: 4 * L.P * N] = h_pyr
         z1_0 = c0 - tick.com_ref[0]
         z2_0 = k1 * z1_0 + hl0 / m - tick.vel_ref[0]
         if L.n_lyap:
@@ -716,7 +749,7 @@ class MpcQP:
             eta0 = hw0 - href[0]
             eta_lin = lin.h_ang - href  # (N+1, 3) eta at the linearisation point
             r0 = max(float(np.linalg.norm(eta0)), s.alpha_bar)
-            if s.eta_form_enum is EtaForm.POLYHEDRAL:
+            if self._polyhedral:
                 rows = np.vstack([np.eye(3), -np.eye(3)])
                 G.set("eta_first", rows)
                 h[L.off_eta_row : L.off_eta_row + 6] = r0 / np.sqrt(3.0) + rows @ href[1]
@@ -743,28 +776,51 @@ class MpcQP:
         w_rate0 = self._hessian(con.active)
         q[self._ix_f0] += -2.0 * w_rate0[:, None] * tick.f_prev
 
-        # bounds
-        lb = np.full(L.n, -INF)
-        ub = np.full(L.n, INF)
-        fmax = s.f_max
-        fl = lb[L.off_f : L.off_u].reshape(N, L.P, 3)
-        fu = ub[L.off_f : L.off_u].reshape(N, L.P, 3)
-        # inactive corners are decoupled (zero dynamics coefficients, no pyramid):
-        # a wide box keeps them away from any degenerate vertex
-        fl[..., 0:2] = -mu_bar * fmax
-        fu[..., 0:2] = mu_bar * fmax
-        fl[..., 2] = np.where(con.active, s.f_min, -fmax)
-        fu[..., 2] = fmax
-        dl = lb[L.off_d : L.off_sv].reshape(S, 2)
-        du = ub[L.off_d : L.off_sv].reshape(S, 2)
-        dl[:] = np.asarray(s.step_lower, float)
-        du[:] = np.asarray(s.step_upper, float)
-        if con.slot_side is not None:  # the bounds are a left foot's: mirrored laterally for a right foot
-            right = np.asarray(con.slot_side) < 0
-            dl[right, 1] = -s.step_upper[1]
-            du[right, 1] = -s.step_lower[1]
-        lb[L.off_sv :] = 0.0
         return q, h, b, lb, ub
+
+    def _schedule_terms(self, con: HorizonContacts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Write the friction pyramids' values into G; return (their h, lb, ub) (copies).
+
+        These depend only on the schedule (active corners, their yaws, the slots' sides): when that is the
+        one of the last call, G already holds them and the cached vectors are returned."""
+        key = con.active.tobytes() + np.asarray(con.yaw, float).tobytes() + (
+            b"" if con.slot_side is None else np.asarray(con.slot_side, float).tobytes())
+        if key != self._schedule_key:
+            s = self.settings
+            L = self.layout
+            N, S = L.N, L.S
+            mu_bar = self._mu_bar
+            act = con.active.astype(float)
+            # rows (+-(c f_x + s f_y), +-(-s f_x + c f_y)) - mu_bar f_z <= 0: the pyramid in the yawed sole frame
+            cy, sy = np.cos(con.yaw)[:, :, None, None], np.sin(con.yaw)[:, :, None, None]
+            pyr = cy * _PYR_COS + sy * _PYR_SIN - mu_bar * _PYR_NORMAL
+            pyr *= act[:, :, None, None]  # inactive corner: row 0 z <= 1, never binding
+            self._G.set("pyramid", pyr)
+            h_pyr = np.repeat((1.0 - act).ravel(), 4)
+            # bounds
+            lb = np.full(L.n, -INF)
+            ub = np.full(L.n, INF)
+            fmax = s.f_max
+            fl = lb[L.off_f : L.off_u].reshape(N, L.P, 3)
+            fu = ub[L.off_f : L.off_u].reshape(N, L.P, 3)
+            # inactive corners are decoupled (zero dynamics coefficients, no pyramid):
+            # a wide box keeps them away from any degenerate vertex
+            fl[..., 0:2] = -mu_bar * fmax
+            fu[..., 0:2] = mu_bar * fmax
+            fl[..., 2] = np.where(con.active, s.f_min, -fmax)
+            fu[..., 2] = fmax
+            dl = lb[L.off_d : L.off_sv].reshape(S, 2)
+            du = ub[L.off_d : L.off_sv].reshape(S, 2)
+            dl[:] = np.asarray(s.step_lower, float)
+            du[:] = np.asarray(s.step_upper, float)
+            if con.slot_side is not None:  # the bounds are a left foot's: mirrored laterally for a right foot
+                right = np.asarray(con.slot_side) < 0
+                dl[right, 1] = -s.step_upper[1]
+                du[right, 1] = -s.step_lower[1]
+            lb[L.off_sv :] = 0.0
+            self._schedule_key, self._schedule_value = key, (h_pyr, lb, ub)
+        h_pyr, lb, ub = self._schedule_value
+        return h_pyr, lb.copy(), ub.copy()
 
     def _lyapunov_linear(self, tick: TickInput, lin: Linearization):
         """Gradient rows and right-hand side of the linearised Lyapunov decrease at k = 1..N-1."""

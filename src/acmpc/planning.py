@@ -354,6 +354,15 @@ class ContactPlan:
             return fs
         return None
 
+    def contacts_at(self, foot: int, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised `contact` of ``foot`` at ``times`` [s]: (index into `footsteps_of(foot)` (n,) int,
+        in contact (n,) bool); the index is the last footstep started (0 before t = 0)."""
+        foot = self._check_foot(foot)
+        starts, _, ends = self._arrays[foot]
+        tt = np.asarray(times, dtype=float)
+        i = np.maximum(np.searchsorted(starts, tt, side="right") - 1, 0)
+        return i, (tt < ends[i]) | (tt < 0.0)
+
     def stance(self, t: float) -> tuple[Footstep | None, ...]:
         """Per foot (biped: left, right): the footstep in contact at time t [s], None while that foot swings.
 
@@ -507,7 +516,8 @@ class ComReference:
         self.zmp_knots = np.asarray(zmp_knots, dtype=float)
         self.com_height = float(com_height)
         self._plan = plan
-        for a in (self.times, self.position, self.velocity, self.acceleration):
+        self._pva = np.hstack([self.position, self.velocity, self.acceleration])  # (K, 9): one gather per `sample`
+        for a in (self.times, self.position, self.velocity, self.acceleration, self._pva):
             a.setflags(write=False)
 
     @property
@@ -527,6 +537,7 @@ class ComReference:
         between samples; before 0 the first sample is held, after the last
         sample its position is held with zero velocity and acceleration.
         """
+        scalar = np.ndim(t) == 0
         tt = np.atleast_1d(np.asarray(t, dtype=float))
         ts = self.times
         if len(ts) == 1:
@@ -534,19 +545,18 @@ class ComReference:
             w = np.zeros(tt.shape)
         else:
             u = np.clip((tt - ts[0]) / (ts[1] - ts[0]), 0.0, len(ts) - 1.0)
-            idx = np.minimum(np.floor(u).astype(int), len(ts) - 2)
+            idx = np.minimum(u.astype(int), len(ts) - 2)  # u >= 0: truncation is the floor
             w = u - idx
         j = np.minimum(idx + 1, len(ts) - 1)
         w = w[:, None]
-        pos = (1.0 - w) * self.position[idx] + w * self.position[j]
-        vel = (1.0 - w) * self.velocity[idx] + w * self.velocity[j]
-        acc = (1.0 - w) * self.acceleration[idx] + w * self.acceleration[j]
+        pva = self._pva
+        out = (1.0 - w) * pva[idx] + w * pva[j]  # (n, 9): position, velocity, acceleration
         after = tt > ts[-1]
-        vel[after] = 0.0
-        acc[after] = 0.0
-        if np.ndim(t) == 0:
-            return pos[0], vel[0], acc[0]
-        return pos, vel, acc
+        if after.any():
+            out[after, 3:] = 0.0
+        if scalar:
+            out = out[0]
+        return out[..., 0:3], out[..., 3:6], out[..., 6:9]
 
     def zmp(self, t: np.ndarray | float) -> np.ndarray:
         """Planned ZMP/CoP reference [m] (world xy) at times t [s]: (n, 2) or (2,)."""

@@ -49,11 +49,17 @@ class SparsePattern:
         sl = self._slices[name]
         self.values[sl] = np.broadcast_to(np.asarray(values, dtype=float).ravel() if np.ndim(values) else values, (sl.stop - sl.start,))
 
+    def block(self, name: str) -> np.ndarray:
+        """Writable view of block ``name``'s values (flat, in the order its triplets were added)."""
+        return self.values[self._slices[name]]
+
     def matrix(self) -> sp.csc_matrix:
         """The current values as a CSC matrix with the fixed pattern (duplicates summed)."""
         return self._full.assemble(self.values)
 
-    def submatrix(self, rows: np.ndarray, cols: np.ndarray, drop: dict[str, np.ndarray] | None = None) -> sp.csc_matrix:
+    def submatrix(
+        self, rows: np.ndarray, cols: np.ndarray, drop: dict[str, np.ndarray] | None = None, key: bytes | None = None
+    ) -> sp.csc_matrix:
         """The current values restricted to ``rows`` x ``cols``, renumbered.
 
         ``rows`` and ``cols`` are boolean masks (kept in their natural order)
@@ -62,11 +68,13 @@ class SparsePattern:
         KKT solver see the block structure).  ``drop`` maps block names to
         boolean masks (broadcast to the block's value shape) of entries known
         to be zero at this tick; they leave the pattern.  Sub-patterns are
-        cached by their selections, so a schedule that repeats costs one
-        ``bincount`` per matrix.
+        cached by their selections (or by ``key``, which the caller guarantees
+        identifies them), so a schedule that repeats costs one ``bincount``
+        per matrix.
         """
         drop = drop or {}
-        key = rows.tobytes() + b"|" + cols.tobytes() + b"".join(k.encode() + np.asarray(v).tobytes() for k, v in sorted(drop.items()))
+        if key is None:
+            key = rows.tobytes() + b"|" + cols.tobytes() + b"".join(k.encode() + np.asarray(v).tobytes() for k, v in sorted(drop.items()))
         st = self._sub_cache.get(key)
         if st is None:
             new_row = _renumber(rows, self.shape[0])
@@ -112,9 +120,37 @@ class _Structure:
     def assemble(self, values: np.ndarray) -> sp.csc_matrix:
         v = values if self.sel is None else values[self.sel]
         data = np.bincount(self.slot, weights=v, minlength=self.nnz)
-        m = sp.csc_matrix(self.shape)
-        m.data, m.indices, m.indptr = data, self.indices.copy(), self.indptr.copy()
-        return m
+        return csc_from_arrays(data, self.indices.copy(), self.indptr.copy(), self.shape)
+
+
+def _csc_direct(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, shape: tuple[int, int]) -> sp.csc_matrix:
+    m = sp.csc_matrix.__new__(sp.csc_matrix)
+    m._shape = (int(shape[0]), int(shape[1]))
+    m.data, m.indices, m.indptr = data, indices, indptr
+    return m
+
+
+def _direct_works() -> bool:
+    """Whether this scipy accepts a CSC matrix built without its (format-checking) constructor."""
+    try:
+        m = _csc_direct(np.array([1.0, 2.0]), np.array([0, 1], np.int32), np.array([0, 1, 2], np.int32), (2, 2))
+        return m.shape == (2, 2) and m.nnz == 2 and np.array_equal(m.toarray(), np.diag([1.0, 2.0])) and \
+            np.array_equal(m @ np.ones(2), [1.0, 2.0])
+    except Exception:  # noqa: BLE001 - any failure: use the constructor
+        return False
+
+
+_DIRECT = _direct_works()
+
+
+def csc_from_arrays(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, shape: tuple[int, int]) -> sp.csc_matrix:
+    """CSC matrix on arrays already in canonical CSC form (sorted, no duplicates: as `_csc_structure` makes them).
+
+    Skips scipy's format check (~10 us of a ~15 us constructor, three times per MPC tick) where this scipy
+    allows it; the constructor otherwise."""
+    if _DIRECT:
+        return _csc_direct(data, indices, indptr, shape)
+    return sp.csc_matrix((data, indices, indptr), shape=shape)
 
 
 def _csc_structure(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], sel: np.ndarray | None = None) -> _Structure:
