@@ -336,25 +336,43 @@ def test_nan_data_is_failed():
 # --------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("pool", [1, 16])
 @pytest.mark.parametrize("dense", [False, True])
 @pytest.mark.parametrize("name", PERSISTENT)
-def test_persistent_sequence_with_pattern_change(name, dense):
+def test_persistent_sequence_with_pattern_change(name, dense, pool):
     fam = QPFamily(seed=6)
     rng = np.random.default_rng(16)
     alt_A = moved_entry(fam.mask_A, rng)
     alt_G = moved_entry(fam.mask_G, rng)
-    be = make_backend(name, QPSettings(eps_abs=1e-7, dense=dense))
+    be = make_backend(name, QPSettings(eps_abs=1e-7, dense=dense, pattern_pool=pool))
     for k in range(20):
-        if k == 10:  # same nnz count, different indices: must re-setup
+        if k in (10, 15):  # same nnz count, different indices: must re-setup (or bring back its solver)
             prob = fam.problem(rng, mask_A=alt_A, mask_G=alt_G)
         else:
             prob = fam.problem(rng)
         res = be.solve(prob)
         assert_matches(res, prob, reference(prob), f"{name} tick {k}")
     if dense and be.uses_dense:  # the dense solvers do not depend on the pattern
-        assert be.n_setups == 1 and be.n_updates == 19
-    else:  # setup at 0, re-setup at 10 and back at 11
-        assert be.n_setups == 3 and be.n_updates == 17
+        assert be.n_setups == 1 and be.n_updates == 19 and be.n_pool_hits == 0
+    elif pool == 1:  # setup at 0, re-setup at 10, 11, 15 and 16
+        assert be.n_setups == 5 and be.n_updates == 15 and be.n_pool_hits == 0
+    else:  # setup at 0 and 10; at 11, 15 and 16 the kept solver of that pattern is updated
+        assert be.n_setups == 2 and be.n_updates == 18 and be.n_pool_hits == 3
+
+
+@pytest.mark.parametrize("name", PERSISTENT)
+def test_pattern_pool_keeps_at_most_its_size(name):
+    fam = QPFamily(seed=11)
+    rng = np.random.default_rng(21)
+    masks = [(fam.mask_A, fam.mask_G)]
+    for _ in range(3):
+        masks.append((moved_entry(masks[-1][0], rng), moved_entry(masks[-1][1], rng)))
+    be = make_backend(name, QPSettings(eps_abs=1e-7, pattern_pool=2))
+    order = [0, 1, 0, 2, 3, 0, 3]  # pool of 2: 0, 1 set up; 0 kept; 2, 3 set up (1 dropped); 0 again set up; 3 kept
+    for i in order:
+        prob = fam.problem(rng, mask_A=masks[i][0], mask_G=masks[i][1])
+        assert_matches(be.solve(prob), prob, reference(prob), f"{name} pattern {i}")
+    assert be.n_setups == 5 and be.n_pool_hits == 2
 
 
 @pytest.mark.parametrize("name", PERSISTENT)

@@ -163,9 +163,13 @@ class SolverConfig:
     dense: bool = False
     # piqp's KKT solver; the MPC's QP comes stage by stage, which "sparse_multistage" exploits
     kkt_solver: str = "sparse_multistage"
+    # solver objects kept, one per sparsity pattern (the contact schedules of a walk recur every step)
+    pattern_pool: int = 16
 
     def __post_init__(self) -> None:
         _positive("eps_abs", self.eps_abs)
+        if isinstance(self.pattern_pool, bool) or not isinstance(self.pattern_pool, int) or self.pattern_pool < 1:
+            raise ConfigError("solver.pattern_pool", f"must be an integer >= 1, got {self.pattern_pool!r}")
         if self.kkt_solver not in KKT_SOLVERS:
             raise ConfigError("solver.kkt_solver", f"got {self.kkt_solver!r}, allowed: {', '.join(KKT_SOLVERS)}")
 

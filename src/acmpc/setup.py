@@ -73,6 +73,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
                 warm_start=sc.solver.warm_start,
                 dense=sc.solver.dense,
                 kkt_solver=sc.solver.kkt_solver,
+                pattern_pool=sc.solver.pattern_pool,
                 time_limit_s=1e-3 * sc.mpc.time_budget_ms if sc.mpc.time_budget_ms > 0 else None,
             ),
         )

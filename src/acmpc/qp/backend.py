@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import qpsolvers
 
-from .canonical import _Canon, _copy_key, _exc_text, _keys_equal
+from .canonical import _Canon, _copy_key, _exc_text, _key_digest, _keys_equal
 from .types import QPResult, QPSettings, QPStatus
 
 
@@ -131,23 +131,51 @@ class QPBackend(abc.ABC):
 
 
 class _PersistentBackend(QPBackend):
-    """Setup once per pattern, then update values in place."""
+    """Setup once per pattern, then update values in place.
+
+    Up to ``settings.pattern_pool`` patterns are kept, each with its solver
+    object and warm start: a pattern seen before is updated, not set up again.
+    """
 
     persistent = True
     uses_dense = False  # does this backend honour settings.dense
+    _pattern_attrs: tuple[str, ...] = ()  # the subclass's per-pattern attributes (made by `_setup`)
+    _BASE_ATTRS = ("_solver", "_key", "_last", "_x", "_warm")
 
     def __init__(self, settings: QPSettings = QPSettings()):
         super().__init__(settings)
         self.n_setups = 0  # number of (re-)creations of the solver object
         self.n_updates = 0  # number of in-place updates
+        self.n_pool_hits = 0  # updates of a pattern kept from before the last pattern change
         self.reset()
 
     def reset(self) -> None:
+        self._pool: dict[bytes, dict[str, Any]] = {}  # pattern digest -> saved attributes (insertion = age)
+        self._digest: bytes | None = None
+        self._forget_current()
+
+    def _forget_current(self) -> None:
         self._solver: Any = None
         self._key: tuple | None = None
         self._last: dict[str, np.ndarray] = {}
         self._x: np.ndarray | None = None  # last good primal
         self._warm: Any = None  # last good duals, solver layout
+
+    def _switch_pattern(self, digest: bytes) -> bool:
+        """Park the current pattern's solver in the pool and bring back ``digest``'s; True if it was there."""
+        attrs = self._BASE_ATTRS + self._pattern_attrs
+        saved = self._pool.pop(digest, None)
+        if self._solver is not None and self._digest is not None and self._digest != digest:
+            self._pool[self._digest] = {a: getattr(self, a, None) for a in attrs}
+            while len(self._pool) > max(self.settings.pattern_pool - 1, 0):
+                self._pool.pop(next(iter(self._pool)))  # the least recently used
+        self._digest = digest
+        if saved is None:
+            self._forget_current()
+            return False
+        for a, v in saved.items():
+            setattr(self, a, v)
+        return True
 
     @property
     def _dense(self) -> bool:
@@ -164,11 +192,17 @@ class _PersistentBackend(QPBackend):
     def _solve(self, canon, problem, initvals, t0):
         key = canon.key(with_pattern=not self._dense)
         if self._solver is None or not _keys_equal(key, self._key):
-            self.reset()
-            self._setup(canon)
-            self._key = _copy_key(key)
-            self.n_setups += 1
-            how = "setup"
+            if self._switch_pattern(_key_digest(key)) and _keys_equal(key, self._key):
+                self._update(canon)
+                self.n_updates += 1
+                self.n_pool_hits += 1
+                how = "update, pattern kept"
+            else:
+                self._forget_current()
+                self._setup(canon)
+                self._key = _copy_key(key)
+                self.n_setups += 1
+                how = "setup"
         else:
             self._update(canon)
             self.n_updates += 1

@@ -189,6 +189,11 @@ def _keys_equal(a: tuple | None, b: tuple | None) -> bool:
     return True
 
 
+def _key_digest(key: tuple) -> bytes:
+    """Bytes that identify a `_Canon.key` (for looking patterns up)."""
+    return b"|".join(k.tobytes() + str(k.dtype).encode() if isinstance(k, np.ndarray) else repr(k).encode() for k in key)
+
+
 def _copy_key(key: tuple) -> tuple:
     return tuple(k.copy() if isinstance(k, np.ndarray) else k for k in key)
 

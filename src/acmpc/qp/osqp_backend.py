@@ -17,6 +17,7 @@ class _OSQPBackend(_PersistentBackend):
     """OSQP 1.x: setup once (P upper triangle, [A; G; I_box]), then update."""
 
     name = "osqp"
+    _pattern_attrs = ("_up_idx", "_stack", "_m")
 
     def _bounds(self, canon: _Canon):
         l = np.concatenate([canon.b, np.full(canon.m_in, -np.inf), canon.lb[canon.box_idx]])

@@ -18,6 +18,7 @@ class _PIQPBackend(_PersistentBackend):
 
     name = "piqp"
     uses_dense = True
+    _pattern_attrs = ("_keep", "_gsub")
 
     # Rows of G with h = +inf are dropped (PIQP would print a warning to
     # stdout at every setup); which rows those are is part of the pattern key.

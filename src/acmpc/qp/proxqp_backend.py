@@ -18,6 +18,7 @@ class _ProxQPBackend(_PersistentBackend):
 
     name = "proxqp"
     uses_dense = True
+    _pattern_attrs = ("_stack", "_n_in")
 
     def _rows(self, canon: _Canon):
         l = np.concatenate([np.full(canon.m_in, -np.inf), canon.lb[canon.box_idx]])

@@ -63,6 +63,9 @@ class QPSettings:
     # piqp's sparse KKT solver ("sparse_multistage" exploits a problem whose variables come stage by
     # stage, as the MPC's do); other backends ignore it
     kkt_solver: str = "sparse_ldlt"
+    # persistent backends: solver objects kept, one per sparsity pattern, so that a pattern that comes back
+    # (a walk's contact schedules recur every step) is updated in place instead of set up again; 1: the last only
+    pattern_pool: int = 16
 
     def __post_init__(self) -> None:
         def bad(field: str, msg: str) -> ConfigError:
@@ -80,3 +83,5 @@ class QPSettings:
             raise bad("residual_tol", f"must be a finite number > 0, got {self.residual_tol!r}")
         if self.kkt_solver not in KKT_SOLVERS:
             raise bad("kkt_solver", f"got {self.kkt_solver!r}, allowed: {', '.join(KKT_SOLVERS)}")
+        if isinstance(self.pattern_pool, bool) or not isinstance(self.pattern_pool, int) or self.pattern_pool < 1:
+            raise bad("pattern_pool", f"must be an integer >= 1, got {self.pattern_pool!r}")
