@@ -323,6 +323,8 @@ class ContactPlan:
             (np.array(st, float), np.array([f.yaw for f in fs], float), np.array([f.t_end for f in fs], float))
             for st, fs in zip(self._starts, self._per_foot)
         )
+        # per foot: its yaw if every footstep of that foot has the same one (a straight walk), else None
+        self._yaw_constant = tuple(float(a[1][0]) if np.all(a[1] == a[1][0]) else None for a in self._arrays)
         # per foot: (t_r (n,), s_r (n,)) of each footstep's landing swing (t_r = inf: not retimed)
         self._anchor_arrays = tuple(
             (np.array([self.anchors.get(f.index, (math.inf, 0.0))[0] for f in fs], float),
@@ -453,6 +455,9 @@ class ContactPlan:
         """Yaw [rad] of ``foot`` at times t [s]: stance yaw, or the minimum-jerk swing yaw."""
         foot = self._check_foot(foot)
         fs = self._per_foot[foot]
+        constant = self._yaw_constant[foot]
+        if constant is not None:  # every footstep of the foot has this yaw: so has every swing
+            return constant if np.ndim(t) == 0 else np.full(np.shape(t), constant)
         if np.ndim(t) == 0:  # scalar: no arrays
             t = float(t)
             i = self._last_started(foot, t)
@@ -537,9 +542,18 @@ class ComReference:
         between samples; before 0 the first sample is held, after the last
         sample its position is held with zero velocity and acceleration.
         """
+        ts = self.times
+        if np.ndim(t) == 0 and len(ts) > 1:  # scalar: the same arithmetic without index arrays
+            tf = float(t)
+            u = min(max((tf - ts[0]) / (ts[1] - ts[0]), 0.0), len(ts) - 1.0)
+            i = min(int(u), len(ts) - 2)
+            w = u - i
+            row = (1.0 - w) * self._pva[i] + w * self._pva[i + 1]
+            if tf > ts[-1]:
+                row[3:] = 0.0
+            return row[0:3], row[3:6], row[6:9]
         scalar = np.ndim(t) == 0
         tt = np.atleast_1d(np.asarray(t, dtype=float))
-        ts = self.times
         if len(ts) == 1:
             idx = np.zeros(tt.shape, dtype=int)
             w = np.zeros(tt.shape)
