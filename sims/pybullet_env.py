@@ -397,6 +397,7 @@ class HumanoidEnv:
             self.step_count = 0
             self.step_wall_s = 0.0  # [s] wall time spent in p.stepSimulation
             self.tau = np.zeros(self.jmap.n)  # applied (clipped), Pinocchio order
+            self._tau_pb: tuple[np.ndarray, list[float]] = (self.tau, [0.0] * self.jmap.n)  # (tau, in PyBullet order as a list)
             self.tau_cmd = np.zeros(self.jmap.n)
             self.clipped = np.zeros(self.jmap.n, dtype=bool)
             self.clip_counts = np.zeros(self.jmap.n, dtype=int)
@@ -486,9 +487,8 @@ class HumanoidEnv:
         pos, orn = p.getBasePositionAndOrientation(self.robot, physicsClientId=c)
         lin, ang = p.getBaseVelocity(self.robot, physicsClientId=c)
         js = p.getJointStates(self.robot, self._joint_indices_list, physicsClientId=c)
-        jp = [s[0] for s in js]
-        jv = [s[1] for s in js]
-        return self.bridge.pinocchio_state(pos, orn, lin, ang, jp, jv)
+        jpv = np.array([s[:2] for s in js])  # (n, 2): position, velocity
+        return self.bridge.pinocchio_state(pos, orn, lin, ang, jpv[:, 0], jpv[:, 1])
 
     def reset_state(self, q: np.ndarray, v: np.ndarray | None = None) -> None:
         """Teleport the robot to the Pinocchio state ``(q, v)`` (v None: at rest)."""
@@ -535,6 +535,7 @@ class HumanoidEnv:
             raise ValueError("non-finite torque")
         self.tau_cmd = tau.copy()
         self.tau = np.clip(tau, -self.effort_limit, self.effort_limit)
+        self._tau_pb = (self.tau, self.jmap.to_pybullet(self.tau).tolist())
         self.clipped = np.abs(tau) > self.effort_limit
         self.clip_counts += self.clipped
         return self.clipped.copy()
@@ -547,11 +548,13 @@ class HumanoidEnv:
         """Advance ``n`` time steps (torques and external forces re-applied before each)."""
         c = self.client
         for _ in range(int(n)):
+            if self._tau_pb[0] is not self.tau:  # self.tau replaced without set_torques
+                self._tau_pb = (self.tau, self.jmap.to_pybullet(self.tau).tolist())
             p.setJointMotorControlArray(
                 self.robot,
                 self._joint_indices_list,
                 p.TORQUE_CONTROL,
-                forces=self.jmap.to_pybullet(self.tau).tolist(),
+                forces=self._tau_pb[1],
                 physicsClientId=c,
             )
             self._apply_external_forces()
@@ -837,19 +840,21 @@ class HumanoidEnv:
         """(link, point on ground, force on robot, normal force) of every robot-ground contact point."""
         if self._contact_cache is not None and self._contact_cache[0] == self.step_count:
             return self._contact_cache[1]
+        robot, plane = self.robot, self.plane
+        cps = [  # unfiltered: internal A/B order
+            cp for cp in p.getContactPoints(physicsClientId=self.client)
+            if (cp[1] == robot and cp[2] == plane) or (cp[1] == plane and cp[2] == robot)
+        ]
         out = []
-        for cp in p.getContactPoints(physicsClientId=self.client):  # unfiltered: internal A/B order
-            a, b = cp[1], cp[2]
-            if {a, b} != {self.robot, self.plane}:
-                continue
-            f_on_a = (
-                cp[9] * np.asarray(cp[7]) + cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
-            )
-            if a == self.robot:
-                link, force, ground_pt = cp[3], f_on_a, np.asarray(cp[6])
-            else:
-                link, force, ground_pt = cp[4], -f_on_a, np.asarray(cp[5])
-            out.append((int(link), ground_pt, force, float(cp[9])))
+        if cps:
+            # force on A: normal * normal_on_B + friction_1 * dir_1 + friction_2 * dir_2, all points at once
+            mag = np.array([(cp[9], cp[10], cp[12]) for cp in cps])  # (k, 3)
+            dirs = np.array([(cp[7], cp[11], cp[13]) for cp in cps])  # (k, 3 directions, 3)
+            f_on_a = mag[:, 0:1] * dirs[:, 0] + mag[:, 1:2] * dirs[:, 1] + mag[:, 2:3] * dirs[:, 2]
+            on_a = [cp[1] == robot for cp in cps]
+            ground = np.array([cp[6] if a else cp[5] for cp, a in zip(cps, on_a)])  # the point on the ground
+            for k, (cp, a) in enumerate(zip(cps, on_a)):
+                out.append((int(cp[3] if a else cp[4]), ground[k], f_on_a[k] if a else -f_on_a[k], float(cp[9])))
         self._contact_cache = (self.step_count, out)
         return out
 

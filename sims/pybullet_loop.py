@@ -136,15 +136,15 @@ def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray) -> np.ndarra
     midpoint for a box; CoM + offset turned by the measured heading (root link yaw); or the
     point fixed in the carrying link's URDF frame (``payload.offset_frame = "link"``)."""
     d = run.wbc.data
-    m = run.wbc.model
+    fid = run.wbc.frame_id
     pl = sc.payload
     if pl.kind == "box" and run.env.quadruped:  # on the trunk: the controller knows the trunk, not the offset
-        return d.oMf[m.getFrameId(run.env.spec.trunk_frame)].translation.copy()
+        return d.oMf[fid(run.env.spec.trunk_frame)].translation.copy()
     if pl.kind == "box":
-        pts = [d.oMf[m.getFrameId(f)].translation for f in run.setup.robot.spec.hand_frames]
-        return np.mean(pts, axis=0)
+        pts = [d.oMf[fid(f)].translation for f in run.setup.robot.spec.hand_frames]
+        return sum(pts) / len(pts)  # the same arithmetic as np.mean over the points
     if pl.offset_frame == "link":
-        return d.oMf[m.getFrameId(pl.link)].act(np.asarray(pl.offset, float))
+        return d.oMf[fid(pl.link)].act(np.asarray(pl.offset, float))
     return com + rot_z(_yaw(d.oMf[run.wbc.base_id].rotation)) @ np.asarray(pl.offset, float)
 
 
@@ -158,7 +158,7 @@ def _external_estimate(run: PybulletRun, sc: Scenario, theta_hat: np.ndarray, p_
     m = run.wbc.model
     if not m.existFrame(link):
         return ()
-    origin = run.wbc.data.oMf[m.getFrameId(link)].translation
+    origin = run.wbc.data.oMf[run.wbc.frame_id(link)].translation
     return ((link, p_theta - origin, theta_hat),)
 
 
@@ -240,9 +240,9 @@ def _switch_contact(run: PybulletRun, foot: int, t: float, planned: bool, touchi
 
 def _fallen(env: HumanoidEnv, q: np.ndarray) -> bool:
     """`HumanoidEnv.fallen` from an already-read configuration: base too low or tilted past max_tilt."""
-    x, y, z, w = q[3:7]
+    x, y = float(q[3]), float(q[4])
     r22 = 1.0 - 2.0 * (x * x + y * y)  # R[2, 2] of the base orientation
-    return bool(q[2] < env.min_base_height or np.arccos(np.clip(r22, -1.0, 1.0)) > env.max_tilt)
+    return bool(q[2] < env.min_base_height or math.acos(min(max(r22, -1.0), 1.0)) > env.max_tilt)
 
 
 def _saturation(log: RunLog, names: list[str], ratio: float = 0.97) -> dict[str, int]:
@@ -333,9 +333,9 @@ class PybulletPlant:
         model, data = env.model, env.data
         self.q, self.v = q, v = env.state()
         self.rotation = pin.Quaternion(q[3:7]).toRotationMatrix()  # floating base orientation (world)
-        self.x = x = centroidal_state(model, data, q, v)  # also fills data (CoM, frames) for this state
+        self.x = x = centroidal_state(model, data, q, v)  # also fills data (joint placements, CoM) for this state
         env.set_com_estimate(x[0:3])  # point loads ahead of the CoM use it until the next whole-body tick
-        pin.framesForwardKinematics(model, data, q)
+        pin.updateFramePlacements(model, data)  # the joint placements are this state's already
         if i % self.mpc_every == 0:
             self.heading = float(ctrl.reference.heading(t))  # planned yaw, refreshed at the MPC rate
         self.p_theta = _payload_point(run, sc, x[0:3])

@@ -23,6 +23,7 @@ without a simulator; `sims/pybullet_env.py` reads the arrays from PyBullet.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -121,22 +122,38 @@ def base_from_inertial(
     ``q_base = (p_B world, quat_B xyzw with w >= 0)``; ``v_base = (R_B^T
     v_B, R_B^T w)`` with ``v_B`` the world velocity of the base origin.
     """
-    p_I = np.asarray(pos_inertial_world, dtype=float)
-    R_I = quat_to_matrix(quat_xyzw)
-    r = np.asarray(local_inertial_pos, dtype=float)
-    R_loc = quat_to_matrix(local_inertial_orn)
-    R_B = R_I @ R_loc.T  # R_I = R_B R_loc
+    loc = _canonical(np.asarray(local_inertial_orn, dtype=float))
+    return _base_from_inertial(
+        pos_inertial_world, quat_xyzw, lin_vel_world, ang_vel_world,
+        np.asarray(local_inertial_pos, dtype=float), quat_to_matrix(loc).T, quat_conjugate(loc),
+    )
+
+
+def _base_from_inertial(
+    pos_inertial_world: Sequence[float],
+    quat_xyzw: Sequence[float],
+    lin_vel_world: Sequence[float],
+    ang_vel_world: Sequence[float],
+    r: np.ndarray,
+    R_loc_T: np.ndarray,
+    quat_loc_inv: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`base_from_inertial` with the inertial frame's pose in the base frame precomputed:
+    ``r`` (3,) [m], ``R_loc_T`` its rotation transposed (3, 3), ``quat_loc_inv`` its inverse
+    quaternion (x, y, z, w).  The base quaternion is ``quat_I * quat_loc^-1`` (normalised, w >= 0)."""
+    R_B = quat_to_matrix(quat_xyzw) @ R_loc_T  # R_I = R_B R_loc
     r_world = R_B @ r  # inertial origin minus base origin, world
-    p_B = p_I - r_world
-    w = np.asarray(ang_vel_world, dtype=float)
-    v_B = np.asarray(lin_vel_world, dtype=float) - cross(w, r_world)
     q_base = np.empty(7)
-    q_base[0:3] = p_B
-    q_base[3:7] = matrix_to_quat(R_B)
-    v_base = np.empty(6)
-    v_base[0:3] = R_B.T @ v_B
-    v_base[3:6] = R_B.T @ w
-    return q_base, v_base
+    q_base[0:3] = np.asarray(pos_inertial_world, dtype=float) - r_world
+    qx, qy, qz, qw = quat_multiply(quat_xyzw, quat_loc_inv).tolist()
+    scale = (1.0 if qw >= 0.0 else -1.0) / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    q_base[3:7] = (qx * scale, qy * scale, qz * scale, qw * scale)
+    # 3-vectors as floats: v_B = v_I - w x r_world, the world velocity of the base origin
+    wx, wy, wz = (float(c) for c in ang_vel_world)
+    vx, vy, vz = (float(c) for c in lin_vel_world)
+    rx, ry, rz = r_world.tolist()
+    lv = np.array([[vx - (wy * rz - wz * ry), vy - (wz * rx - wx * rz), vz - (wx * ry - wy * rx)], [wx, wy, wz]])
+    return q_base, (lv @ R_B).ravel()  # (R_B' v_B, R_B' w)
 
 
 def inertial_from_base(
@@ -295,6 +312,8 @@ class StateBridge:
         self.joints = JointMap(pb_joint_names, model)
         self.local_inertial_pos = np.array(local_inertial_pos, dtype=float)
         self.local_inertial_orn = _canonical(np.array(local_inertial_orn, dtype=float))
+        self._R_loc_T = quat_to_matrix(self.local_inertial_orn).T
+        self._quat_loc_inv = quat_conjugate(self.local_inertial_orn)
 
     def pinocchio_state(
         self,
@@ -306,8 +325,8 @@ class StateBridge:
         joint_vel: Sequence[float],
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(q, v)`` in Pinocchio's convention from PyBullet's readings (see `PyBulletState`)."""
-        q_base, v_base = base_from_inertial(
-            base_pos, base_orn, base_lin_vel, base_ang_vel, self.local_inertial_pos, self.local_inertial_orn
+        q_base, v_base = _base_from_inertial(
+            base_pos, base_orn, base_lin_vel, base_ang_vel, self.local_inertial_pos, self._R_loc_T, self._quat_loc_inv
         )
         q = np.empty(self.model.nq)
         v = np.empty(self.model.nv)

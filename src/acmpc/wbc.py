@@ -38,6 +38,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
 import time
 
 import numpy as np
@@ -211,20 +212,40 @@ class WholeBodyController:
         self.q_max = np.where(bounded, hi, np.inf)
         vmax = np.asarray(model.velocityLimit, float)[self._lim_v]
         self.v_max = np.where(vmax > 0, vmax, np.inf)
+        self._upper = np.triu(np.ones((self.nv, self.nv), dtype=bool))  # the mass matrix's stored triangle
+        self._frame_ids: dict[str, int] = {}
+        self._layouts: dict[tuple[bool, ...], _Layout] = {}
+
+    def frame_id(self, name: str) -> int:
+        """Pinocchio frame id of ``name`` (looked up once)."""
+        fid = self._frame_ids.get(name)
+        if fid is None:
+            fid = self._frame_ids[name] = self.model.getFrameId(name)
+        return fid
+
+    def _layout(self, stance: tuple[bool, ...]) -> "_Layout":
+        """The index arrays of one stance pattern (built on its first use)."""
+        lay = self._layouts.get(stance)
+        if lay is None:
+            lay = self._layouts[stance] = _Layout.build(self, stance)
+        return lay
 
     def _kinematics(self, q: np.ndarray, v: np.ndarray) -> None:
         m, d = self.model, self.data
-        pin.computeAllTerms(m, d, q, v)
-        pin.forwardKinematics(m, d, q, v, self._a0)
+        pin.crba(m, d, q)  # M (upper triangle)
+        pin.nonLinearEffects(m, d, q, v)
+        pin.computeJointJacobians(m, d, q)
+        pin.jacobianCenterOfMass(m, d, q, False)
+        pin.forwardKinematics(m, d, q, v, self._a0)  # drift accelerations (v_dot = 0)
         pin.updateFramePlacements(m, d)
-        pin.centerOfMass(m, d, q, v, self._a0)
+        pin.centerOfMass(m, d, pin.KinematicLevel.ACCELERATION, False)  # com, vcom, acom from the pass above
 
     def _frame(self, fid: int, v: np.ndarray):
         """(J 6xnv, drift acceleration 6, velocity 6, placement) of a frame, LOCAL_WORLD_ALIGNED."""
         m, d = self.model, self.data
         J = pin.getFrameJacobian(m, d, fid, pin.LOCAL_WORLD_ALIGNED)
         acc = pin.getFrameClassicalAcceleration(m, d, fid, pin.LOCAL_WORLD_ALIGNED)
-        return J, np.concatenate([acc.linear, acc.angular]), J @ v, d.oMf[fid]
+        return J, acc.vector, J @ v, d.oMf[fid]
 
     def acceleration_bounds(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(v indices, a_lo, a_hi) [rad/s^2]: joint accelerations that keep position and velocity limits.
@@ -237,64 +258,97 @@ class WholeBodyController:
         h, hv, mg = s.limit_horizon_s, s.velocity_horizon_s, s.limit_margin_rad
         qj = q[self._lim_q]
         vj = v[self._lim_v]
-        with np.errstate(invalid="ignore"):
-            a_hi_p = 2.0 * (self.q_max - mg - qj - vj * h) / h**2
-            a_lo_p = 2.0 * (self.q_min + mg - qj - vj * h) / h**2
+        qn = qj + vj * h  # finite q, v: no inf - inf below
+        a_hi_p = 2.0 * (self.q_max - mg - qn) / h**2
+        a_lo_p = 2.0 * (self.q_min + mg - qn) / h**2
         a_hi_v = (self.v_max - vj) / hv
         a_lo_v = (-self.v_max - vj) / hv
         a_hi = np.minimum(a_hi_p, a_hi_v)
         a_lo = np.maximum(a_lo_p, a_lo_v)
         clash = a_lo > a_hi
-        a_hi = np.where(clash, a_hi_p, a_hi)
-        a_lo = np.where(clash, np.minimum(a_lo_p, a_hi_p), a_lo)
+        if clash.any():
+            a_hi = np.where(clash, a_hi_p, a_hi)
+            a_lo = np.where(clash, np.minimum(a_lo_p, a_hi_p), a_lo)
         return self._lim_v, a_lo, a_hi
 
     def compute(self, q: np.ndarray, v: np.ndarray, cmd: WbcCommand) -> WbcOutput:
-        """Joint torques for the command at state (q, v) (Pinocchio convention)."""
+        """Joint torques for the command at state (q, v) (Pinocchio convention).
+
+        The QP goes to quadprog as ``min 1/2 x'Hx + g'x  s.t.  C x >= c`` (the first ``n_eq`` rows
+        equalities): the rows are assembled once per tick in one array, from which each attempt
+        (pruned torque and joint-limit rows, all rows, no joint-limit rows) takes its rows.
+        """
         s = self.settings
         nv = self.nv
+        na = nv - 6
         self._kinematics(q, v)
         d = self.data
-        M = d.M.copy()
-        M = np.triu(M) + np.triu(M, 1).T
-        h = d.nle.copy()
+        M = d.M
+        M = np.where(self._upper, M, M.T)  # the stored upper triangle, mirrored
+        h = d.nle
+        lay = self._layout(tuple(bool(x) for x in cmd.stance))
         groups = self.contacts.groups
-        stance_feet = [i for i in range(self.contacts.n_surfaces) if cmd.stance[i]]
-        offs = np.cumsum([0] + [3 * len(groups[i]) for i in stance_feet])  # force columns of each stance surface
-        nf = int(offs[-1])
-        n = nv + nf
-        # contact Jacobians of the corners (world-aligned linear), stacked (nf x nv)
-        Jc = np.zeros((nf, nv))
-        eq_rows: list[np.ndarray] = []
-        eq_rhs: list[np.ndarray] = []
-        H = np.zeros((n, n))
-        g = np.zeros(n)
+        nf, n, ne = lay.nf, lay.n, lay.n_eq
+        # kinematics of every surface with a stance or swing row
+        frames = {}
+        for foot in range(self.contacts.n_surfaces):
+            if cmd.stance[foot] or cmd.swing[foot] is not None:
+                frames[foot] = self._frame(self.sole_ids[foot], v)
+        # joint-limit bounds on v_dot (position and velocity limits)
+        if s.joint_limits:
+            lim_v, a_lo, a_hi = self.acceleration_bounds(q, v)
+            fin_hi, fin_lo = np.isfinite(a_hi), np.isfinite(a_lo)
+        else:
+            lim_v, a_lo, a_hi = self._lim_v[:0], np.zeros(0), np.zeros(0)
+            fin_hi = fin_lo = np.zeros(0, bool)
+        v_hi, v_lo = lim_v[fin_hi], lim_v[fin_lo]
+        b_hi, b_lo = a_hi[fin_hi], a_lo[fin_lo]
+        n_hi, n_lo = len(v_hi), len(v_lo)
+        # the constraint rows of every attempt, C x >= c: equalities, pyramids, torque limits (upper,
+        # lower), joint limits (upper, lower)
+        e0 = lay.n_fixed + 2 * na  # first joint-limit row
+        C = np.zeros((e0 + n_hi + n_lo, n))
+        c = np.empty(e0 + n_hi + n_lo)
+        c[6:ne] = 0.0
+        if nf:
+            J_st = np.concatenate([frames[f][0] for f in lay.stance_feet])  # (6 S, nv)
+            R_st = np.stack([frames[f][3].rotation for f in lay.stance_feet])  # (S, 3, 3)
+            r = np.einsum("pij,pj->pi", R_st[lay.slot_of_point], lay.corners)  # sole corners: turned with the sole
+            if lay.point_foot_point.any():  # a point foot's contact: a world offset (its sphere's bottom)
+                r = np.where(lay.point_foot_point[:, None], lay.corners, r)
+            # corners' world linear Jacobians J_lin - [r]x J_ang: one product with the (3 P, 6 S) map
+            A = lay.A0.copy()
+            A[lay.skew_rows, lay.skew_cols] = (r[:, _SKEW_SRC] * _SKEW_SIGN).ravel()
+            JcT = (A @ J_st).T
+            f_des = cmd.forces[lay.points].ravel()
+        else:
+            R_st = np.zeros((0, 3, 3))
+            JcT = np.zeros((nv, 0))
+            f_des = np.zeros(0)
+        # floating-base dynamics rows: M_b v_dot + h_b = J_b' f + tau_ext_b
+        C[:6, :nv] = M[:6]
+        C[:6, nv:] = -JcT[:6]
+        # no slip: J_foot v_dot = -Jdot_foot v - kd v_foot (6 rows for a sole, 3 for a point foot)
+        for slot, foot in enumerate(lay.stance_feet):
+            J, drift, vel, _ = frames[foot]
+            r0, rows = lay.eq_start[slot], lay.eq_rows[slot]
+            C[r0 : r0 + rows, :nv] = J[:rows]
+            c[r0 : r0 + rows] = -drift[:rows] - s.kd_stance * vel[:rows]
+        # tasks: one stack of weighted rows (sqrt(w) J, sqrt(w) r), H = Jw'Jw, g = -Jw'rw
+        task_J: list[np.ndarray] = []
+        task_r: list[np.ndarray] = []
+        task_s: list[float] = []  # sqrt(w) per row
 
         def task(J: np.ndarray, r: np.ndarray, w: float) -> None:
-            H[:nv, :nv] += w * J.T @ J
-            g[:nv] -= w * J.T @ r
+            task_J.append(J)
+            task_r.append(r)
+            task_s.extend([math.sqrt(w)] * len(r))
 
-        f_des = np.zeros(nf)
-        for slot, foot in enumerate(stance_feet):
-            J, drift, vel, oMf = self._frame(self.sole_ids[foot], v)
-            R = oMf.rotation
-            o = offs[slot]
-            point_foot = len(groups[foot]) == 1
-            for c, point in enumerate(self.corners[foot]):
-                r = point if point_foot else R @ point  # a point foot's contact: a world offset (its sphere's bottom)
-                Jc[o + 3 * c : o + 3 * c + 3] = J[:3] - pin.skew(r) @ J[3:]
-            f_des[o : offs[slot + 1]] = cmd.forces[list(groups[foot])].ravel()
-            rows = 6 if len(groups[foot]) > 1 else 3  # a point foot may roll about its contact
-            row = np.zeros((rows, n))
-            row[:, :nv] = J[:rows]
-            eq_rows.append(row)
-            eq_rhs.append(-drift[:rows] - s.kd_stance * vel[:rows])
-        # swing feet
-        for foot in range(self.contacts.n_surfaces):
+        for foot in range(self.contacts.n_surfaces):  # swing feet
             tgt = cmd.swing[foot]
             if cmd.stance[foot] or tgt is None:
                 continue
-            J, drift, vel, oMf = self._frame(self.sole_ids[foot], v)
+            J, drift, vel, oMf = frames[foot]
             e_pos = tgt.position - oMf.translation
             a_lin = tgt.acceleration + s.kp_swing * e_pos + s.kd_swing * (tgt.velocity - vel[:3])
             if len(groups[foot]) == 1:  # a point foot: position only
@@ -305,144 +359,207 @@ class WholeBodyController:
             a_ang = s.kp_swing * e_rot + s.kd_swing * (np.array([0.0, 0.0, tgt.yaw_rate]) - vel[3:])
             task(J, np.concatenate([a_lin, a_ang]) - drift, s.w_swing)
         # CoM
-        Jcom = d.Jcom
         com, vcom = d.com[0], d.vcom[0]
         a_com = cmd.com_acc + s.kp_com * (cmd.com - com) + s.kd_com * (cmd.com_vel - vcom)
-        task(Jcom, a_com - d.acom[0], s.w_com)
-        # torso orientation
+        task(d.Jcom, a_com - d.acom[0], s.w_com)
+        # torso orientation: lean back against a forward payload moment (about the heading's lateral axis)
         J, drift, vel, oMf = self._frame(self.torso_id, v)
-        # lean back against a forward payload moment (about the heading's lateral axis)
-        c, sn = np.cos(cmd.heading), np.sin(cmd.heading)
-        pitch_moment = float(-sn * cmd.payload_moment[0] + c * cmd.payload_moment[1])
-        lean = float(np.clip(s.torso_lean_per_Nm * pitch_moment, 0.0, s.torso_lean_max))
-        R_des = rot_z(cmd.heading) @ _rot_y(-lean)
+        ch, sh = math.cos(cmd.heading), math.sin(cmd.heading)
+        pitch_moment = float(-sh * cmd.payload_moment[0] + ch * cmd.payload_moment[1])
+        lean = min(max(s.torso_lean_per_Nm * pitch_moment, 0.0), s.torso_lean_max)
+        R_head = rot_z(cmd.heading)
+        R_des = R_head @ _rot_y(-lean)
         e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
         task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_torso)
         if s.w_pelvis > 0:  # pelvis: upright, planned heading (without it the pelvis yaws off the feet in turns)
             J, drift, vel, oMf = self._frame(self.base_id, v)
-            R_des = rot_z(cmd.heading)
-            e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
+            e_rot = -(R_head @ pin.log3(R_head.T @ oMf.rotation))
             task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_pelvis)
-        # posture (joints only)
-        dq = pin.difference(self.model, q, self.q_posture)[6:]
+        sw = np.array(task_s)
+        Jw = np.concatenate(task_J)
+        Jw *= sw[:, None]
+        rw = np.concatenate(task_r)
+        rw *= sw
+        H = np.zeros((n, n))
+        g = np.empty(n)
+        H[:nv, :nv] = Jw.T @ Jw  # symmetric (one syrk)
+        g[:nv] = -(Jw.T @ rw)
+        # posture (joints only), forces and regularisation: diagonal
         wp = self.posture_weights
-        H[6:nv, 6:nv] += np.diag(wp)
+        dq = pin.difference(self.model, q, self.q_posture)[6:]
         g[6:nv] -= wp * (s.kp_posture * dq - s.kd_posture * v[6:])
-        # forces and regularisation
-        H[nv:, nv:] += s.w_force * np.eye(nf)
-        g[nv:] -= s.w_force * f_des
-        H += s.w_reg * np.eye(n)
-        H = 0.5 * (H + H.T)
+        g[nv:] = -s.w_force * f_des
+        diag = np.full(n, s.w_reg)
+        diag[6:nv] += wp
+        diag[nv:] += s.w_force
+        H.flat[:: n + 1] += diag
         # estimated external forces (the payload estimate) enter as generalised forces
+        # (a force F at offset o from a frame: the wrench (F, o x F) about the frame, tau = J' wrench)
         tau_ext = np.zeros(nv)
         for frame, offset, force in cmd.external:
-            fid = self.model.getFrameId(frame)
-            J = pin.getFrameJacobian(self.model, d, fid, pin.LOCAL_WORLD_ALIGNED)
-            tau_ext += (J[:3] - pin.skew(np.asarray(offset, float)) @ J[3:]).T @ np.asarray(force, float)
+            J = pin.getFrameJacobian(self.model, d, self.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)
+            (fx, fy, fz), (ox, oy, oz) = (float(x) for x in force), (float(x) for x in offset)
+            tau_ext += J.T @ np.array([fx, fy, fz, oy * fz - oz * fy, oz * fx - ox * fz, ox * fy - oy * fx])
         for frame, moment in cmd.external_moments:
-            J = pin.getFrameJacobian(self.model, d, self.model.getFrameId(frame), pin.LOCAL_WORLD_ALIGNED)
+            J = pin.getFrameJacobian(self.model, d, self.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)
             tau_ext += J[3:].T @ np.asarray(moment, float)
-        # floating-base dynamics rows: M_b v_dot + h_b = J_b' f + tau_ext_b
-        dyn = np.zeros((6, n))
-        dyn[:, :nv] = M[:6]
-        dyn[:, nv:] = -Jc[:, :6].T
-        A = np.vstack([dyn] + eq_rows)
-        b = np.concatenate([-h[:6] + tau_ext[:6]] + eq_rhs)
-        # inequalities: pyramids (a sole: its frame's axes; a point foot: the ground normal z, yawed
-        # with the foot's x axis), torque limits
-        pyramid = []
-        for slot, foot in enumerate(stance_feet):
-            R = self.data.oMf[self.sole_ids[foot]].rotation
-            if len(groups[foot]) == 1:
-                R = rot_z(float(np.arctan2(R[1, 0], R[0, 0])))
-            tx, ty, nz = R[:, 0], R[:, 1], R[:, 2]
-            pyramid.append(np.vstack([tx - self.mu_bar * nz, -tx - self.mu_bar * nz, ty - self.mu_bar * nz, -ty - self.mu_bar * nz, -nz]))
-        n_pts = nf // 3
-        h_pyr = np.tile(np.array([0.0, 0.0, 0.0, 0.0, -s.f_min]), n_pts)
+        c[:6] = tau_ext[:6] - h[:6]
+        # pyramids (a sole: its frame's axes; a point foot: the ground normal z, yawed with the foot's x
+        # axis), -D f >= -(0, 0, 0, 0, -f_min) per point
+        if nf:
+            if lay.point_foot_slot.any():
+                R_st = R_st.copy()
+                for slot in np.flatnonzero(lay.point_foot_slot):
+                    R_st[slot] = rot_z(float(np.arctan2(R_st[slot, 1, 0], R_st[slot, 0, 0])))
+            tx, ty, nz = R_st[:, :, 0], R_st[:, :, 1], R_st[:, :, 2]
+            mnz = self.mu_bar * nz
+            D = np.empty((len(lay.stance_feet), 5, 3))
+            D[:, 0], D[:, 1], D[:, 2], D[:, 3], D[:, 4] = tx - mnz, -tx - mnz, ty - mnz, -ty - mnz, -nz
+            C[lay.pyr_rows, lay.pyr_cols] = -D[lay.slot_of_point].ravel()
+            c[ne : lay.n_fixed] = lay.c_pyr
+        # torque limits: tau = T x + ha, T = (M_a, -J_a'); rows -T x >= ha - tau_max, T x >= -tau_max - ha
         Ma = M[6:]
         ha = h[6:] - tau_ext[6:]
-        T = np.zeros((nv - 6, n))
+        T = C[lay.n_fixed + na : e0]
         T[:, :nv] = Ma
-        T[:, nv:] = -Jc[:, 6:].T
-        G_pyr = np.zeros((5 * n_pts, n))
-        for slot, D in enumerate(pyramid):  # per point: 4 pyramid faces + f_n >= f_min, (5, 3) blocks
-            for c in range(len(groups[stance_feet[slot]])):
-                k = offs[slot] // 3 + c
-                G_pyr[5 * k : 5 * k + 5, nv + 3 * k : nv + 3 * k + 3] = D
-        # joint-limit bounds on v_dot (position and velocity limits)
-        if s.joint_limits:
-            lim_v, a_lo, a_hi = self.acceleration_bounds(q, v)
-            fin_hi, fin_lo = np.isfinite(a_hi), np.isfinite(a_lo)
-        else:
-            lim_v, a_lo, a_hi = self._lim_v[:0], np.zeros(0), np.zeros(0)
-            fin_hi = fin_lo = np.zeros(0, bool)
-        E_hi = np.zeros((int(fin_hi.sum()), n))
-        E_hi[np.arange(E_hi.shape[0]), lim_v[fin_hi]] = 1.0
-        E_lo = np.zeros((int(fin_lo.sum()), n))
-        E_lo[np.arange(E_lo.shape[0]), lim_v[fin_lo]] = -1.0
-        near_hi = a_hi[fin_hi] <= s.limit_rows_below
-        near_lo = a_lo[fin_lo] >= -s.limit_rows_below
+        T[:, nv:] = -JcT[6:]
+        np.negative(T, out=C[lay.n_fixed : lay.n_fixed + na])
+        c[lay.n_fixed : lay.n_fixed + na] = ha - self.tau_max
+        c[lay.n_fixed + na : e0] = -self.tau_max - ha
+        # joint-limit rows: -v_dot_j >= -a_hi, v_dot_j >= a_lo
+        C[e0 + np.arange(n_hi), v_hi] = -1.0
+        C[e0 + n_hi + np.arange(n_lo), v_lo] = 1.0
+        c[e0 : e0 + n_hi] = -b_hi
+        c[e0 + n_hi :] = b_lo
         # torque limits: first only the joints near their limit at the last tick (the others are
         # far from it), and the joint-limit rows of the joints near a bound; if the solution breaks
         # any limit, solve again with every row.  If the joint limits make it infeasible, drop them.
-        near = np.abs(self.last_tau) >= s.torque_rows_above * self.tau_max
-        every = np.ones(nv - 6, bool)
+        near = np.flatnonzero(np.abs(self.last_tau) >= s.torque_rows_above * self.tau_max)
+        pruned = np.concatenate([
+            lay.fixed_rows, lay.n_fixed + near, lay.n_fixed + na + near,
+            e0 + np.flatnonzero(b_hi <= s.limit_rows_below), e0 + n_hi + np.flatnonzero(b_lo >= -s.limit_rows_below),
+        ])
         relaxed = False
-        attempts = [(near, near_hi, near_lo), (every, np.ones_like(near_hi), np.ones_like(near_lo)), None]
-        for att in attempts:
-            if att is None:  # the limits were infeasible with the rest: without them
+        # (rows, every torque row in): the pruned rows, every row, every row but the joint limits
+        attempts = ((pruned, len(near) == na), (None, True), (e0, True))
+        x = None
+        for rows, all_torques in attempts:
+            if rows is None:
+                Cs, cs = C, c
+            elif isinstance(rows, int):  # the limits were infeasible with the rest: without them
                 relaxed = True
-                rows, rh, rl = every, np.zeros_like(near_hi), np.zeros_like(near_lo)
+                Cs, cs = C[:rows], c[:rows]
             else:
-                rows, rh, rl = att
-            G = np.vstack([G_pyr, T[rows], -T[rows], E_hi[rh], E_lo[rl]])
-            hvec = np.concatenate([h_pyr, (self.tau_max - ha)[rows], (self.tau_max + ha)[rows], a_hi[fin_hi][rh], -a_lo[fin_lo][rl]])
-            x, status, solve_ms = self._solve(H, g, G, hvec, A, b)
+                Cs, cs = C[rows], c[rows]
+            x, status, solve_ms = self._solve(H, g, Cs, cs, ne)
             if x is None:
-                if att is None or not E_hi.shape[0] + E_lo.shape[0]:
+                if relaxed or not n_hi + n_lo:
                     break
                 continue  # try without the limit rows
-            if att is None:
+            if relaxed or all_torques:
                 break
             tau_try = T @ x + ha
             acc = x[lim_v]
             ok = np.all(np.abs(tau_try) <= self.tau_max * (1.0 + 1e-9))
-            ok &= bool(np.all(acc[fin_hi] <= a_hi[fin_hi] + 1e-6) and np.all(acc[fin_lo] >= a_lo[fin_lo] - 1e-6))
-            if ok or rows.all():
+            ok &= bool(np.all(acc[fin_hi] <= b_hi + 1e-6) and np.all(acc[fin_lo] >= b_lo - 1e-6))
+            if ok:
                 break
         forces = np.zeros((self.contacts.n_points, 3))
         if x is not None:
             v_dot = x[:nv]
             f = x[nv:]
-            tau = Ma @ v_dot + ha - Jc[:, 6:].T @ f
-            for slot, foot in enumerate(stance_feet):
-                forces[list(groups[foot])] = f[offs[slot] : offs[slot + 1]].reshape(-1, 3)
+            tau = Ma @ v_dot + ha - JcT[6:] @ f
+            forces[lay.points] = f.reshape(-1, 3)
             self.last_tau = tau
         else:
             v_dot = np.zeros(nv)
             tau = self.last_tau  # hold the last torques: never take the loop down
-        at_limit = np.zeros(nv - 6, bool)
+        at_limit = np.zeros(na, bool)
         if s.joint_limits and x is not None and not relaxed:
             acc = v_dot[lim_v]
-            tight = (np.isfinite(a_hi) & (acc >= a_hi - 1e-6)) | (np.isfinite(a_lo) & (acc <= a_lo + 1e-6))
+            tight = (fin_hi & (acc >= a_hi - 1e-6)) | (fin_lo & (acc <= a_lo + 1e-6))
             at_limit[lim_v[tight] - 6] = True
         return WbcOutput(tau=tau, forces=forces, v_dot=v_dot, status=status, solve_ms=solve_ms,
                          limits_relaxed=relaxed and x is not None, at_limit=at_limit)
 
-    def _solve(self, H, g, G, h, A, b) -> tuple[np.ndarray | None, str, float]:
-        """The dense QP: quadprog called directly (the small dense case it is fastest at), else the backend layer."""
+    def _solve(self, H: np.ndarray, g: np.ndarray, C: np.ndarray, c: np.ndarray, n_eq: int) -> tuple[np.ndarray | None, str, float]:
+        """``min 1/2 x'Hx + g'x  s.t.  C[:n_eq] x = c[:n_eq], C[n_eq:] x >= c[n_eq:]``: quadprog called
+        directly (the small dense case it is fastest at), else the backend layer."""
         t0 = time.perf_counter()
         if self.settings.solver == "quadprog" and _quadprog is not None:
             try:
-                C = np.vstack([A, -G]).T
-                bb = np.concatenate([b, -h])
-                x = _quadprog.solve_qp(H, -g, C, bb, A.shape[0])[0]
+                x = _quadprog.solve_qp(H, -g, C.T, c, n_eq)[0]
                 if np.all(np.isfinite(x)):
                     return x, "solved", 1e3 * (time.perf_counter() - t0)
             except ValueError:  # quadprog: "constraints are inconsistent" or "matrix G is not positive definite"
                 pass
-        result = self.backend.solve(qpsolvers.Problem(H, g, G, h, A, b))
+        result = self.backend.solve(qpsolvers.Problem(H, g, -C[n_eq:], -c[n_eq:], C[:n_eq], c[:n_eq]))
         ms = 1e3 * (time.perf_counter() - t0)
         if result.status is QPStatus.SOLVED and result.x is not None:
             return result.x, "solved", ms
         return None, result.status.value, ms
+
+
+# the entries of -[r]x (row, column, component of r, sign): -[r]x = [[0, rz, -ry], [-rz, 0, rx], [ry, -rx, 0]]
+_SKEW_RC = np.array([[0, 1], [0, 2], [1, 0], [1, 2], [2, 0], [2, 1]])
+_SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])
+_SKEW_SIGN = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0])
+_SKEW_SRC.setflags(write=False)
+_SKEW_SIGN.setflags(write=False)
+_SKEW_RC.setflags(write=False)
+
+
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """Where each stance pattern's quantities sit in the QP (index arrays, built once per pattern).
+
+    Force columns: ``nv + 3 k`` for the k-th stance point (surfaces in order).  Constraint rows:
+    6 floating-base rows, the no-slip rows of each stance surface (from ``eq_start``), then 5 pyramid
+    rows per stance point (``n_eq`` to ``n_fixed``).
+    """
+
+    stance_feet: tuple[int, ...]
+    nf: int  # force variables
+    n: int  # nv + nf
+    points: np.ndarray  # (P,) indices of the stance points in the robot's point list
+    slot_of_point: np.ndarray  # (P,) which stance surface (position in stance_feet) each point is on
+    corners: np.ndarray  # (P, 3) [m] the points (sole frame; a point foot's: world offset)
+    point_foot_point: np.ndarray  # (P,) bool: on a point foot
+    point_foot_slot: np.ndarray  # (S,) bool
+    eq_start: tuple[int, ...]  # first no-slip row of each stance surface
+    eq_rows: tuple[int, ...]  # 6 (sole) or 3 (point foot)
+    n_eq: int
+    n_fixed: int  # equality + pyramid rows
+    A0: np.ndarray  # (3 P, 6 S): the corner map (I3, -[r]x) per point with r = 0
+    skew_rows: np.ndarray  # (6 P,) where the -[r]x entries go in it
+    skew_cols: np.ndarray
+    fixed_rows: np.ndarray  # arange(n_fixed)
+    pyr_rows: np.ndarray  # (15 P,) row and column of each pyramid entry (a (5, 3) block per point)
+    pyr_cols: np.ndarray
+    c_pyr: np.ndarray  # (5 P,) right-hand side of the pyramid rows
+
+    @staticmethod
+    def build(wbc: "WholeBodyController", stance: tuple[bool, ...]) -> "_Layout":
+        groups = wbc.contacts.groups
+        feet = tuple(i for i in range(wbc.contacts.n_surfaces) if stance[i])
+        points = np.array([p for f in feet for p in groups[f]], int)
+        slot = np.array([k for k, f in enumerate(feet) for _ in groups[f]], int)
+        corners = np.array([c for f in feet for c in wbc.corners[f]], float).reshape(-1, 3)
+        pf_slot = np.array([len(groups[f]) == 1 for f in feet], bool)
+        rows = tuple(3 if len(groups[f]) == 1 else 6 for f in feet)  # a point foot may roll about its contact
+        starts = tuple(int(x) for x in 6 + np.cumsum((0,) + rows)[:-1])
+        n_eq = 6 + sum(rows)
+        P = len(points)
+        k, i, j = np.meshgrid(np.arange(P), np.arange(5), np.arange(3), indexing="ij")
+        A0 = np.zeros((3 * P, 6 * len(feet)))
+        for pt in range(P):
+            A0[3 * pt : 3 * pt + 3, 6 * slot[pt] : 6 * slot[pt] + 3] = np.eye(3)
+        return _Layout(
+            stance_feet=feet, nf=3 * P, n=wbc.nv + 3 * P, points=points, slot_of_point=slot, corners=corners,
+            point_foot_point=pf_slot[slot] if P else np.zeros(0, bool), point_foot_slot=pf_slot,
+            eq_start=starts, eq_rows=rows, n_eq=n_eq, n_fixed=n_eq + 5 * P, A0=A0,
+            skew_rows=(3 * np.arange(P)[:, None] + _SKEW_RC[:, 0]).ravel(),
+            skew_cols=(6 * slot[:, None] + 3 + _SKEW_RC[:, 1]).ravel(), fixed_rows=np.arange(n_eq + 5 * P),
+            pyr_rows=(n_eq + 5 * k + i).ravel(), pyr_cols=(wbc.nv + 3 * k + j).ravel(),
+            c_pyr=np.tile(np.array([0.0, 0.0, 0.0, 0.0, wbc.settings.f_min]), P),
+        )
