@@ -63,7 +63,7 @@ class TickInfo:
     z2_deficit: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [m/s] part of z2 due to the actuation deficit
     hw_ref: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [kg m^2/s] angular-momentum reference now
     moment_hat: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [N m] estimated external moment (`acmpc.attitude`)
-    parts_ms: dict = field(default_factory=dict)  # [ms] where the tick went: reference, adaptation, contacts, linearise, build, backend, unpack, rest
+    parts_ms: dict = field(default_factory=dict)  # [ms] where the tick went (`acmpc.runlog.TICK_PARTS`)
     attitude_err: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [rad] e_R = log(R Rz(heading)^T) (zero when no rotation is given or attitude.kp is zero)
 
 
@@ -585,7 +585,7 @@ class AdaptiveMpcController:
         t_part = clock()
         lin = self._shifted_linearization(t, tick)
         linearise_s = clock() - t_part
-        backend_s = unpack_s = 0.0
+        backend_s = unpack_s = setup_s = inner_s = 0.0
         solve_ms = 0.0
         build_ms = 0.0
         status = "solved"
@@ -601,6 +601,8 @@ class AdaptiveMpcController:
             t_part = clock()
             result = self.backend.solve(reduced.problem, x_init)
             backend_s += clock() - t_part
+            setup_s += result.setup_time_s
+            inner_s += result.solve_time_s
             solve_ms += 1e3 * (result.solve_time_s + result.setup_time_s)
             iterations += 1
             if self.recorder is not None and iterations == 1:
@@ -641,7 +643,8 @@ class AdaptiveMpcController:
         eta_form = "off" if s.eta == "off" else ("contraction" if np.linalg.norm(eta0) > s.alpha_bar else "alpha_bar")
         tick_s = time.perf_counter() - t_tick
         parts_ms = {k: 1e3 * v for k, v in dict(reference=ref_s, adaptation=adapt_s, contacts=contacts_s, linearise=linearise_s,
-                                                build=1e-3 * build_ms, backend=backend_s, unpack=unpack_s).items()}
+                                                build=1e-3 * build_ms, solver_setup=setup_s, solve=inner_s,
+                                                backend=backend_s - setup_s - inner_s, unpack=unpack_s).items()}
         parts_ms["rest"] = 1e3 * tick_s - sum(parts_ms.values())
         info = TickInfo(
             t=t,

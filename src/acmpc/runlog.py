@@ -18,8 +18,10 @@ SLACK_TOL = 1e-6  # a slack above this counts as used [same units as the constra
 
 #: Where an MPC tick's time goes (`TickInfo.parts_ms`): the reference and payload arm, the adaptive
 #: laws, the contact schedule over the horizon, the shifted linearisation, the QP fill, the backend
-#: call, unpacking the solution, and the rest (fallback, bookkeeping).
-TICK_PARTS = ("reference", "adaptation", "contacts", "linearise", "build", "backend", "unpack", "rest")
+#: call split into its setup (our conversion + the solver's setup or in-place update), the solver's
+#: own solve and the rest of the call (result check and packaging), unpacking the solution, and the
+#: rest of the tick (step timing, recovery, fallback, bookkeeping).
+TICK_PARTS = ("reference", "adaptation", "contacts", "linearise", "build", "solver_setup", "solve", "backend", "unpack", "rest")
 
 
 def friction_violation(forces: np.ndarray, active: np.ndarray, yaw: np.ndarray, mu_bar: float, f_min: float) -> float:

@@ -148,9 +148,9 @@ def csc_from_arrays(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, s
 
     Skips scipy's format check (~10 us of a ~15 us constructor, three times per MPC tick) where this scipy
     allows it; the constructor otherwise."""
-    if _DIRECT:
-        return _csc_direct(data, indices, indptr, shape)
-    return sp.csc_matrix((data, indices, indptr), shape=shape)
+    m = _csc_direct(data, indices, indptr, shape) if _DIRECT else sp.csc_matrix((data, indices, indptr), shape=shape)
+    m.has_canonical_format = True  # sorted, no duplicates: spares consumers the check
+    return m
 
 
 def _csc_structure(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], sel: np.ndarray | None = None) -> _Structure:

@@ -100,15 +100,19 @@ class _Canon:
     # -- checks ------------------------------------------------------------
     def data_error(self) -> str | None:
         """A message if the data hold NaN or -inf where not allowed."""
-        for name, arr in (
+        arrays = (
             ("P", self.P.data),
             ("q", self.q),
             ("G", self.G.data if self.G is not None else None),
             ("A", self.A.data if self.A is not None else None),
             ("b", self.b),
-        ):
-            if arr is not None and not np.all(np.isfinite(arr)):
-                return f"non-finite values in {name}"
+        )
+        # one sum per array: finite unless an entry is NaN or inf (or the sum overflows: then look closer)
+        total = sum(float(np.sum(arr)) for _, arr in arrays if arr is not None)
+        if not np.isfinite(total):
+            for name, arr in arrays:
+                if arr is not None and not np.all(np.isfinite(arr)):
+                    return f"non-finite values in {name}"
         for name, arr in (("h", self.h), ("lb", self.lb), ("ub", self.ub)):
             if np.isnan(arr).any():
                 return f"NaN in {name}"
