@@ -254,12 +254,7 @@ def skew(v: np.ndarray) -> np.ndarray:
     """S(v) with S(v) y = v x y; v (..., 3) -> (..., 3, 3)."""
     v = np.asarray(v)
     out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1] = -v[..., 2]
-    out[..., 0, 2] = v[..., 1]
-    out[..., 1, 0] = v[..., 2]
-    out[..., 1, 2] = -v[..., 0]
-    out[..., 2, 0] = -v[..., 1]
-    out[..., 2, 1] = v[..., 0]
+    _write_skew(out, v)
     return out
 
 
