@@ -134,8 +134,10 @@ def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> Non
 def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray) -> np.ndarray:
     """p_theta [m] world, known from kinematics (the same definition as the plant's): the hands'
     midpoint for a box; CoM + offset turned by the measured heading (root link yaw); or the
-    point fixed in the carrying link's URDF frame (``payload.offset_frame = "link"``)."""
-    d = run.wbc.data
+    point fixed in the carrying link's URDF frame (``payload.offset_frame = "link"``).  Read off the
+    environment's kinematics of the state just sensed (`PybulletPlant.sense`), not the whole-body
+    controller's of its last tick."""
+    d = run.env.data
     fid = run.wbc.frame_id
     pl = sc.payload
     if pl.kind == "box" and run.env.quadruped:  # on the trunk: the controller knows the trunk, not the offset
@@ -158,7 +160,7 @@ def _external_estimate(run: PybulletRun, sc: Scenario, theta_hat: np.ndarray, p_
     m = run.wbc.model
     if not m.existFrame(link):
         return ()
-    origin = run.wbc.data.oMf[run.wbc.frame_id(link)].translation
+    origin = run.env.data.oMf[run.wbc.frame_id(link)].translation  # this state's, as p_theta's
     return ((link, p_theta - origin, theta_hat),)
 
 
