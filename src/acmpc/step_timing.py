@@ -109,7 +109,7 @@ class Region:
 
 def _hull(points: np.ndarray) -> np.ndarray:
     """Convex hull (counter-clockwise, (k, 2)) of 2-D points (Andrew's monotone chain)."""
-    pts = sorted(map(tuple, np.asarray(points, float)))
+    pts = sorted(map(tuple, np.asarray(points, float).tolist()))  # plain floats
 
     def half(seq):
         out: list = []
@@ -154,23 +154,23 @@ def capture_deficit(
 
 def hull_nearest(p: np.ndarray, points: np.ndarray) -> np.ndarray:
     """The point of the convex hull of ``points`` (k, 2) nearest p (2,) [m] (p itself inside)."""
-    hull = _hull(points)
-    p = np.asarray(p, float)
+    hull = _hull(points).tolist()  # plain floats: a handful of 2-vectors per call, every MPC tick
+    px, py = (float(v) for v in np.asarray(p, float))
     n = len(hull)
     inside = True
-    best, arg = math.inf, p
+    best, arg = math.inf, None
     for i in range(n):
-        a, b = hull[i], hull[(i + 1) % n]
-        e = b - a
-        if e[0] * (p[1] - a[1]) - e[1] * (p[0] - a[0]) < 0:
+        (ax, ay), (bx, by) = hull[i], hull[(i + 1) % n]
+        ex, ey = bx - ax, by - ay
+        if ex * (py - ay) - ey * (px - ax) < 0:
             inside = False
-        ee = float(e @ e)
-        u = 0.0 if ee == 0 else min(max(float((p - a) @ e) / ee, 0.0), 1.0)
-        q = a + u * e
-        d = float(np.hypot(*(p - q)))
+        ee = ex * ex + ey * ey
+        u = 0.0 if ee == 0 else min(max(((px - ax) * ex + (py - ay) * ey) / ee, 0.0), 1.0)
+        qx, qy = ax + u * ex, ay + u * ey
+        d = math.hypot(px - qx, py - qy)
         if d < best:
-            best, arg = d, q
-    return p.copy() if inside else arg
+            best, arg = d, (qx, qy)
+    return np.array([px, py]) if inside or arg is None else np.array(arg)
 
 
 @dataclass(frozen=True)
