@@ -175,9 +175,6 @@ class _PersistentBackend(QPBackend):
             return False
         for a, v in saved.items():
             setattr(self, a, v)
-        # the kept warm start is that pattern's last solution, possibly many ticks old: not a guess for now
-        self._x = None
-        self._warm = None
         return True
 
     @property
