@@ -55,17 +55,18 @@ def test_plant_and_controller_put_the_load_at_the_same_point(frame: str, link: s
             q, v = _random_state(run, rng)
             env.reset_state(q, v)
             qm, _ = env.state()
-            com = np.asarray(pin.centerOfMass(wbc.model, wbc.data, qm), float)
-            pin.framesForwardKinematics(wbc.model, wbc.data, qm)
+            # the kinematics of the sensed state, where the loop's sensing puts them (the environment's data)
+            com = np.asarray(pin.centerOfMass(env.model, env.data, qm), float)
+            pin.framesForwardKinematics(env.model, env.data, qm)
             env.set_com_estimate(com)
             plant = env.external_force_point(handle) if frame == "link" else env._force_point(env._forces[handle], com)
             controller = _payload_point(run, sc, com)
             np.testing.assert_allclose(controller, plant, atol=1e-9)
             if frame == "heading":  # CoM + offset turned by the pelvis yaw, not by the gripper's
-                R = wbc.data.oMf[wbc.base_id].rotation
+                R = env.data.oMf[wbc.base_id].rotation
                 np.testing.assert_allclose(plant, com + rot_z(math.atan2(R[1, 0], R[0, 0])) @ np.asarray(offset), atol=1e-9)
             else:
-                np.testing.assert_allclose(plant, wbc.data.oMf[wbc.model.getFrameId(link)].act(np.asarray(offset)), atol=1e-9)
+                np.testing.assert_allclose(plant, env.data.oMf[wbc.model.getFrameId(link)].act(np.asarray(offset)), atol=1e-9)
     finally:
         env.close()
 
