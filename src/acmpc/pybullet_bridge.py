@@ -148,12 +148,9 @@ def _base_from_inertial(
     qx, qy, qz, qw = quat_multiply(quat_xyzw, quat_loc_inv).tolist()
     scale = (1.0 if qw >= 0.0 else -1.0) / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     q_base[3:7] = (qx * scale, qy * scale, qz * scale, qw * scale)
-    # 3-vectors as floats: v_B = v_I - w x r_world, the world velocity of the base origin
-    wx, wy, wz = (float(c) for c in ang_vel_world)
-    vx, vy, vz = (float(c) for c in lin_vel_world)
-    rx, ry, rz = r_world.tolist()
-    lv = np.array([[vx - (wy * rz - wz * ry), vy - (wz * rx - wx * rz), vz - (wx * ry - wy * rx)], [wx, wy, wz]])
-    return q_base, (lv @ R_B).ravel()  # (R_B' v_B, R_B' w)
+    w = np.asarray(ang_vel_world, dtype=float)
+    v_B = np.asarray(lin_vel_world, dtype=float) - cross(w, r_world)  # the world velocity of the base origin
+    return q_base, (np.stack([v_B, w]) @ R_B).ravel()  # (R_B' v_B, R_B' w)
 
 
 def inertial_from_base(

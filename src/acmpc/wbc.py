@@ -53,6 +53,7 @@ except ImportError:  # pragma: no cover - then the backend layer's solver is use
 from .contacts import ContactSet
 from .exceptions import ConfigError
 from .model import rot_z
+from .mpc import skew
 from .qp import QPBackend, QPSettings, QPStatus, make_backend
 
 
@@ -318,7 +319,7 @@ class WholeBodyController:
                 r = np.where(lay.point_foot_point[:, None], lay.corners, r)
             # corners' world linear Jacobians J_lin - [r]x J_ang: one product with the (3 P, 6 S) map
             A = lay.A0.copy()
-            A[lay.skew_rows, lay.skew_cols] = (r[:, _SKEW_SRC] * _SKEW_SIGN).ravel()
+            A[lay.skew_rows, lay.skew_cols] = -skew(r)  # (P, 3, 3) blocks -[r]x
             JcT = (A @ J_st).T
             f_des = cmd.forces[lay.points].ravel()
         else:
@@ -500,15 +501,6 @@ class WholeBodyController:
         return None, result.status.value, ms
 
 
-# the entries of -[r]x (row, column, component of r, sign): -[r]x = [[0, rz, -ry], [-rz, 0, rx], [ry, -rx, 0]]
-_SKEW_RC = np.array([[0, 1], [0, 2], [1, 0], [1, 2], [2, 0], [2, 1]])
-_SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])
-_SKEW_SIGN = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0])
-_SKEW_SRC.setflags(write=False)
-_SKEW_SIGN.setflags(write=False)
-_SKEW_RC.setflags(write=False)
-
-
 @dataclass(frozen=True, eq=False)
 class _Layout:
     """Where each stance pattern's quantities sit in the QP (index arrays, built once per pattern).
@@ -531,7 +523,7 @@ class _Layout:
     n_eq: int
     n_fixed: int  # equality + pyramid rows
     A0: np.ndarray  # (3 P, 6 S): the corner map (I3, -[r]x) per point with r = 0
-    skew_rows: np.ndarray  # (6 P,) where the -[r]x entries go in it
+    skew_rows: np.ndarray  # (P, 3, 3) where each point's -[r]x block goes in it
     skew_cols: np.ndarray
     fixed_rows: np.ndarray  # arange(n_fixed)
     pyr_rows: np.ndarray  # (15 P,) row and column of each pyramid entry (a (5, 3) block per point)
@@ -558,8 +550,9 @@ class _Layout:
             stance_feet=feet, nf=3 * P, n=wbc.nv + 3 * P, points=points, slot_of_point=slot, corners=corners,
             point_foot_point=pf_slot[slot] if P else np.zeros(0, bool), point_foot_slot=pf_slot,
             eq_start=starts, eq_rows=rows, n_eq=n_eq, n_fixed=n_eq + 5 * P, A0=A0,
-            skew_rows=(3 * np.arange(P)[:, None] + _SKEW_RC[:, 0]).ravel(),
-            skew_cols=(6 * slot[:, None] + 3 + _SKEW_RC[:, 1]).ravel(), fixed_rows=np.arange(n_eq + 5 * P),
+            skew_rows=3 * np.arange(P)[:, None, None] + np.arange(3)[None, :, None] + np.zeros(3, int),
+            skew_cols=6 * slot[:, None, None] + 3 + np.arange(3)[None, None, :] + np.zeros((3, 1), int),
+            fixed_rows=np.arange(n_eq + 5 * P),
             pyr_rows=(n_eq + 5 * k + i).ravel(), pyr_cols=(wbc.nv + 3 * k + j).ravel(),
             c_pyr=np.tile(np.array([0.0, 0.0, 0.0, 0.0, wbc.settings.f_min]), P),
         )
