@@ -419,6 +419,7 @@ class PybulletPlant:
         if i % self.mpc_every == 0:  # where each foot is and where the swing wanted it (nan in stance) [m]
             self._log.record(
                 foot_z=[wbc.data.oMf[fid].translation[2] for fid in wbc.sole_ids],
+                foot_xy=[wbc.data.oMf[fid].translation[:2] for fid in wbc.sole_ids],
                 swing_target_z=[np.nan if tg is None else tg.position[2] for tg in cmd.swing],
             )
         self.wbc_ms.append(res.solve_ms)

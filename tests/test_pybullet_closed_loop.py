@@ -117,6 +117,31 @@ def test_sideways_push_is_caught_by_step_timing() -> None:
 
 
 @pytest.mark.slow
+def test_sideways_push_towards_the_stance_foot_is_caught_and_the_walk_re_anchored() -> None:
+    """Push-sweep seed 1 trial 12: 150 N for 0.2 s to the left at 2.78 s, the right foot 30 % into its
+    swing (the push drives the capture point over the left stance foot's outer edge).  The left foot
+    catches it 20 cm or more out; with the later footsteps left on the old path the right foot can only
+    come 5 cm inwards, the stance stays 35 cm wide and the robot falls when the left foot lifts again.
+    With the 30 cm outward bound and re-anchoring, the walk goes on from where the feet landed."""
+    from acmpc.campaign import CampaignSpec, trial_overrides, trial_specs
+
+    spec = next(
+        s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=13, sim="pybullet", seed=1,
+                                            kinds=("push_lateral",), push_levels=(150.0,), controllers=("adaptive",),
+                                            overrides=("walk.n_steps=6",), body_mass_kg=90.27))
+        if s["trial"] == 12
+    )
+    sc = load_scenario(spec["config"], trial_overrides(spec))
+    assert sc.push.force[1] > 149.0 and sc.controller.reanchor
+    s = run_pybullet(build_pybullet(sc), None, video=False)
+    assert not s["fell"], s
+    assert any(r["reason"] == "reanchor" for r in s["replans"]), s["replans"]
+    for off in ("controller.reanchor=false", "mpc.step_upper=[0.1, 0.2]"):
+        other = load_scenario(spec["config"], [*trial_overrides(spec), off])
+        assert run_pybullet(build_pybullet(other), None, video=False)["fell"], f"with {off} this push topples the robot"
+
+
+@pytest.mark.slow
 def test_heavy_front_load_on_a_turning_walk() -> None:
     """Campaign seed 1 trial 0, front load 22.57 kg, turning at 0.18 rad/s with a 37 N push: it fell
     (arms and pelvis driven into their joint stops, the MPC pulling the yaw momentum of the turn to

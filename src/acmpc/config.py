@@ -134,11 +134,14 @@ class ControllerConfig:
     step_timing_min_single_support_s: float = 0.4  # [s] the stance foot's shortest next swing
     step_timing_lateral_only: bool = True  # only a sideways capture deficit counts
     step_timing_angular_momentum: bool = True  # the capture point counts the angular momentum to take out
+    reanchor: bool = True
+    reanchor_threshold_m: float = 0.08  # [m] sideways offset of a landed footstep that re-anchors the walk
 
     def __post_init__(self) -> None:
-        from .controller import RecoverySettings
+        from .controller import ReanchorSettings, RecoverySettings
 
         RecoverySettings(self.recovery, self.recovery_threshold_m, self.recovery_min_steps)  # validates
+        ReanchorSettings(self.reanchor, self.reanchor_threshold_m)  # validates
         self.step_timing_settings()  # validates
 
     def step_timing_settings(self):

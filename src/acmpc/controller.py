@@ -99,6 +99,25 @@ class RecoverySettings:
             raise ConfigError("recovery_min_steps", f"must be an integer >= 1, got {self.min_steps!r}")
 
 
+@dataclass(frozen=True)
+class ReanchorSettings:
+    """Re-anchoring after a catching step: when a footstep of a two-foot walk lands more than
+    ``threshold_m`` [m] sideways (across its own heading) off its plan, and steps are left, the rest
+    of the walk is replanned from where the feet now stand at the next double support, with the same
+    command and number of steps (`AdaptiveMpcController.replan`, reason "reanchor").  Without it
+    the later footsteps stay on the old path, and the MPC's step bounds (19), a few cm inwards,
+    leave the robot on a stance as wide as the push moved it."""
+
+    enabled: bool = True
+    threshold_m: float = 0.08
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ConfigError("reanchor", f"must be true or false, got {self.enabled!r}")
+        if not isinstance(self.threshold_m, (int, float)) or isinstance(self.threshold_m, bool) or not self.threshold_m > 0:
+            raise ConfigError("reanchor_threshold_m", f"must be a number > 0 [m], got {self.threshold_m!r}")
+
+
 def payload_com_shift(theta_hat: np.ndarray, arm: np.ndarray, mass: float) -> np.ndarray:
     """Horizontal CoM reference shift [m] that keeps the CoP of the plan under the estimated payload.
 
@@ -134,6 +153,7 @@ class AdaptiveMpcController:
         inertia: np.ndarray | None = None,
         attitude: AttitudeGains | None = None,
         step_timing: StepTimingSettings | None = None,
+        reanchor: ReanchorSettings | None = None,
     ):
         self.mass = float(mass)
         self.contacts = contacts  # surface i is the plan's foot i
@@ -182,6 +202,9 @@ class AdaptiveMpcController:
         self.replans: list[dict] = []  # what each replan did (time, reason, command, first new footstep)
         self.step_timing = step_timing if step_timing is not None else StepTimingSettings()
         self.retimes: list[dict] = []  # each step-timing change (time, foot, old / new touchdown, deficits)
+        self.reanchor = reanchor if reanchor is not None else ReanchorSettings(enabled=False)
+        self._anchor_checked: set[int] = set()  # landed footsteps already compared with their plan
+        self._anchor_pending = False  # a catching step landed: re-anchor at the next double support
 
     # ----------------------------------------------------------- contacts
     def horizon_contacts(self, t: float) -> HorizonContacts:
@@ -367,6 +390,38 @@ class AdaptiveMpcController:
         first = next((f for f in self.plan.footsteps if f.index >= first_new), None)
         self._recovering_until = first.t_start if first is not None else t
 
+    def _reanchor_after_catch(self, t: float) -> None:
+        """`ReanchorSettings`: replan the rest of the walk from the feet and the CoM when a footstep
+        landed far sideways off its plan (a catching step)."""
+        r = self.reanchor
+        if not r.enabled or self.feet is None or self.command is None or self.plan.n_feet != 2:
+            return
+        fresh = [i for i in self.footholds.landed if i not in self._anchor_checked]
+        if fresh:
+            self._anchor_checked.update(fresh)
+            by_index = {f.index: f for f in self.plan.footsteps}
+            for i in fresh:
+                step = by_index.get(i)
+                if step is None:
+                    continue
+                centre, _ = self.footholds.landed[i]
+                off = np.asarray(centre[:2], float) - np.asarray(step.position[:2], float)
+                across = -math.sin(step.yaw) * off[0] + math.cos(step.yaw) * off[1]
+                self._anchor_pending |= abs(across) > r.threshold_m
+        # act once both feet are down in the plan (a touchdown measured early waits for the planned one)
+        if not self._anchor_pending or any(st is None for st in self.plan.stance(t + 1e-9)):
+            return
+        self._anchor_pending = False
+        n_left = self.remaining_steps(t)
+        if n_left < 1:
+            return
+        stand = self.command.initial_stand_s
+        cmd = dataclasses.replace(self.command, n_steps=n_left, initial_stand_s=float(self.command.double_support_s))
+        # the CoM reference continues from its own state (restarting it at the measured CoM and velocity
+        # lets the push's momentum carry it out; sims/CAMPAIGN.md)
+        self.replan(t, cmd, reason="reanchor")
+        self.command = dataclasses.replace(cmd, initial_stand_s=stand)
+
     def _sole_box(self, foot: int) -> tuple[np.ndarray, np.ndarray]:
         """Local (x, y) lower and upper corners [m] of ``foot``'s contact points about its centre."""
         pts = self.contacts.surfaces[foot].points[:, :2]
@@ -530,6 +585,7 @@ class AdaptiveMpcController:
         feedback of `acmpc.attitude` (ignored with zero ``attitude.kp``)."""
         t_tick = time.perf_counter()
         if np.all(np.isfinite(x)):
+            self._reanchor_after_catch(t)
             self._adapt_step_timing(t, x)
             self._recover_if_pushed(t, x)
         s = self.settings

@@ -13,7 +13,7 @@ import numpy as np
 
 from .config import Scenario
 from .contacts import ContactSet, ContactSurface, point_foot
-from .controller import AdaptiveMpcController, RecoverySettings
+from .controller import AdaptiveMpcController, ReanchorSettings, RecoverySettings
 from .exceptions import ConfigError, SolverUnavailableError
 from .model import GRAVITY
 from .planning import FeetGeometry, plan_trot, plan_walk
@@ -98,6 +98,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         command=sc.walk,
         recovery=RecoverySettings(sc.controller.recovery, sc.controller.recovery_threshold_m, sc.controller.recovery_min_steps),
         step_timing=sc.controller.step_timing_settings(),
+        reanchor=ReanchorSettings(sc.controller.reanchor, sc.controller.reanchor_threshold_m),
     )
     duration = sc.duration_s if sc.duration_s > 0 else plan.duration
     c0, _, _ = reference.sample(0.0)
