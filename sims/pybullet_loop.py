@@ -421,6 +421,7 @@ class PybulletPlant:
                 foot_z=[wbc.data.oMf[fid].translation[2] for fid in wbc.sole_ids],
                 foot_xy=[wbc.data.oMf[fid].translation[:2] for fid in wbc.sole_ids],
                 swing_target_z=[np.nan if tg is None else tg.position[2] for tg in cmd.swing],
+                swing_target_xy=[np.full(2, np.nan) if tg is None else tg.position[:2] for tg in cmd.swing],
             )
         self.wbc_ms.append(res.solve_ms)
         if res.status != "solved":

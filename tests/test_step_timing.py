@@ -201,3 +201,40 @@ def test_capture_point_counts_the_angular_momentum_of_a_push_high_on_the_trunk()
     np.testing.assert_allclose(ctrl.capture_point(x, angular=True) - ctrl.capture_point(x), [2.0 / (m * z * omega), 0.0], atol=1e-12)
     with pytest.raises(ConfigError, match="step_timing_angular_momentum"):
         StepTimingSettings(angular_momentum=1)
+
+
+def test_a_payloads_com_shift_is_not_a_push() -> None:
+    """A load held to one side balances with the CoM off the feet's centre by the shift its weight
+    causes (`payload_com_shift`, ``weight_shift``): that offset is where the robot should be, so it must not retime the walk;
+    the same CoM offset without a payload is a capture deficit and does (before the first lift-off and
+    in single support)."""
+    sc = load_scenario(ROOT / "configs" / "walk.toml", ["output.progress=false"])
+    lift = sorted(f.t_end for f in build_setup(sc).controller.plan.footsteps if math.isfinite(f.t_end))[0]
+    shift = np.array([0.0, 0.1, 0.0])
+    for t in (lift - 0.1, lift + 0.2):
+        for loaded, retimes in ((True, 0), (False, 1)):
+            ctrl = build_setup(sc).controller
+            c, v, _ = ctrl.reference.sample(t)
+            x = np.concatenate([c + shift, ctrl.mass * v, np.zeros(3)])
+            if loaded:
+                ctrl.com_shift = ctrl.weight_shift = shift.copy()
+            ctrl._adapt_step_timing(t, x)
+            assert len(ctrl.retimes) == retimes, (t, loaded, ctrl.retimes)
+
+
+def test_the_weight_shift_counts_only_the_vertical_estimate() -> None:
+    """``weight_shift`` is the CoM shift of theta_hat's vertical part only (a payload's weight), while the
+    MPC's ``com_shift`` uses all of theta_hat (a push's horizontal force is in it while it lasts)."""
+    from acmpc.controller import payload_com_shift
+
+    sc = load_scenario(ROOT / "configs" / "stand.toml", ["output.progress=false", "payload.kind=\"box\""])
+    ctrl = build_setup(sc).controller
+    theta = np.array([40.0, -25.0, -120.0])
+    ctrl.estimator.theta_hat = theta.copy()
+    c, v, _ = ctrl.reference.sample(0.0)
+    ctrl.step(0.0, np.concatenate([c, ctrl.mass * v, np.zeros(3)]))
+    arm = ctrl.payload_arm(0.0, c, None)[0]
+    th = ctrl.estimator.theta_hat
+    np.testing.assert_allclose(ctrl.com_shift, payload_com_shift(th, arm, ctrl.mass), atol=1e-12)
+    np.testing.assert_allclose(ctrl.weight_shift, payload_com_shift(np.array([0.0, 0.0, th[2]]), arm, ctrl.mass), atol=1e-12)
+    assert np.linalg.norm(ctrl.weight_shift[:2]) > 1e-3 and not np.allclose(ctrl.weight_shift, ctrl.com_shift)

@@ -190,6 +190,8 @@ class AdaptiveMpcController:
         self.warm_start = warm_start  # hand the backend the shifted previous solution as its initial guess
         self.recorder = None  # optional callable(t, tick, lin, problem, x, status, solve_ms), e.g. acmpc.record.QPRecorder
         self.com_shift = np.zeros(3)  # [m] world, added to the CoM reference
+        # [m] world: the part of com_shift that theta_hat's vertical component (a payload's weight) causes
+        self.weight_shift = np.zeros(3)
         self.yaw_inertia = float(yaw_inertia)  # [kg m^2] centroidal I_zz: the turn's angular-momentum reference
         # [kg m^2] centroidal, world axes at heading 0 (turned with the planned heading where used)
         self.inertia = np.diag([0.0, 0.0, self.yaw_inertia]) if inertia is None else np.asarray(inertia, float)
@@ -458,7 +460,10 @@ class AdaptiveMpcController:
         eps = 1e-9
         plan = self.plan
         now = plan.stance(t + eps)
-        xi = self.capture_point(x, angular=self.step_timing.angular_momentum)
+        # the DCM the feet must catch: a payload's weight holds the balanced CoM off the feet's centre
+        # (`payload_com_shift`), and that offset is not a push; theta_hat's horizontal part is not taken
+        # out (during a push it is the push)
+        xi = self.capture_point(x, angular=self.step_timing.angular_momentum) - self.weight_shift[:2]
         lo, hi = self._sole_box(0)
         swinging = [f for f, st in enumerate(now) if st is None]
         if len(swinging) == 1:
@@ -614,6 +619,7 @@ class AdaptiveMpcController:
         theta_hat = self.estimator.update(np.where(mask, z2 - z2_def, 0.0), self.period).copy()
         if self.shift_com:
             self.com_shift = payload_com_shift(theta_hat, arm[0], m)
+            self.weight_shift = payload_com_shift(np.array([0.0, 0.0, theta_hat[2]]), arm[0], m)
         u_t = tracking_force(z1, z2, acc_ref[0], theta_hat, m, k1, k2)
         adapt_s = clock() - t_part
         t_part = clock()
