@@ -72,7 +72,7 @@ def test_choose_single_support_keeps_the_plan_unless_it_cannot_catch_the_dcm() -
     stance, land, nxt = _sole(0.0, 0.1), _reach_right(0.2, -0.1), _reach_left(0.4, 0.1)
     args = (SOLE_LO, SOLE_HI, nxt, 1.0, 1.6, 0.2, 0.6)  # lift-off 1.0 s, touchdown 1.6 s, ds 0.2, next swing 0.6
     assert choose_single_support(ON, 1.2, np.array([0.05, 0.04]), 0.87, stance, land, *args) is None
-    choice = choose_single_support(ON, 1.2, np.array([0.05, 0.17]), 0.87, stance, land, *args)
+    choice = choose_single_support(ON, 1.2, np.array([0.05, 0.22]), 0.87, stance, land, *args)
     assert choice is not None
     assert 1.2 + ON.min_remaining_s - 1e-9 <= choice.event_s < 1.6
     assert choice.deficit_m <= choice.deficit_planned_m - ON.margin_m
@@ -210,7 +210,7 @@ def test_a_payloads_com_shift_is_not_a_push() -> None:
     in single support)."""
     sc = load_scenario(ROOT / "configs" / "walk.toml", ["output.progress=false"])
     lift = sorted(f.t_end for f in build_setup(sc).controller.plan.footsteps if math.isfinite(f.t_end))[0]
-    shift = np.array([0.0, 0.1, 0.0])
+    shift = np.array([0.0, 0.15, 0.0])
     for t in (lift - 0.1, lift + 0.2):
         for loaded, retimes in ((True, 0), (False, 1)):
             ctrl = build_setup(sc).controller

@@ -127,7 +127,7 @@ class ControllerConfig:
     recovery_threshold_m: float = 0.05
     recovery_min_steps: int = 2
     step_timing: bool = True
-    step_timing_margin_m: float = 0.01  # [m] capture deficit that triggers a change
+    step_timing_margin_m: float = 0.05  # [m] capture deficit that triggers a change (smaller ones: the MPC's step adjustment and CoP)
     step_timing_min_remaining_s: float = 0.12  # [s] earliest touchdown from now
     step_timing_min_swing_s: float = 0.3  # [s] shortest whole swing
     step_timing_min_double_support_s: float = 0.05  # [s]

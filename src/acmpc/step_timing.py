@@ -53,7 +53,7 @@ class StepTimingSettings:
     (`acmpc.controller.AdaptiveMpcController.capture_point`)."""
 
     enabled: bool = False
-    margin_m: float = 0.01
+    margin_m: float = 0.05
     min_remaining_s: float = 0.12
     min_swing_s: float = 0.3
     min_double_support_s: float = 0.05
