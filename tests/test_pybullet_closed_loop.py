@@ -117,22 +117,22 @@ def test_sideways_push_is_caught_by_step_timing() -> None:
 
 
 @pytest.mark.slow
-def test_sideways_push_towards_the_stance_foot_is_caught_and_the_walk_re_anchored() -> None:
-    """Push-sweep seed 1 trial 12: 150 N for 0.2 s to the left at 2.78 s, the right foot 30 % into its
-    swing (the push drives the capture point over the left stance foot's outer edge).  The left foot
-    catches it 20 cm or more out; with the later footsteps left on the old path the right foot can only
-    come 5 cm inwards, the stance stays 35 cm wide and the robot falls when the left foot lifts again.
-    With the 30 cm outward bound and re-anchoring, the walk goes on from where the feet landed."""
+def test_sideways_push_caught_far_out_is_followed_by_a_side_step() -> None:
+    """Push-sweep seed 1 trial 17: 175 N for 0.2 s to the left (a 10 kg box, a turning walk).  The catch
+    lands far out; with the later footsteps left on the old path the other foot may come only 5 cm
+    inwards, the stance stays as wide as the push moved the robot, and it falls when the catching foot
+    lifts again.  With re-anchoring (and the 30 cm outward bound) the walk goes on from where the feet
+    landed; without either it falls."""
     from acmpc.campaign import CampaignSpec, trial_overrides, trial_specs
 
     spec = next(
-        s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=13, sim="pybullet", seed=1,
-                                            kinds=("push_lateral",), push_levels=(150.0,), controllers=("adaptive",),
+        s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=18, sim="pybullet", seed=1,
+                                            kinds=("push_lateral",), push_levels=(175.0,), controllers=("adaptive",),
                                             overrides=("walk.n_steps=6",), body_mass_kg=90.27))
-        if s["trial"] == 12
+        if s["trial"] == 17
     )
     sc = load_scenario(spec["config"], trial_overrides(spec))
-    assert sc.push.force[1] > 149.0 and sc.controller.reanchor
+    assert abs(np.linalg.norm(sc.push.force) - 175.0) < 0.1 and sc.controller.reanchor
     s = run_pybullet(build_pybullet(sc), None, video=False)
     assert not s["fell"], s
     assert any(r["reason"] == "reanchor" for r in s["replans"]), s["replans"]
