@@ -58,13 +58,15 @@ def test_held_adaptation_is_logged_and_counted(tmp_path: Path) -> None:
 
 
 def _campaign_trial(kind: str, fraction: float, trial: int, seed: int = 1, extra: tuple[str, ...] = ()):
-    """The scenario of one PyBullet campaign trial (walk.n_steps = 6, as in sims/CAMPAIGN.md)."""
-    from acmpc.campaign import CampaignSpec, trial_overrides, trial_specs
+    """The scenario of one PyBullet campaign trial (walk.n_steps = 6, as in sims/CAMPAIGN.md); for a push
+    kind (``push_lateral``, ...) ``fraction`` is the push magnitude [N]."""
+    from acmpc.campaign import PUSH_KINDS, CampaignSpec, trial_overrides, trial_specs
 
+    cells = dict(push_levels=(fraction,)) if kind in PUSH_KINDS else dict(fractions=(fraction,))
     spec = next(
         s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=trial + 1, sim="pybullet", seed=seed,
-                                            kinds=(kind,), fractions=(fraction,), controllers=("adaptive",), overrides=("walk.n_steps=6",),
-                                            body_mass_kg=90.27))
+                                            kinds=(kind,), controllers=("adaptive",), overrides=("walk.n_steps=6",),
+                                            body_mass_kg=90.27, **cells))
         if s["trial"] == trial
     )
     return load_scenario(spec["config"], [*trial_overrides(spec), *extra])
@@ -99,20 +101,12 @@ def test_sideways_push_is_caught_by_step_timing() -> None:
     swing (the push drives the capture point towards the stance foot).  With fixed step timing and
     10 cm outward footstep bounds the robot falls; with step-timing adaptation (the swing lands
     earlier, the next lift-off and swing come sooner) and 20 cm outwards it walks on."""
-    from acmpc.campaign import CampaignSpec, trial_overrides, trial_specs
-
-    spec = next(
-        s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=7, sim="pybullet", seed=1,
-                                            kinds=("push_lateral",), push_levels=(150.0,), controllers=("adaptive",),
-                                            overrides=("walk.n_steps=6",), body_mass_kg=90.27))
-        if s["trial"] == 6
-    )
-    sc = load_scenario(spec["config"], trial_overrides(spec))
+    sc = _campaign_trial("push_lateral", 150.0, 6)
     assert abs(np.linalg.norm(sc.push.force) - 150.0) < 0.1 and sc.controller.step_timing
     s = run_pybullet(build_pybullet(sc), None, video=False)
     assert not s["fell"], s
     assert s["step_retimes"], "the push should have changed the step timing"
-    fixed = load_scenario(spec["config"], [*trial_overrides(spec), "controller.step_timing=false", "mpc.step_upper=[0.1, 0.1]"])
+    fixed = _campaign_trial("push_lateral", 150.0, 6, extra=("controller.step_timing=false", "mpc.step_upper=[0.1, 0.1]"))
     assert run_pybullet(build_pybullet(fixed), None, video=False)["fell"], "with fixed timing this push topples the robot"
 
 
@@ -123,21 +117,13 @@ def test_sideways_push_caught_far_out_is_followed_by_a_side_step() -> None:
     inwards, the stance stays as wide as the push moved the robot, and it falls when the catching foot
     lifts again.  With re-anchoring (and the 30 cm outward bound) the walk goes on from where the feet
     landed; without either it falls."""
-    from acmpc.campaign import CampaignSpec, trial_overrides, trial_specs
-
-    spec = next(
-        s for s in trial_specs(CampaignSpec(config=str(ROOT / "configs/pybullet/walk.toml"), trials=18, sim="pybullet", seed=1,
-                                            kinds=("push_lateral",), push_levels=(175.0,), controllers=("adaptive",),
-                                            overrides=("walk.n_steps=6",), body_mass_kg=90.27))
-        if s["trial"] == 17
-    )
-    sc = load_scenario(spec["config"], trial_overrides(spec))
+    sc = _campaign_trial("push_lateral", 175.0, 17)
     assert abs(np.linalg.norm(sc.push.force) - 175.0) < 0.1 and sc.controller.reanchor
     s = run_pybullet(build_pybullet(sc), None, video=False)
     assert not s["fell"], s
     assert any(r["reason"] == "reanchor" for r in s["replans"]), s["replans"]
     for off in ("controller.reanchor=false", "mpc.step_upper=[0.1, 0.2]"):
-        other = load_scenario(spec["config"], [*trial_overrides(spec), off])
+        other = _campaign_trial("push_lateral", 175.0, 17, extra=(off,))
         assert run_pybullet(build_pybullet(other), None, video=False)["fell"], f"with {off} this push topples the robot"
 
 
