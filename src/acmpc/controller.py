@@ -393,7 +393,7 @@ class AdaptiveMpcController:
         self._recovering_until = first.t_start if first is not None else t
 
     def _reanchor_after_catch(self, t: float) -> None:
-        """`ReanchorSettings`: replan the rest of the walk from the feet and the CoM when a footstep
+        """`ReanchorSettings`: replan the rest of the walk from where the feet stand when a footstep
         landed far sideways off its plan (a catching step)."""
         r = self.reanchor
         if not r.enabled or self.feet is None or self.command is None or self.plan.n_feet != 2:
