@@ -107,8 +107,8 @@ class Region:
         return Region(self.centre, self.yaw, self.lo + np.asarray(lo, float), self.hi + np.asarray(hi, float))
 
 
-def _hull(points: np.ndarray) -> np.ndarray:
-    """Convex hull (counter-clockwise, (k, 2)) of 2-D points (Andrew's monotone chain)."""
+def _hull(points: np.ndarray) -> list[tuple[float, float]]:
+    """Convex hull (counter-clockwise, k (x, y) pairs of plain floats) of 2-D points (Andrew's monotone chain)."""
     pts = sorted(map(tuple, np.asarray(points, float).tolist()))  # plain floats
 
     def half(seq):
@@ -120,7 +120,7 @@ def _hull(points: np.ndarray) -> np.ndarray:
         return out
 
     lower, upper = half(pts), half(reversed(pts))
-    return np.array(lower[:-1] + upper[:-1])
+    return lower[:-1] + upper[:-1]
 
 
 def hull_distance(p: np.ndarray, points: np.ndarray, axis: np.ndarray | None = None) -> float:
@@ -154,7 +154,7 @@ def capture_deficit(
 
 def hull_nearest(p: np.ndarray, points: np.ndarray) -> np.ndarray:
     """The point of the convex hull of ``points`` (k, 2) nearest p (2,) [m] (p itself inside)."""
-    hull = _hull(points).tolist()  # plain floats: a handful of 2-vectors per call, every MPC tick
+    hull = _hull(points)  # plain floats: a handful of 2-vectors per call, every MPC tick
     px, py = (float(v) for v in np.asarray(p, float))
     n = len(hull)
     inside = True

@@ -52,7 +52,7 @@ except ImportError:  # pragma: no cover - then the backend layer's solver is use
 
 from .contacts import ContactSet
 from .exceptions import ConfigError
-from .model import rot_z
+from .model import cross, rot_z
 from .mpc import skew
 from .qp import QPBackend, QPSettings, QPStatus, make_backend
 
@@ -399,8 +399,8 @@ class WholeBodyController:
         tau_ext = np.zeros(nv)
         for frame, offset, force in cmd.external:
             J = pin.getFrameJacobian(self.model, d, self.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)
-            (fx, fy, fz), (ox, oy, oz) = (float(x) for x in force), (float(x) for x in offset)
-            tau_ext += J.T @ np.array([fx, fy, fz, oy * fz - oz * fy, oz * fx - ox * fz, ox * fy - oy * fx])
+            f = np.asarray(force, float)
+            tau_ext += J.T @ np.concatenate([f, cross(offset, f)])
         for frame, moment in cmd.external_moments:
             J = pin.getFrameJacobian(self.model, d, self.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)
             tau_ext += J[3:].T @ np.asarray(moment, float)
