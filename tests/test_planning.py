@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -16,7 +17,9 @@ from acmpc.planning import (
     FeetGeometry,
     WalkCommand,
     plan_walk,
+    TrotGeometry,
     plan_trot,
+    replan_trot,
     replan_walk,
 )
 
@@ -493,3 +496,65 @@ def test_trot_raibert_footholds_and_a_reference_over_the_support() -> None:
         u, w = b - a, z - a
         d = (u[0] * w[1] - u[1] * w[0]) / np.linalg.norm(u)  # signed distance to the diagonal
         assert abs(d) < 0.03, (t, d)
+
+
+TROT_CMD = WalkCommand(n_steps=12, forward_speed=0.2, single_support_s=0.3, double_support_s=0.05, initial_stand_s=0.5,
+                       final_stand_s=1.0)
+
+
+def _steps_left(plan: ContactPlan, t: float) -> int:
+    """Trot steps of ``plan`` that start after t [s] (a pair in the air not counted)."""
+    touchdowns = {f.t_start for f in plan.footsteps if f.t_start > t + 1e-9}
+    return len(touchdowns) - (1 if any(plan.contact(f, t + 1e-9) is None for f in range(4)) else 0)
+
+
+@pytest.mark.parametrize("t", [0.3, 1.0, 1.17, 2.0, 3.9])  # standing, pairs in the air, a four-foot stance
+def test_replanning_a_trot_with_its_own_command_keeps_it(t: float) -> None:
+    """Before the first step, and once both pairs have stepped (or are in the air), an unchanged command
+    replans to the same footholds, timing and CoM reference."""
+    plan, ref = plan_trot(TROT_CMD, QUAD_FEET, 0.42, start_xy=(0.3, -0.1), start_yaw=0.3)
+    p2, r2 = replan_trot(plan, ref, t, dataclasses.replace(TROT_CMD, n_steps=_steps_left(plan, t)), TrotGeometry(QUAD_FEET, 0.42))
+    assert len(p2.footsteps) == len(plan.footsteps) and p2.duration == pytest.approx(plan.duration)
+    for a, b in zip(p2.footsteps, plan.footsteps):
+        assert (a.foot, a.index) == (b.foot, b.index)
+        np.testing.assert_allclose(a.position, b.position, atol=1e-12)
+        assert a.t_start == pytest.approx(b.t_start, abs=1e-12)
+        assert a.t_end == pytest.approx(b.t_end, abs=1e-12) or a.t_end == b.t_end == math.inf
+    times = np.arange(t, plan.duration + 1.0, 0.01)
+    np.testing.assert_allclose(r2.sample(times)[0], ref.sample(times)[0], atol=1e-9)
+
+
+def test_a_new_trot_command_keeps_what_started_and_turns_from_there() -> None:
+    """Mid-flight: the started footsteps and the pair in the air stay as planned; the standing pair lifts
+    one double support after that landing; the new steps turn by the new yaw rate; the CoM reference
+    is unchanged before t and continuous at t; stopping (0 steps) ends in a four-foot stance."""
+    plan, ref = plan_trot(TROT_CMD, QUAD_FEET, 0.42)
+    t = 1.7  # pair FR+RL in the air (step 4: lift-off 1.55, touchdown 1.85)
+    air = [f for f in range(4) if plan.contact(f, t) is None]
+    assert air == [1, 2]
+    cmd = dataclasses.replace(TROT_CMD, n_steps=6, forward_speed=0.1, yaw_rate=0.3)
+    p2, r2 = replan_trot(plan, ref, t, cmd, TrotGeometry(QUAD_FEET, 0.42))
+    n_kept = sum(1 for f in plan.footsteps if f.t_start <= 1.85 + 1e-9)
+    for a, b in zip(p2.footsteps[:n_kept], plan.footsteps[:n_kept]):
+        np.testing.assert_array_equal(a.position, b.position)
+        assert a.t_start == b.t_start
+    new = p2.footsteps[n_kept:]
+    assert len(new) == 2 * cmd.n_steps and [f.index for f in p2.footsteps] == list(range(len(p2.footsteps)))
+    assert {f.foot for f in new[:2]} == {0, 3} and new[0].t_start == pytest.approx(1.85 + 0.05 + 0.3)
+    assert p2.contact(0, 1.89) is not None and p2.contact(0, 1.95) is None  # FL lifts at 1.90
+    assert new[-1].yaw == pytest.approx(0.3 * 0.35 * (cmd.n_steps - 1))
+    before = np.arange(0.0, t - 0.01, 0.01)
+    np.testing.assert_array_equal(r2.sample(before)[0], ref.sample(before)[0])
+    np.testing.assert_allclose(r2.sample(t + 0.005)[0], ref.sample(t + 0.005)[0], atol=2e-4)
+    p3, r3 = replan_trot(p2, r2, 2.6, dataclasses.replace(cmd, n_steps=0), TrotGeometry(QUAD_FEET, 0.42))
+    assert all(np.isinf(st.t_end) for st in p3.stance(p3.duration))
+    last = [st for st in p3.stance(p3.duration)]
+    np.testing.assert_allclose(r3.sample(p3.duration + 1.0)[0][:2], np.mean([f.position[:2] for f in last], axis=0), atol=2e-3)
+
+
+def test_replan_trot_refuses_a_two_foot_plan() -> None:
+    plan, ref = plan_walk(WalkCommand(), FEET)
+    with pytest.raises(ConfigError, match="^plan: replan_trot needs a four-foot plan"):
+        replan_trot(plan, ref, 1.0, WalkCommand(), TrotGeometry(QUAD_FEET, 0.42))
+    with pytest.raises(ConfigError, match=r"^robot\.feet"):
+        TrotGeometry(QUAD_FEET[:3], 0.42)

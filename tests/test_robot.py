@@ -250,3 +250,24 @@ def test_explicit_half_extents_used():
     params = load_robot(spec)
     assert params.left.half_extents == (0.1, 0.06)
     np.testing.assert_allclose(params.left.corners[0], [0.1, 0.06, 0.0])
+
+
+def test_a_quadruped_stance_can_be_overridden_and_is_checked():
+    """robot.joint_overrides changes a quadruped preset's standing configuration (feet still on z = 0);
+    joints outside the stance or angles outside the URDF limits are refused by name."""
+    from acmpc.config import RobotConfig
+    from acmpc.robot import load_quadruped, quadruped_preset, quadruped_spec
+
+    assert quadruped_spec(RobotConfig(name="laikago")) is quadruped_preset("laikago")
+    legs = ("FL", "FR", "RL", "RR")
+    straighter = {**{f"{leg}_thigh_joint": 0.4 for leg in legs}, **{f"{leg}_calf_joint": -0.8 for leg in legs}}
+    base = load_quadruped(quadruped_preset("laikago"))
+    tall = load_quadruped(quadruped_spec(RobotConfig(name="laikago", joint_overrides=straighter)))
+    assert dict(tall.spec.stance)["RR_calf_joint"] == -0.8 and dict(tall.spec.stance)["RR_hip_joint"] == 0.0
+    assert tall.com_height > base.com_height + 0.01
+    np.testing.assert_allclose(tall.feet[:, 2], -tall.com_height, atol=1e-9)
+    assert tall.mass == base.mass
+    with pytest.raises(ConfigError, match="^robot.joint_overrides: 'no_joint' not a stance joint of laikago; allowed: FL_hip_joint"):
+        quadruped_spec(RobotConfig(name="laikago", joint_overrides={"no_joint": 0.1}))
+    with pytest.raises(ConfigError, match="^robot.joint_overrides: FL_calf_joint = 5.0 rad outside its limits"):
+        load_quadruped(quadruped_spec(RobotConfig(name="laikago", joint_overrides={"FL_calf_joint": 5.0})))

@@ -29,11 +29,29 @@ def test_schedule_entries_are_validated_and_named() -> None:
         scenario_from_dict({"duration_s": 5.0, "schedule": {"t": 1.0}})
 
 
-def test_a_quadruped_schedule_is_refused_clearly() -> None:
-    from acmpc.setup import build_setup
+QUAD_DEMO = ROOT / "configs" / "pybullet" / "laikago_trot_schedule.toml"
 
-    with pytest.raises(ConfigError, match="^schedule: .*humanoids only"):
-        build_setup(load_scenario(ROOT / "configs" / "laikago_trot.toml", ["duration_s=5.0", "schedule=[{t = 1.0}]"]))
+
+def test_a_quadruped_trot_follows_a_command_schedule(tmp_path: Path) -> None:
+    """Laikago's schedule on the exact centroidal dynamics: a left turn while trotting, sideways, stop,
+    back; the trot replans at each change (`replan_trot`), ends at the commanded heading, and the
+    12 kg box is still estimated."""
+    from acmpc.centroidal_sim import build_setup, run_centroidal
+
+    setup = build_setup(load_scenario(QUAD_DEMO, ['sim="centroidal"', "output.plots=false"]))
+    s = run_centroidal(setup, tmp_path)
+    assert not s["fell"] and s["qp_failures"] == 0
+    assert [(r["t"], r["n_steps"]) for r in s["replans"]] == [(2.5, 13), (7.5, 8), (10.5, 0), (11.5, 6)]
+    plan = setup.controller.plan
+    assert all(abs(f.yaw) < 1e-12 for f in plan.footsteps if f.t_start <= 2.5)  # started footsteps stay
+    assert abs(np.degrees(plan.footsteps[-1].yaw) - 90.0) < 0.5
+    log = np.load(tmp_path / "log.npz")
+    t, com = log["t"], log["com"]
+    side = com[np.searchsorted(t, 10.5)] - com[np.searchsorted(t, 7.5)]
+    back = com[-1] - com[np.searchsorted(t, 11.5)]
+    # heading 90 deg: sideways to the right is world +x, backwards is world -y
+    assert side[0] > 0.2 and abs(side[1]) < 0.05 and back[1] < -0.2 and abs(back[0]) < 0.05
+    assert s["theta_rel_err"] < 0.01 and s["com_height_err_final_m"] < 0.005
 
 
 def test_command_change_mid_walk_replans_and_is_logged(tmp_path: Path) -> None:
@@ -70,3 +88,12 @@ def test_schedule_demo_walks_in_pybullet() -> None:
     s = run_pybullet(build_pybullet(load_scenario(DEMO, ["output.plots=false", "output.video=false"])), None, video=False)
     assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
     assert len(s["replans"]) == 3 and s["com_height_err_final_m"] < 0.005
+
+
+@pytest.mark.slow
+def test_quadruped_schedule_trots_in_pybullet() -> None:
+    from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
+
+    s = run_pybullet(build_pybullet(load_scenario(QUAD_DEMO, ["output.plots=false", "output.video=false"])), None, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
+    assert len(s["replans"]) == 4 and s["com_height_err_final_m"] < 0.005 and s["theta_rel_err"] < 0.02

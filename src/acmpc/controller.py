@@ -21,7 +21,8 @@ from .contacts import ContactSet
 from .exceptions import ConfigError
 from .model import cross, rot_z
 from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
-from .planning import GRAVITY_ACC, ComReference, ContactPlan, FeetGeometry, Footstep, WalkCommand, replan_walk, retime_walk
+from .planning import (GRAVITY_ACC, ComReference, ContactPlan, FeetGeometry, Footstep, TrotGeometry, WalkCommand, replan_trot,
+                       replan_walk, retime_walk)
 from .qp import QPBackend, QPStatus
 from .step_timing import Region, StepTimingSettings, choose_double_support, choose_single_support
 
@@ -154,6 +155,7 @@ class AdaptiveMpcController:
         attitude: AttitudeGains | None = None,
         step_timing: StepTimingSettings | None = None,
         reanchor: ReanchorSettings | None = None,
+        trot: TrotGeometry | None = None,
     ):
         self.mass = float(mass)
         self.contacts = contacts  # surface i is the plan's foot i
@@ -197,7 +199,8 @@ class AdaptiveMpcController:
         self.inertia = np.diag([0.0, 0.0, self.yaw_inertia]) if inertia is None else np.asarray(inertia, float)
         self.attitude = attitude if attitude is not None else AttitudeGains()
         self.moments = MomentEstimator(self.attitude)
-        self.feet = feet  # what the planner needs of the robot (replanning)
+        self.feet = feet  # what the planner needs of a two-foot robot (replanning)
+        self.trot = trot  # what the planner needs of a quadruped (replanning the trot)
         self.command = command  # the walking command the plan follows
         self.recovery = recovery if recovery is not None else RecoverySettings(enabled=False)
         self._recovering_until = -math.inf  # [s] no new recovery before the first recovery step has landed
@@ -312,23 +315,27 @@ class AdaptiveMpcController:
         first_foot: int | None = None,
         reason: str = "command",
     ) -> int:
-        """Continue the walk from time t [s] with ``command`` (`acmpc.planning.replan_walk`); returns
-        the index of the first new footstep.
+        """Continue the walk from time t [s] with ``command`` (`acmpc.planning.replan_walk`; a quadruped's
+        trot: `acmpc.planning.replan_trot`, ``first_foot`` unused); returns the index of the first new footstep.
 
         Footsteps that have started (and a swing in progress) stay; their measured footholds
         stay; the adjustments of footsteps that are replaced are dropped.  ``com_state`` =
         (position, velocity) [m, m/s] world restarts the CoM reference from there (the payload
         shift of the reference is taken out), else it continues from the old reference.
         """
-        if self.feet is None:
-            raise RuntimeError("replanning needs the controller's FeetGeometry (build it with feet=...)")
+        if self.plan.n_feet == 4 and self.trot is None or self.plan.n_feet != 4 and self.feet is None:
+            raise RuntimeError("replanning needs the controller's FeetGeometry (two feet: feet=...) or TrotGeometry (trot=...)")
         if com_state is not None:
             com_state = (np.asarray(com_state[0], float) - self.com_shift, np.asarray(com_state[1], float))
         # what replan_walk keeps: the footsteps started by t and a swing in progress (a prefix of the plan)
         n_kept = sum(1 for f in self.plan.footsteps if f.t_start <= t + 1e-9) + \
             sum(1 for ft in range(self.plan.n_feet) if self.plan.contact(ft, t + 1e-9) is None and self.plan.next_footstep(ft, t + 1e-9) is not None)
-        self.plan, self.reference = replan_walk(self.plan, self.reference, t, command, self.feet,
-                                                com_state=com_state, first_foot=first_foot, footholds=self.footholds.landed)
+        if self.plan.n_feet == 4:
+            self.plan, self.reference = replan_trot(self.plan, self.reference, t, command, self.trot,
+                                                    com_state=com_state, footholds=self.footholds.landed)
+        else:
+            self.plan, self.reference = replan_walk(self.plan, self.reference, t, command, self.feet,
+                                                    com_state=com_state, first_foot=first_foot, footholds=self.footholds.landed)
         for idx in [i for i in self.step_adjustments if i >= n_kept]:
             del self.step_adjustments[idx]
         self._corner_cache = {k: v for k, v in self._corner_cache.items() if k[0] < n_kept}

@@ -1099,6 +1099,57 @@ def _frozen3(xy: np.ndarray) -> np.ndarray:
 TROT_PAIRS = ((0, 3), (1, 2))  # (front-left, rear-right), (front-right, rear-left): the diagonals
 
 
+@dataclass(frozen=True, eq=False)
+class TrotGeometry:
+    """What the trot planner needs of a quadruped: ``feet_offsets`` (4, 2) [m] the nominal feet about
+    the CoM (front-left, front-right, rear-left, rear-right; heading frame), ``com_height`` [m]."""
+
+    feet_offsets: np.ndarray
+    com_height: float
+
+    def __post_init__(self) -> None:
+        off = np.array(self.feet_offsets, dtype=float)
+        if off.shape != (4, 2) or not np.all(np.isfinite(off)):
+            raise ConfigError("robot.feet", f"expected (4, 2) foot offsets, got shape {off.shape}")
+        off.setflags(write=False)
+        object.__setattr__(self, "feet_offsets", off)
+        object.__setattr__(self, "com_height", _positive("robot.com_height", self.com_height))
+
+
+def _trot_steps(
+    cmd: WalkCommand, off: np.ndarray, body: np.ndarray, body_yaw: float, first_pair: int,
+    placed: list, t_first_lift: Fraction,
+) -> list[tuple[int, Fraction]]:
+    """Append the footsteps (foot, xy, yaw, t_start) of ``cmd.n_steps`` trot steps to ``placed``; return
+    (foot, lift-off time [s]) of every new footstep.
+
+    The virtual body pose (``body`` [m] world xy, ``body_yaw`` [rad]) advances by the command per step;
+    pair ``first_pair`` (index into `TROT_PAIRS`) lifts first, at ``t_first_lift``; a pair lands at the
+    body pose plus its nominal offsets ``off`` (4, 2) plus half a step (Raibert), the last two steps
+    at the nominal offsets (`plan_trot`)."""
+    ss = Fraction(cmd.single_support_s)
+    period = ss + Fraction(cmd.double_support_s)
+    Tf = float(period)
+    n = int(cmd.n_steps)
+    lift_offs: list[tuple[int, Fraction]] = []
+    for k in range(1, n + 1):
+        t_lift = t_first_lift + (k - 1) * period
+        t_touch = t_lift + ss
+        pair = TROT_PAIRS[(first_pair + k - 1) % 2]
+        dyaw = cmd.yaw_rate * Tf
+        step = np.array([cmd.forward_speed * Tf, cmd.lateral_speed * Tf])
+        if k < n:
+            body = body + _rot(body_yaw + 0.5 * dyaw) @ step
+            body_yaw = body_yaw + dyaw
+        # Raibert: ahead by half the motion during the stance; the last two steps (one per pair)
+        # land at the nominal offsets, so the walk ends in the nominal stance
+        ahead = 0.5 * (_rot(body_yaw) @ step) if k < n - 1 else np.zeros(2)
+        for f in pair:
+            placed.append((f, body + _rot(body_yaw) @ off[f] + ahead, body_yaw, t_touch))
+            lift_offs.append((f, t_lift))
+    return lift_offs
+
+
 def plan_trot(
     cmd: WalkCommand,
     feet_offsets: np.ndarray,
@@ -1136,23 +1187,7 @@ def plan_trot(
     placed: list[tuple[int, np.ndarray, float, Fraction]] = [
         (f, start + _rot(yaw0) @ off[f], yaw0, Fraction(0)) for f in range(4)
     ]
-    lift_offs: list[tuple[int, Fraction]] = []
-    body, body_yaw = start.copy(), yaw0
-    for k in range(1, n + 1):
-        t_lift = t_init + (k - 1) * period
-        t_touch = t_lift + ss
-        pair = TROT_PAIRS[(k - 1) % 2]
-        dyaw = cmd.yaw_rate * Tf
-        step = np.array([cmd.forward_speed * Tf, cmd.lateral_speed * Tf])
-        if k < n:
-            body = body + _rot(body_yaw + 0.5 * dyaw) @ step
-            body_yaw = body_yaw + dyaw
-        # Raibert: ahead by half the motion during the stance; the last two steps (one per pair)
-        # land at the nominal offsets, so the walk ends in the nominal stance
-        ahead = 0.5 * (_rot(body_yaw) @ step) if k < n - 1 else np.zeros(2)
-        for f in pair:
-            placed.append((f, body + _rot(body_yaw) @ off[f] + ahead, body_yaw, t_touch))
-            lift_offs.append((f, t_lift))
+    lift_offs = _trot_steps(cmd, off, start.copy(), yaw0, 0, placed, t_init)
     if n > 0:
         t_last = t_init + (n - 1) * period + ss
         duration = t_last + Fraction(cmd.final_stand_s)
@@ -1209,3 +1244,134 @@ def plan_trot(
     vel = np.column_stack([states[:, 1, :], np.zeros(n_samples)])
     acc = np.column_stack([states[:, 2, :], np.zeros(n_samples)])
     return plan, ComReference(np.arange(n_samples) * dt, pos, vel, acc, zmp_t, zmp_xy, com_height, plan)
+
+
+def replan_trot(
+    plan: ContactPlan,
+    reference: ComReference,
+    t: float,
+    cmd: WalkCommand,
+    geometry: TrotGeometry,
+    com_state: tuple[np.ndarray, np.ndarray] | None = None,
+    preview_s: float = PREVIEW_S,
+    footholds: Mapping[int, tuple[np.ndarray, float]] | None = None,
+) -> tuple[ContactPlan, ComReference]:
+    """Continue a trot from time t [s] with a new command (online replanning; the trot's `replan_walk`).
+
+    What has started by t stays: footsteps in contact or landed, and a pair in the air (it lands
+    where and when it was planned); their indices are kept.  Then ``cmd.n_steps`` new trot steps
+    (`plan_trot`'s scheme) from the virtual body pose of the four latest footholds: the mean of
+    each foothold minus its nominal offset turned by the latest footstep's yaw, heading that yaw (for
+    a straight trot, exactly the body pose at that touchdown once both pairs have stepped, so an
+    unchanged command replans to the same footholds; between the first and the second touchdown the
+    standing pair has no Raibert offset yet and the pose is a quarter step behind).  The first new lift-off is ``double_support_s`` after the pair
+    in the air lands (the standing pair lifts); with all four feet down, it is the next lift-off of
+    the old plan (its pair), or, when the old plan has none (the trot had ended),
+    ``cmd.initial_stand_s`` after t with the pair that moved least recently.  ZMP and CoM
+    reference as `replan_walk`: from the old reference's state at t, or from ``com_state`` =
+    (position, velocity) [m, m/s] world; unchanged before t.  ``footholds`` maps a kept footstep's
+    index to where it touched down (centre [m] world, yaw [rad]): the new steps start from there.
+    """
+    cmd.validate()
+    if plan.n_feet != 4:
+        raise ConfigError("plan", f"replan_trot needs a four-foot plan, got {plan.n_feet} feet (two-foot walks: replan_walk)")
+    off = geometry.feet_offsets
+    eps = 1e-9
+    kept = [f for f in plan.footsteps if f.t_start <= t + eps]
+    next_lift: Fraction | None = None
+    for foot in range(4):
+        nxt = plan.next_footstep(foot, t + eps)
+        if plan.contact(foot, t + eps) is None:
+            if nxt is not None:  # in the air: committed
+                kept.append(nxt)
+        else:
+            end = plan.contact(foot, t + eps).t_end
+            if nxt is not None and math.isfinite(end):
+                lift = Fraction(end).limit_denominator(10**6)
+                next_lift = lift if next_lift is None else min(next_lift, lift)
+    kept.sort(key=lambda f: f.index)
+    if [f.index for f in kept] != list(range(len(kept))):  # pragma: no cover - footsteps are sorted by start time
+        raise RuntimeError("the footsteps started by t are not a prefix of the plan")
+    latest = {foot: max((f for f in kept if f.foot == foot), key=lambda f: f.t_start) for foot in range(4)}
+    ds = Fraction(cmd.double_support_s)
+    tq = Fraction(t).limit_denominator(10**6)
+    flying = [foot for foot in range(4) if latest[foot].t_start > t + eps]
+    pair_of = {f: i for i, pr in enumerate(TROT_PAIRS) for f in pr}
+    if flying:
+        t_land = Fraction(latest[flying[0]].t_start).limit_denominator(10**6)
+        first_lift = t_land + ds
+        first_pair = 1 - pair_of[flying[0]]
+    elif next_lift is not None and next_lift > tq:
+        t_land = None
+        first_lift = next_lift
+        first_pair = next(pair_of[f] for f in range(4)
+                          if math.isfinite(latest[f].t_end) and Fraction(latest[f].t_end).limit_denominator(10**6) == next_lift)
+    else:
+        t_land = None
+        first_lift = tq + Fraction(cmd.initial_stand_s)
+        first_pair = min((0, 1), key=lambda i: (max(latest[f].t_start for f in TROT_PAIRS[i]), i))
+    footholds = {} if footholds is None else footholds
+
+    def where(f: Footstep) -> tuple[np.ndarray, float]:
+        if f.index in footholds:
+            centre, yaw = footholds[f.index]
+            return np.asarray(centre, float)[:2].copy(), float(yaw)
+        return np.asarray(f.position[:2], float), float(f.yaw)
+
+    placed: list = [(f.foot, *where(f), Fraction(f.t_start).limit_denominator(10**6)) for f in kept]
+    last = max(latest.values(), key=lambda f: (f.t_start, f.index))
+    body_yaw = placed[last.index][2]
+    body = np.mean([placed[latest[f].index][1] - _rot(body_yaw) @ off[f] for f in range(4)], axis=0)
+    n_old = len(placed)
+    lift_offs = _trot_steps(cmd, off, body, body_yaw, first_pair, placed, first_lift)
+
+    # contact ends: a kept footstep keeps its own, except the latest of each foot, which ends at that foot's next lift-off
+    ends: list[float] = [f.t_end for f in kept] + [math.inf] * (len(placed) - n_old)
+    last_of = {foot: latest[foot].index for foot in range(4)}
+    for foot in range(4):
+        ends[last_of[foot]] = math.inf
+    for j, (foot, lift) in zip(range(n_old, len(placed)), lift_offs):
+        ends[last_of[foot]] = float(lift)
+        last_of[foot] = j
+    order = sorted(range(n_old, len(placed)), key=lambda j: (placed[j][3], placed[j][0]))
+    index_of = {j: n_old + i for i, j in enumerate(order)}
+    index_of.update({j: j for j in range(n_old)})
+    new_steps = [
+        (kept[j] if ends[j] == kept[j].t_end else dataclasses.replace(kept[j], t_end=ends[j])) if j < n_old else
+        Footstep(foot=placed[j][0], position=_frozen3(placed[j][1]), yaw=float(placed[j][2]), t_start=float(placed[j][3]),
+                 t_end=ends[j], index=index_of[j])
+        for j in range(len(placed))
+    ]
+    footsteps = tuple(sorted(new_steps, key=lambda f: f.index))
+    n_new = len(placed) - n_old
+    t_last_touch = placed[-1][3] if n_new else (t_land if t_land is not None else tq)
+    duration = t_last_touch + Fraction(cmd.final_stand_s)
+    new_plan = ContactPlan(footsteps, float(duration), n_feet=4, anchors={k: a for k, a in plan.anchors.items() if k < n_old})
+
+    # ZMP knots from t: the standing diagonal's midpoint in each step, linear across the four-foot stances
+    cur = {f: placed[latest[f].index][1] for f in range(4)}
+    centre = lambda feet: np.mean([cur[f] for f in feet], axis=0)  # noqa: E731
+    knots: list[tuple[Fraction, np.ndarray]] = []
+    if flying:
+        stance = TROT_PAIRS[first_pair]
+        knots += [(tq, centre(stance)), (t_land, centre(stance))]
+    else:
+        knots.append((tq, np.asarray(reference.zmp(t), float)))
+    ss = Fraction(cmd.single_support_s)
+    j = n_old
+    for k in range(1, int(cmd.n_steps) + 1):
+        pair = TROT_PAIRS[(first_pair + k - 1) % 2]
+        stance = TROT_PAIRS[(first_pair + k) % 2]
+        t_lift = first_lift + (k - 1) * (ss + ds)
+        if k == 1 and not flying and t_lift - ds > tq:
+            knots.append((t_lift - ds, knots[0][1]))
+        knots.append((t_lift, centre(stance)))
+        knots.append((t_lift + ss, centre(stance)))
+        for f in pair:
+            cur[f] = placed[j][1]
+            j += 1
+    knots.append((t_last_touch + ds, centre(range(4))))
+    new_t = np.array([float(k[0]) for k in knots])
+    new_xy = np.array([k[1] for k in knots], dtype=float)
+    return new_plan, _continue_reference(reference, t, new_t, new_xy, float(duration), float(geometry.com_height), new_plan,
+                                         com_state, preview_s)

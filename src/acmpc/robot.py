@@ -520,6 +520,21 @@ def quadruped_preset(name: str) -> QuadrupedSpec:
         raise ConfigError("robot.name", f"unknown quadruped {name!r}; allowed: {', '.join(_QUADRUPEDS)}") from None
 
 
+def quadruped_spec(cfg) -> QuadrupedSpec:
+    """The quadruped preset ``cfg.name`` (a `acmpc.config.RobotConfig`) with ``cfg.joint_overrides`` ({joint: angle [rad]}) applied to
+    its standing configuration (e.g. a straighter stance for heavy loads); the joints must be the
+    preset's stance joints."""
+    spec = quadruped_preset(cfg.name)
+    if not cfg.joint_overrides:
+        return spec
+    stance = dict(spec.stance)
+    unknown = sorted(set(cfg.joint_overrides) - set(stance))
+    if unknown:
+        raise ConfigError("robot.joint_overrides", f"{', '.join(map(repr, unknown))} not a stance joint of {cfg.name}; allowed: {', '.join(stance)}")
+    stance.update({str(k): float(v) for k, v in cfg.joint_overrides.items()})
+    return dataclasses.replace(spec, stance=tuple(stance.items()))
+
+
 @dataclass(frozen=True, eq=False)
 class QuadrupedParams:
     """A quadruped at its standing configuration (feet on z = 0), world = heading frame.
@@ -547,7 +562,11 @@ def load_quadruped(spec: QuadrupedSpec) -> QuadrupedParams:
     for joint, angle in spec.stance:
         if not model.existJointName(joint):
             raise ConfigError("robot.stance", f"joint {joint!r} not in the model")
-        q[model.joints[model.getJointId(joint)].idx_q] = float(angle)
+        i = model.joints[model.getJointId(joint)].idx_q
+        lo, hi = model.lowerPositionLimit[i], model.upperPositionLimit[i]
+        if not lo <= angle <= hi:
+            raise ConfigError("robot.joint_overrides", f"{joint} = {angle} rad outside its limits [{lo}, {hi}]")
+        q[i] = float(angle)
     pin.framesForwardKinematics(model, data, q)
     z = np.array([data.oMf[f].translation[2] for f in fids]) - spec.foot_radius
     q[2] -= z.mean()

@@ -16,9 +16,9 @@ from .contacts import ContactSet, ContactSurface, point_foot
 from .controller import AdaptiveMpcController, ReanchorSettings, RecoverySettings
 from .exceptions import ConfigError, SolverUnavailableError
 from .model import GRAVITY
-from .planning import FeetGeometry, plan_trot, plan_walk
+from .planning import FeetGeometry, TrotGeometry, plan_trot, plan_walk
 from .qp import QPSettings, make_backend
-from .robot import QuadrupedParams, RobotParams, load_quadruped, load_robot, quadruped_names, quadruped_preset, robot_spec
+from .robot import QuadrupedParams, RobotParams, load_quadruped, load_robot, quadruped_names, quadruped_spec, robot_spec
 
 
 @dataclass
@@ -46,15 +46,15 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
     """Robot, plan, backend and controller for a scenario (the simulator is separate).
 
     A humanoid (two soles) walks (`plan_walk`, replanning and recovery steps available); a
-    quadruped (four point feet) trots (`plan_trot`)."""
+    quadruped (four point feet) trots (`plan_trot`; replanning for a command schedule)."""
     feet: FeetGeometry | None
+    trot: TrotGeometry | None = None
     if sc.robot.name in quadruped_names():
-        robot = load_quadruped(quadruped_preset(sc.robot.name))
+        robot = load_quadruped(quadruped_spec(sc.robot))
         contacts = ContactSet(tuple(point_foot(f) for f in robot.spec.foot_frames))
-        plan, reference = plan_trot(sc.walk, robot.feet[:, :2], robot.com_height)
+        trot = TrotGeometry(robot.feet[:, :2], robot.com_height)
+        plan, reference = plan_trot(sc.walk, trot.feet_offsets, trot.com_height)
         feet = None
-        if sc.schedule:
-            raise ConfigError("schedule", "a command schedule needs online replanning, which the trot does not have yet (humanoids only)")
     else:
         robot = load_robot(robot_spec(sc.robot))
         contacts = robot_contacts(robot)
@@ -95,6 +95,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         inertia=np.asarray(robot.inertia, float),
         attitude=sc.attitude,
         feet=feet,
+        trot=trot,
         command=sc.walk,
         recovery=RecoverySettings(sc.controller.recovery, sc.controller.recovery_threshold_m, sc.controller.recovery_min_steps),
         step_timing=sc.controller.step_timing_settings(),
