@@ -431,7 +431,10 @@ class PybulletPlant:
         self.tau_ratio = np.abs(tau) / wbc.tau_max
         if res.status != "solved" or np.max(self.tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
             self.saturated = True
-        if res.status == "solved":
+        if sc.pybullet.adaptation_deficit_source == "measured":  # the ground's net force now (the last torques' effect)
+            self.deficit_sum += env.total_contact_force() - f_cmd.sum(0)
+            self.deficit_n += 1
+        elif res.status == "solved":
             self.deficit_sum += res.forces.sum(0) - f_cmd.sum(0)
             self.deficit_n += 1
         self.wbc_forces = res.forces

@@ -55,6 +55,7 @@ def test_overrides_reach_the_dataclasses() -> None:
         ({"sim": "gazebo"}, "sim"),
         ({"controller": {"adaptive": "yes"}}, "controller.adaptive"),
         ({"payload": {"offset": [1, 2]}}, "payload.offset"),
+        ({"pybullet": {"adaptation_deficit_source": "contacts"}}, "pybullet.adaptation_deficit_source"),
     ],
 )
 def test_bad_values_name_the_field(data: dict, field: str) -> None:

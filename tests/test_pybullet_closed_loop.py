@@ -213,3 +213,20 @@ def test_unknown_lateral_offset_of_a_quadruped_payload_is_estimated_as_a_moment(
     assert s["com_height_err_final_m"] <= 0.005
     off = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml", [*base, "attitude.kp=[0, 0, 0]", "attitude.gamma=[0, 0, 0]"])
     assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
+
+
+@pytest.mark.slow
+def test_measured_force_deficit_keeps_a_loaded_sideways_trot(tmp_path: Path) -> None:
+    """Laikago with its unknown 18 kg box trotting sideways at -0.1 m/s: with the estimator's deficit
+    taken from PyBullet's measured ground force (`pybullet.adaptation_deficit_source = "measured"`)
+    it trots the whole run; with the whole-body QP's forces (the default) a slow lateral oscillation
+    of theta_hat_y and the CoM grew until it fell at 10.1 s (README, known issues)."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
+                       ["walk.forward_speed=0.0", "walk.lateral_speed=-0.1", 'pybullet.adaptation_deficit_source="measured"',
+                        "output.plots=false", "output.video=false"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"], s
+    log = np.load(tmp_path / "log.npz")
+    err_y = (log["com"] - log["com_ref"])[log["t"] > 1.0, 1]
+    assert float(np.sqrt(np.mean(err_y**2))) < 0.03 and s["com_height_err_final_m"] < 0.005
+    assert np.abs(log["wbc_force_deficit"]).max() > 1.0  # the measured deficit reaches the estimator

@@ -206,6 +206,9 @@ class PybulletConfig:
     # anti wind-up: the estimator adapts on z2 minus the response to the whole-body QP's net-force
     # deficit (its forces - the MPC's, when its limits made it deviate; acmpc.adaptation.DeficitFilter)
     adaptation_deficit: bool = True
+    # what the deficit compares with the MPC's net force: "wbc" the whole-body QP's forces, "measured"
+    # the ground's net force on the robot as PyBullet reports it (also torque clipping, contact compliance)
+    adaptation_deficit_source: str = "wbc"
     # theta_hat is held on an MPC tick when, since the previous one, the whole-body QP failed (the
     # commanded forces were not realised at all), or (optional) some joint torque reached this
     # fraction of its URDF limit (> 1: never; the shipped rule before the deficit filter was 0.999)
@@ -224,6 +227,8 @@ class PybulletConfig:
         if not _is_number(self.touchdown_height_m) or self.touchdown_height_m < 0:
             raise ConfigError("touchdown_height_m", f"must be a number >= 0 [m] (0: off), got {self.touchdown_height_m!r}")
         _positive("hold_adaptation_torque_ratio", self.hold_adaptation_torque_ratio)
+        if self.adaptation_deficit_source not in ("wbc", "measured"):
+            raise ConfigError("adaptation_deficit_source", f"got {self.adaptation_deficit_source!r}, allowed: wbc, measured")
         if not self.hold_adaptation_axes or set(self.hold_adaptation_axes) - set("xyz"):
             raise ConfigError("hold_adaptation_axes", f"got {self.hold_adaptation_axes!r}, allowed: a non-empty subset of 'xyz', e.g. \"xy\"")
 
