@@ -41,6 +41,24 @@ def test_moment_estimator_integrates_and_projects() -> None:
     assert not MomentEstimator(AttitudeGains()).enabled
 
 
+def test_moment_estimate_turns_with_the_heading() -> None:
+    """A moment fixed in the trunk's frame (a load ahead of it: pitch) stays estimated while the robot
+    turns: the estimate lives in the heading frame, so after a 90 deg turn the same body-pitch moment,
+    now about world -x, needs no re-adaptation, and a pitch-only gain still sees it."""
+    est = MomentEstimator(AttitudeGains(gamma=(0.0, 10.0, 0.0), moment_max=10.0))
+    for _ in range(2):  # a pitch error at heading 0
+        est.update(np.array([0.0, 1.0, 0.0]), 0.1)
+    np.testing.assert_allclose(est.tau_hat, [0.0, 2.0, 0.0], atol=1e-12)
+    est.update(np.zeros(3), 0.1, heading=np.pi / 2)  # turned: the estimate turns with it
+    np.testing.assert_allclose(est.tau_hat, [-2.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(est.tau_local, [0.0, 2.0, 0.0], atol=1e-12)
+    est.update(np.array([-1.0, 0.0, 0.0]), 0.1, heading=np.pi / 2)  # the body-pitch error, now about world -x
+    np.testing.assert_allclose(est.tau_hat, [-3.0, 0.0, 0.0], atol=1e-12)
+    world = MomentEstimator(AttitudeGains(gamma=(0.0, 10.0, 0.0), moment_max=10.0))
+    world.update(np.array([-1.0, 0.0, 0.0]), 0.1)  # at heading 0 the same world error is a roll: gain 0
+    np.testing.assert_allclose(world.tau_hat, 0.0)
+
+
 @pytest.mark.parametrize("field,value", [("kp", (1.0, -1.0, 0.0)), ("gamma", (np.nan, 0.0, 0.0)), ("moment_max", -1.0), ("kp", (1.0, 2.0))])
 def test_bad_gains_name_the_field(field: str, value) -> None:
     with pytest.raises(ConfigError, match=f"attitude.{field}"):

@@ -230,3 +230,22 @@ def test_measured_force_deficit_keeps_a_loaded_sideways_trot(tmp_path: Path) -> 
     err_y = (log["com"] - log["com_ref"])[log["t"] > 1.0, 1]
     assert float(np.sqrt(np.mean(err_y**2))) < 0.03 and s["com_height_err_final_m"] < 0.005
     assert np.abs(log["wbc_force_deficit"]).max() > 1.0  # the measured deficit reaches the estimator
+
+
+@pytest.mark.slow
+def test_go2_turns_in_place_with_its_box(tmp_path: Path) -> None:
+    """Go2 with its unknown 7.7 kg box, trotting in place while turning at 0.2 rad/s: the box's pitch
+    moment is estimated in the heading frame (it turns with the trunk) and the whole-body QP follows the
+    MPC's forces (`wbc.w_force = 100`).  With the moment estimate in world axes the estimate went stale as
+    the robot turned, and with w_force = 1 the CoM drifted 5-15 cm ahead: both fell (3.7 and 4.9 s)."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml",
+                       ["walk.forward_speed=0.0", "walk.yaw_rate=0.2", "output.plots=false", "output.video=false"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"], s
+    log = np.load(tmp_path / "log.npz")
+    err = (log["com"] - log["com_ref"])[log["t"] > 1.0, :2]
+    assert float(np.sqrt(np.mean(err**2))) < 0.03 and s["com_height_err_final_m"] < 0.005
+    heading = float(np.degrees(log["base_rpy"][-1, 2]))
+    assert heading > 90.0  # 26 steps of 0.35 s at 0.2 rad/s: 25 yawed steps, 100 deg
+    # the pitch moment of the box 5 cm ahead (7.7 kg g 0.05 m = 3.8 N m), in the heading frame
+    assert log["moment_hat"][-1] @ np.array([-np.sin(np.radians(heading)), np.cos(np.radians(heading)), 0.0]) > 2.0

@@ -11,12 +11,14 @@ on small angles::
     e_R   = log(R R_d^T)                      [rad]  world, R_d = Rz(planned heading)
     hw_ref = hw_turn - I_k kp e_R             [kg m^2/s] the MPC's angular-momentum reference,
                                               I_k = Rz(psi_k) I Rz(psi_k)^T at the knot's planned heading
-    tau_hat_dot = gamma (h_w - hw_ref)        [N m / s]  projected onto |tau_hat_i| <= moment_max
+    tau_hat_dot = gamma (h_w - hw_ref)        [N m / s]  in the heading frame (a load on the trunk turns
+                                              with it), projected onto |tau_hat_i| <= moment_max
 
 The MPC predicts with ``h_w_dot = sum (p_j - c) x f_j + (p_theta - c) x theta_hat
 + tau_hat``; at rest (tau_hat_dot = 0, h_w = 0) the attitude error is zero,
 whatever the constant moment: integral action on the attitude, as
-theta_hat is on the CoM.  Gains per world axis (roll x, pitch y, yaw z); zero
+theta_hat is on the CoM.  Gains per axis (kp: world roll x, pitch y, yaw z; gamma: the
+heading frame's roll, pitch, yaw, `MomentEstimator`); zero
 gains (the default) switch each part off, and the controller is then exactly
 the one of docs/method.md (sections 1-3).
 """
@@ -87,21 +89,35 @@ def attitude_momentum(err: np.ndarray, kp: np.ndarray, dt_knots: np.ndarray, ine
 
 
 class MomentEstimator:
-    """tau_hat [N m] (world): ``update(eta, dt)`` integrates gamma * eta, eta = h_w - hw_ref [kg m^2/s]."""
+    """tau_hat [N m] (world): ``update(eta, dt, heading)`` integrates gamma * eta, eta = h_w - hw_ref
+    [kg m^2/s], in the heading frame (world turned by the planned heading psi, rad).
+
+    A payload fixed on the trunk applies a moment that is constant in the trunk's frame, not in the
+    world's: the estimate is kept in the heading frame (``tau_local``; gains per heading axis: roll
+    about the heading's x, pitch about its y, yaw) and turned into the world, Rz(psi) tau_local, so a
+    turning robot keeps it (at heading 0 the two frames coincide)."""
 
     def __init__(self, gains: AttitudeGains):
         self.gamma = gains.gamma_vec
         self.limit = float(gains.moment_max)
-        self.tau_hat = np.zeros(3)
+        self.tau_local = np.zeros(3)  # [N m] heading frame
+        self.heading = 0.0  # [rad] the heading of the last update
+        self.tau_hat = np.zeros(3)  # [N m] world: Rz(heading) tau_local
 
     @property
     def enabled(self) -> bool:
         return bool(np.any(self.gamma > 0))
 
-    def update(self, eta: np.ndarray, dt: float) -> np.ndarray:
-        """One explicit-Euler step of the law, projected onto the box; returns tau_hat (a copy)."""
-        self.tau_hat = np.clip(self.tau_hat + dt * self.gamma * np.asarray(eta, float), -self.limit, self.limit)
+    def update(self, eta: np.ndarray, dt: float, heading: float = 0.0) -> np.ndarray:
+        """One explicit-Euler step of the law in the heading frame, projected onto the box; returns
+        tau_hat (world, a copy)."""
+        R = rot_z(float(heading))
+        eta_local = R.T @ np.asarray(eta, float)
+        self.tau_local = np.clip(self.tau_local + dt * self.gamma * eta_local, -self.limit, self.limit)
+        self.heading = float(heading)
+        self.tau_hat = R @ self.tau_local
         return self.tau_hat.copy()
 
     def reset(self) -> None:
+        self.tau_local = np.zeros(3)
         self.tau_hat = np.zeros(3)

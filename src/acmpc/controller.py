@@ -633,7 +633,7 @@ class AdaptiveMpcController:
         hw_ref, att_err = self._attitude_reference(t, times, rotation, headings)
         tau_hat = self.moments.tau_hat.copy()
         if self.moments.enabled and self.estimator.enabled and hw_ref is not None:
-            tau_hat = self.moments.update(np.where(mask, x[6:9] - hw_ref[0], 0.0), self.period)
+            tau_hat = self.moments.update(np.where(mask, x[6:9] - hw_ref[0], 0.0), self.period, float(headings[0][0]))
         adapt_s += clock() - t_part
         t_part = clock()
         contacts = self.horizon_contacts(t)
