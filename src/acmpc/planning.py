@@ -732,6 +732,20 @@ def plan_walk(
     return plan, com
 
 
+def _kept_placements(kept: list[Footstep], footholds: Mapping[int, tuple[np.ndarray, float]] | None) -> list:
+    """(foot, centre xy [m], yaw [rad], t_start [s] as a Fraction) of the footsteps a replan keeps, at
+    the footholds where they touched down when known (``footholds``: index -> (centre, yaw)), else as planned."""
+    footholds = {} if footholds is None else footholds
+
+    def where(f: Footstep) -> tuple[np.ndarray, float]:
+        if f.index in footholds:
+            centre, yaw = footholds[f.index]
+            return np.asarray(centre, float)[:2].copy(), float(yaw)
+        return np.asarray(f.position[:2], float), float(f.yaw)
+
+    return [(f.foot, *where(f), Fraction(f.t_start).limit_denominator(10**6)) for f in kept]
+
+
 def replan_walk(
     plan: ContactPlan,
     reference: ComReference,
@@ -791,15 +805,7 @@ def replan_walk(
         first_lift = tq + Fraction(cmd.initial_stand_s)
         swing = first_foot if first_foot in (LEFT, RIGHT) else min((LEFT, RIGHT), key=lambda f: (latest[f].t_start, f))
     # the virtual body pose of the most recent footstep (the one it was placed from: the module's scheme)
-    footholds = {} if footholds is None else footholds
-
-    def where(f: Footstep) -> tuple[np.ndarray, float]:
-        if f.index in footholds:
-            centre, yaw = footholds[f.index]
-            return np.asarray(centre, float)[:2].copy(), float(yaw)
-        return np.asarray(f.position[:2], float), float(f.yaw)
-
-    placed: list = [(f.foot, *where(f), Fraction(f.t_start).limit_denominator(10**6)) for f in kept]
+    placed = _kept_placements(kept, footholds)
     last = max(latest.values(), key=lambda f: (f.t_start, f.index))
     half = feet.foot_spacing / 2.0
     _, last_xy, body_yaw, _ = placed[last.index]
@@ -1310,15 +1316,7 @@ def replan_trot(
         t_land = None
         first_lift = tq + Fraction(cmd.initial_stand_s)
         first_pair = min((0, 1), key=lambda i: (max(latest[f].t_start for f in TROT_PAIRS[i]), i))
-    footholds = {} if footholds is None else footholds
-
-    def where(f: Footstep) -> tuple[np.ndarray, float]:
-        if f.index in footholds:
-            centre, yaw = footholds[f.index]
-            return np.asarray(centre, float)[:2].copy(), float(yaw)
-        return np.asarray(f.position[:2], float), float(f.yaw)
-
-    placed: list = [(f.foot, *where(f), Fraction(f.t_start).limit_denominator(10**6)) for f in kept]
+    placed = _kept_placements(kept, footholds)
     last = max(latest.values(), key=lambda f: (f.t_start, f.index))
     body_yaw = placed[last.index][2]
     body = np.mean([placed[latest[f].index][1] - _rot(body_yaw) @ off[f] for f in range(4)], axis=0)
