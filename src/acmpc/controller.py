@@ -323,7 +323,7 @@ class AdaptiveMpcController:
         (position, velocity) [m, m/s] world restarts the CoM reference from there (the payload
         shift of the reference is taken out), else it continues from the old reference.
         """
-        if self.plan.n_feet == 4 and self.trot is None or self.plan.n_feet != 4 and self.feet is None:
+        if (self.plan.n_feet == 4 and self.trot is None) or (self.plan.n_feet != 4 and self.feet is None):
             raise RuntimeError("replanning needs the controller's FeetGeometry (two feet: feet=...) or TrotGeometry (trot=...)")
         if com_state is not None:
             com_state = (np.asarray(com_state[0], float) - self.com_shift, np.asarray(com_state[1], float))
