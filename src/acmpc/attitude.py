@@ -101,8 +101,7 @@ class MomentEstimator:
         self.gamma = gains.gamma_vec
         self.limit = float(gains.moment_max)
         self.tau_local = np.zeros(3)  # [N m] heading frame
-        self.heading = 0.0  # [rad] the heading of the last update
-        self.tau_hat = np.zeros(3)  # [N m] world: Rz(heading) tau_local
+        self.tau_hat = np.zeros(3)  # [N m] world: Rz(heading of the last update) tau_local
 
     @property
     def enabled(self) -> bool:
@@ -114,7 +113,6 @@ class MomentEstimator:
         R = rot_z(float(heading))
         eta_local = R.T @ np.asarray(eta, float)
         self.tau_local = np.clip(self.tau_local + dt * self.gamma * eta_local, -self.limit, self.limit)
-        self.heading = float(heading)
         self.tau_hat = R @ self.tau_local
         return self.tau_hat.copy()
 

@@ -9,6 +9,7 @@ spread over the active corners and clipped into their friction pyramids.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -208,7 +209,7 @@ class AdaptiveMpcController:
         self.step_timing = step_timing if step_timing is not None else StepTimingSettings()
         self.retimes: list[dict] = []  # each step-timing change (time, foot, old / new touchdown, deficits)
         self.reanchor = reanchor if reanchor is not None else ReanchorSettings(enabled=False)
-        self._anchor_checked: set[int] = set()  # landed footsteps already compared with their plan
+        self._anchor_seen = 0  # entries of footholds.landed (it only grows) already compared with their plan
         self._anchor_pending = False  # a catching step landed: re-anchor at the next double support
 
     # ----------------------------------------------------------- contacts
@@ -405,9 +406,9 @@ class AdaptiveMpcController:
         r = self.reanchor
         if not r.enabled or self.feet is None or self.command is None or self.plan.n_feet != 2:
             return
-        fresh = [i for i in self.footholds.landed if i not in self._anchor_checked]
+        fresh = list(itertools.islice(self.footholds.landed, self._anchor_seen, None))
         if fresh:
-            self._anchor_checked.update(fresh)
+            self._anchor_seen += len(fresh)
             by_index = {f.index: f for f in self.plan.footsteps}
             for i in fresh:
                 step = by_index.get(i)

@@ -1284,17 +1284,19 @@ def replan_trot(
     off = geometry.feet_offsets
     eps = 1e-9
     kept = [f for f in plan.footsteps if f.t_start <= t + eps]
-    next_lift: Fraction | None = None
+    pair_of = {f: i for i, pr in enumerate(TROT_PAIRS) for f in pr}
+    next_lift: Fraction | None = None  # with all four feet down: the old plan's next lift-off, and its pair
+    next_pair = 0
     for foot in range(4):
         nxt = plan.next_footstep(foot, t + eps)
-        if plan.contact(foot, t + eps) is None:
+        standing = plan.contact(foot, t + eps)
+        if standing is None:
             if nxt is not None:  # in the air: committed
                 kept.append(nxt)
-        else:
-            end = plan.contact(foot, t + eps).t_end
-            if nxt is not None and math.isfinite(end):
-                lift = Fraction(end).limit_denominator(10**6)
-                next_lift = lift if next_lift is None else min(next_lift, lift)
+        elif nxt is not None and math.isfinite(standing.t_end):
+            lift = Fraction(standing.t_end).limit_denominator(10**6)
+            if next_lift is None or lift < next_lift:
+                next_lift, next_pair = lift, pair_of[foot]
     kept.sort(key=lambda f: f.index)
     if [f.index for f in kept] != list(range(len(kept))):  # pragma: no cover - footsteps are sorted by start time
         raise RuntimeError("the footsteps started by t are not a prefix of the plan")
@@ -1302,16 +1304,13 @@ def replan_trot(
     ds = Fraction(cmd.double_support_s)
     tq = Fraction(t).limit_denominator(10**6)
     flying = [foot for foot in range(4) if latest[foot].t_start > t + eps]
-    pair_of = {f: i for i, pr in enumerate(TROT_PAIRS) for f in pr}
     if flying:
         t_land = Fraction(latest[flying[0]].t_start).limit_denominator(10**6)
         first_lift = t_land + ds
         first_pair = 1 - pair_of[flying[0]]
     elif next_lift is not None and next_lift > tq:
         t_land = None
-        first_lift = next_lift
-        first_pair = next(pair_of[f] for f in range(4)
-                          if math.isfinite(latest[f].t_end) and Fraction(latest[f].t_end).limit_denominator(10**6) == next_lift)
+        first_lift, first_pair = next_lift, next_pair
     else:
         t_land = None
         first_lift = tq + Fraction(cmd.initial_stand_s)
