@@ -56,6 +56,8 @@ def test_overrides_reach_the_dataclasses() -> None:
         ({"controller": {"adaptive": "yes"}}, "controller.adaptive"),
         ({"payload": {"offset": [1, 2]}}, "payload.offset"),
         ({"pybullet": {"adaptation_deficit_source": "contacts"}}, "pybullet.adaptation_deficit_source"),
+        ({"controller": {"payload_mount": [0.0, 0.1]}}, "controller.payload_mount"),
+        ({"controller": {"payload_mount": [0.0, 0.0, "high"]}}, "controller.payload_mount"),
     ],
 )
 def test_bad_values_name_the_field(data: dict, field: str) -> None:

@@ -249,3 +249,26 @@ def test_go2_turns_in_place_with_its_box(tmp_path: Path) -> None:
     assert heading > 90.0  # 26 steps of 0.35 s at 0.2 rad/s: 25 yawed steps, 100 deg
     # the pitch moment of the box 5 cm ahead (7.7 kg g 0.05 m = 3.8 N m), in the heading frame
     assert log["moment_hat"][-1] @ np.array([-np.sin(np.radians(heading)), np.cos(np.radians(heading)), 0.0]) > 2.0
+
+
+@pytest.mark.slow
+def test_go2_box_height_is_known_through_its_mount(tmp_path: Path) -> None:
+    """Go2, its 7.7 kg box 10 cm above the trunk origin and 2.7 cm to the side (a campaign draw,
+    turning at 0.18 rad/s).  With theta put at the trunk origin the box's height goes unmodelled: the
+    light trunk rolled +-25-40 deg and fell at 2.7 s.  With the mount the configs give
+    (`controller.payload_mount`, 8 cm: 2 cm below the box's true height) the trunk levels; the lateral
+    offset is still unknown and estimated as a moment."""
+    base = ["payload.offset=[-0.02135, 0.026919, 0.1]", "walk.forward_speed=0.2", "walk.yaw_rate=0.18",
+            "output.plots=false", "output.video=false"]
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml", base)
+    assert sc.controller.payload_mount == (0.0, 0.0, 0.08)
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"], s
+    log = np.load(tmp_path / "log.npz")
+    # the load applied at t = 0 rolls the trunk 17 deg while theta_hat and tau_hat converge; it then levels
+    # (measured: max |roll| 8.2 deg in 2-3 s, 1.9 deg in 4-6 s, 0.9 deg and |pitch| 2.6 deg after 6 s)
+    late = np.degrees(log["base_rpy"][log["t"] > 6.0, :2])
+    assert np.abs(late).max() < 3.0, np.abs(late).max(axis=0)
+    assert s["com_height_err_final_m"] < 0.005
+    off = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml", [*base, "controller.payload_mount=[0, 0, 0]"])
+    assert run_pybullet(build_pybullet(off), None, video=False)["fell"]

@@ -66,7 +66,7 @@ KINDS: dict[str, list[str]] = {
         "walk.initial_stand_s=2.0",
     ],
     # quadrupeds: a box strapped on the trunk at TRUNK_OFFSET + U(-j, j) in x and y (trunk frame; the
-    # controller puts theta at the trunk origin), on flat ground or on seeded random blocks
+    # controller puts theta at the config's `controller.payload_mount`), on flat ground or on seeded random blocks
     "trunk": ["payload.kind=\"box\""],
     "trunk_uneven": ["payload.kind=\"box\"", "pybullet.terrain=\"blocks\"", "pybullet.swing_height_m=0.08"],
 }

@@ -22,6 +22,7 @@ from .exceptions import ConfigError
 from .mpc import MpcSettings
 from .planning import WalkCommand
 from .qp.types import KKT_SOLVERS
+from .validation import vector
 from .wbc import WbcSettings
 
 SIM_KINDS = ("centroidal", "pybullet")
@@ -136,9 +137,14 @@ class ControllerConfig:
     step_timing_angular_momentum: bool = True  # the capture point counts the angular momentum to take out
     reanchor: bool = True
     reanchor_threshold_m: float = 0.08  # [m] sideways offset of a landed footstep that re-anchors the walk
+    # [m] trunk frame: where the controller assumes a quadruped's trunk payload (payload.kind = "box") acts:
+    # the mount it knows; the load's mass and where on the mount it sits (payload.offset) stay unknown
+    payload_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         from .controller import ReanchorSettings, RecoverySettings
+
+        vector(self.payload_mount, 3, "controller.payload_mount")
 
         RecoverySettings(self.recovery, self.recovery_threshold_m, self.recovery_min_steps)  # validates
         ReanchorSettings(self.reanchor, self.reanchor_threshold_m)  # validates

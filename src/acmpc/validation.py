@@ -13,7 +13,10 @@ def vector(value, n: int, name: str, lo: float | None = None, allow_lo: bool = T
     ``lo``: every entry must be >= lo (``allow_lo``) or > lo (not ``allow_lo``).
     Raises `ConfigError` naming ``name``.
     """
-    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(name, f"expected a number or a list of {n} finite numbers, got {value!r}") from None
     if arr.shape == ():
         arr = np.full(n, float(arr))
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
