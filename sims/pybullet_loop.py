@@ -133,14 +133,14 @@ def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> Non
 
 def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray) -> np.ndarray:
     """p_theta [m] world, known from kinematics (the same definition as the plant's): the hands'
-    midpoint for a box (a quadruped's: the trunk frame's point ``controller.payload_mount``); CoM + offset turned by the measured heading (root link yaw); or the
-    point fixed in the carrying link's URDF frame (``payload.offset_frame = "link"``).  Read off the
-    environment's kinematics of the state just sensed (`PybulletPlant.sense`), not the whole-body
-    controller's of its last tick."""
+    midpoint for a box (a quadruped's box: the mount ``controller.payload_mount``, trunk frame); CoM +
+    offset turned by the measured heading (root link yaw); or the point fixed in the carrying link's
+    URDF frame (``payload.offset_frame = "link"``).  Read off the environment's kinematics of the
+    state just sensed (`PybulletPlant.sense`), not the whole-body controller's of its last tick."""
     d = run.env.data
     fid = run.wbc.frame_id
     pl = sc.payload
-    if pl.kind == "box" and run.env.quadruped:  # on the trunk: the controller knows the trunk, not the offset
+    if pl.kind == "box" and run.env.quadruped:  # on the trunk: the mount is known, not where on it the box sits
         return d.oMf[fid(run.env.spec.trunk_frame)].act(np.asarray(sc.controller.payload_mount, float))
     if pl.kind == "box":
         pts = [d.oMf[fid(f)].translation for f in run.setup.robot.spec.hand_frames]
@@ -151,7 +151,8 @@ def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray) -> np.ndarra
 
 
 def _external_estimate(run: PybulletRun, sc: Scenario, theta_hat: np.ndarray, p_theta: np.ndarray):
-    """theta_hat as generalised-force input to the WBC: half on each hand, or at the point on the link."""
+    """theta_hat as generalised-force input to the WBC: half on each hand, at a quadruped's payload mount,
+    or at the point on the link."""
     if sc.payload.kind == "box" and run.env.quadruped:
         trunk = run.env.data.oMf[run.wbc.frame_id(run.env.spec.trunk_frame)]
         return ((run.env.spec.trunk_frame, trunk.rotation @ np.asarray(sc.controller.payload_mount, float), theta_hat),)
