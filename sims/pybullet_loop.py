@@ -319,6 +319,7 @@ class PybulletPlant:
         self.foot_f: dict = {}
         self.plan_stance: list[bool] = []
         self.deficit = np.zeros(3)
+        self.force_cap: np.ndarray | None = None  # [N] per point foot (`_force_cap`), this MPC tick's
         self._log: RunLog | None = None
 
     def start(self, log: RunLog) -> None:
@@ -355,9 +356,28 @@ class PybulletPlant:
     def mpc_inputs(self, t: float) -> MpcInputs:
         sc = self.sc
         self.deficit = self.deficit_sum / self.deficit_n if self.deficit_n else np.zeros(3)
+        self.force_cap = self._force_cap()
         return MpcInputs(x=self.x, payload_point=self.p_theta, adapt=~self.held_axes if self.saturated else True,
                          force_deficit=self.deficit if sc.pybullet.adaptation_deficit else None,
-                         rotation=self.rotation)
+                         rotation=self.rotation, force_cap=self.force_cap)
+
+    def _force_cap(self) -> np.ndarray | None:
+        """(feet,) [N]: the normal force each point foot's leg can push in this configuration.
+
+        ``pybullet.force_cap_ratio`` times the largest f_z with |J' f_z e_z| <= the URDF torque limits of
+        the leg's joints (J the foot's world-aligned position Jacobian); None when off or not point feet."""
+        ratio = self.sc.pybullet.force_cap_ratio
+        env = self.run.env
+        if ratio <= 0 or not env.quadruped:
+            return None
+        model, data = env.model, env.data
+        caps = np.empty(len(self.run.wbc.sole_ids))
+        limits = model.effortLimit[6:]
+        for j, fid in enumerate(self.run.wbc.sole_ids):
+            tau_per_n = np.abs(pin.computeFrameJacobian(model, data, self.q, fid, pin.LOCAL_WORLD_ALIGNED)[2, 6:])
+            legs = tau_per_n > 1e-6
+            caps[j] = ratio * float(np.min(limits[legs] / tau_per_n[legs])) if legs.any() else np.inf
+        return caps
 
     def on_mpc(self, t: float, out: Any, log: RunLog) -> None:
         run, env, wbc, ctrl = self.run, self.run.env, self.run.wbc, self.ctrl
@@ -379,6 +399,8 @@ class PybulletPlant:
             wbc_force_deficit=self.deficit,
             base_rpy=pin.rpy.matrixToRpy(self.rotation),  # floating base roll, pitch, yaw [rad] (world)
         )
+        if self.force_cap is not None:  # [N] per foot: the MPC's cap on its normal force this tick
+            log.record(force_cap=self.force_cap)
         if t >= SETTLE_S and all(run.feet[f].in_stance for f in self.feet) and all(self.plan_stance):
             meas = sum(foot_f[n] for n in env.foot_names)
             self.contact_err.append(float(np.linalg.norm(meas - forces.sum(0))))

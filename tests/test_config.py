@@ -57,6 +57,10 @@ def test_overrides_reach_the_dataclasses() -> None:
         ({"payload": {"offset": [1, 2]}}, "payload.offset"),
         ({"pybullet": {"adaptation_deficit_source": "contacts"}}, "pybullet.adaptation_deficit_source"),
         ({"controller": {"payload_mount": [0.0, 0.1]}}, "controller.payload_mount"),
+        ({"pybullet": {"force_cap_ratio": 1.2}}, "pybullet.force_cap_ratio"),
+        ({"pybullet": {"force_cap_ratio": -0.1}}, "pybullet.force_cap_ratio"),
+        ({"pybullet": {"force_cap_ratio": "most"}}, "pybullet.force_cap_ratio"),
+        ({"mpc": {"eta_tangent": "previous"}}, "mpc.eta_tangent"),
         ({"controller": {"payload_mount": [0.0, 0.0, "high"]}}, "controller.payload_mount"),
     ],
 )

@@ -251,3 +251,62 @@ def test_reduced_problem_comes_stage_by_stage_and_multistage_piqp_agrees() -> No
         assert r.status.value == "solved", (kkt, r.message)
         x[kkt] = r.x
     np.testing.assert_allclose(x["sparse_multistage"], x["sparse_ldlt"], atol=1e-5 * max(1.0, np.abs(x["sparse_ldlt"]).max()))
+
+
+def test_force_cap_bounds_only_the_active_normal_forces_and_the_solution_keeps_it() -> None:
+    """TickInput.force_cap (per contact point) lowers f_z's upper bound where the corner is active,
+    leaves the inactive ones and every other bound alone, and the solved forces respect it."""
+    from acmpc.qp import QPSettings, make_backend
+
+    rng = np.random.default_rng(13)
+    N, S = 6, 2
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS, SOLES)
+    tick = random_tick(rng, N, S)
+    tick.contacts.points[..., 2] = 0.0
+    lin = lin_at(qp, random_point(qp, tick, rng), tick)
+    base = qp.build_full(tick, lin)
+    cap = rng.uniform(60.0, 200.0, size=8)
+    tick.force_cap = cap
+    capped = qp.build_full(tick, lin)
+    L = qp.layout
+    fz = L.f(np.arange(N)[:, None], np.arange(8)[None, :], 2)  # (N, 8) columns of f_z
+    act = tick.contacts.active
+    want = np.where(act, np.minimum(cap[None, :], MpcSettings().f_max), base.ub[fz])
+    np.testing.assert_array_equal(capped.ub[fz], want)
+    other = np.setdiff1d(np.arange(L.n), fz.ravel())
+    np.testing.assert_array_equal(capped.ub[other], base.ub[other])
+    np.testing.assert_array_equal(capped.lb, base.lb)
+    res = make_backend("clarabel", QPSettings(eps_abs=1e-9)).solve(capped)
+    assert res.status.value == "solved"
+    forces = qp.unpack(res.x, tick.x0).forces[..., 2]  # (N, 8)
+    assert np.all(forces[act] <= np.broadcast_to(cap, (N, 8))[act] + 1e-6)
+    uncapped = make_backend("clarabel", QPSettings(eps_abs=1e-9)).solve(base)
+    assert np.max(qp.unpack(uncapped.x, tick.x0).forces[..., 2][act] - np.broadcast_to(cap, (N, 8))[act]) > 1.0  # the cap binds
+
+
+@pytest.mark.parametrize("tangent", ["predicted", "measured"])
+def test_eta_tangent_plane_touches_where_configured(tangent: str) -> None:
+    """The linearised contraction's row is the unit direction of the previous solution's eta(1)
+    ("predicted") or of the measured eta(0) ("measured"), with right-hand side max(|eta0|, alpha_bar)."""
+    rng = np.random.default_rng(17)
+    N, S = 5, 2
+    settings = MpcSettings(horizon=N, step_slots=S, eta="first", eta_form="linearized", eta_tangent=tangent, alpha_bar=0.05)
+    qp = MpcQP(settings, AdaptiveGains(), MASS, SOLES)
+    tick = random_tick(rng, N, S)
+    z = random_point(qp, tick, rng)
+    lin = lin_at(qp, z, tick)
+    prob = qp.build_full(tick, lin)
+    L = qp.layout
+    row = prob.G.toarray()[L.off_eta_row]
+    cols = L.x(1, 6 + np.arange(3))
+    eta0 = tick.x0[6:9]
+    d = (eta0 if tangent == "measured" else lin.h_ang[1]) / np.linalg.norm(eta0 if tangent == "measured" else lin.h_ang[1])
+    np.testing.assert_allclose(row[cols], d, atol=1e-12)
+    assert prob.h[L.off_eta_row] == pytest.approx(max(np.linalg.norm(eta0), 0.05))
+
+
+def test_eta_tangent_is_validated() -> None:
+    from acmpc.exceptions import ConfigError
+
+    with pytest.raises(ConfigError, match="eta_tangent"):
+        MpcSettings(eta_tangent="previous")

@@ -272,3 +272,55 @@ def test_go2_box_height_is_known_through_its_mount(tmp_path: Path) -> None:
     assert s["com_height_err_final_m"] < 0.005
     off = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml", [*base, "controller.payload_mount=[0, 0, 0]"])
     assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
+
+
+def test_force_cap_is_where_a_leg_joint_reaches_its_torque_limit() -> None:
+    """`pybullet.force_cap_ratio`: each point foot's cap f is the normal force at which the first joint of
+    its leg reaches ratio x its URDF torque limit (|J' f e_z| <= ratio tau_max, one joint at equality);
+    off (0) and for humanoids the MPC gets no cap."""
+    import pinocchio as pin
+
+    from acmpc_sims.pybullet_loop import PybulletPlant
+
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "laikago_stand.toml", ["pybullet.force_cap_ratio=0.9", "output.video=false"])
+    plant = PybulletPlant(build_pybullet(sc), video=False)
+    plant.sense(0)
+    caps = plant.mpc_inputs(0.0).force_cap
+    env = plant.run.env
+    assert caps is not None and caps.shape == (4,)
+    for cap, fid in zip(caps, plant.run.wbc.sole_ids):
+        tau = pin.computeFrameJacobian(env.model, env.data, plant.q, fid, pin.LOCAL_WORLD_ALIGNED)[:3, 6:].T @ np.array([0.0, 0.0, cap])
+        ratio = np.abs(tau) / env.model.effortLimit[6:]
+        assert ratio.max() == pytest.approx(0.9, rel=1e-9)  # one joint at 90 % of its limit, none above
+        assert 100.0 < cap < 2000.0
+    off = PybulletPlant(build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "laikago_stand.toml",
+                                                     ["pybullet.force_cap_ratio=0", "output.video=false"])), video=False)
+    off.sense(0)
+    assert off.mpc_inputs(0.0).force_cap is None
+    biped = PybulletPlant(build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "walk.toml",
+                                                       ["pybullet.force_cap_ratio=0.9", "output.video=false"])), video=False)
+    biped.sense(0)
+    assert biped.mpc_inputs(0.0).force_cap is None
+
+
+@pytest.mark.slow
+def test_laikago_on_blocks_keeps_its_load_within_what_its_legs_can_push(tmp_path: Path) -> None:
+    """Laikago, 18 kg (71 %) box over unknown 4 cm blocks, a campaign draw (seed 1, trial 20: 0.22 m/s,
+    -0.11 rad/s, friction 0.65).  Without the force cap the MPC put 450-630 N on one foot of the
+    diagonal, its knee sat at its 55 N m limit, the realised forces fell short, the CoM ran 33 cm
+    sideways and it fell at 5.2 s.  With each foot's normal force capped at 90 % of what its leg's
+    torque limits allow (`pybullet.force_cap_ratio`) it trots the 10 s."""
+    base = ['payload.kind="box"', 'pybullet.terrain="blocks"', "pybullet.swing_height_m=0.08", "payload.mass=18.06",
+            "walk.forward_speed=0.21720635771473845", "walk.yaw_rate=-0.11062524860883238",
+            "payload.offset=[0.016317, 0.027458, 0.100000]", "pybullet.terrain_seed=1020",
+            "pybullet.friction=0.6452525066609401", "push.force=[6.1532, 16.9101, 0.0]", "push.start_s=5.0414",
+            "push.walk_phase=0.501811", "push.duration_s=0.2", "output.plots=false", "output.video=false"]
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml", [*base, "pybullet.force_cap_ratio=0.9"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"], s
+    assert s["com_height_err_final_m"] < 0.005
+    log = np.load(tmp_path / "log.npz")
+    mpc_fz = np.stack([log[f"mpc_force_{k}"][:, 2] for k in ("fl", "fr", "rl", "rr")], axis=1)
+    assert mpc_fz.max() < 400.0  # measured: 332 N at most (633 N without the cap)
+    off = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml", [*base, "pybullet.force_cap_ratio=0"])
+    assert run_pybullet(build_pybullet(off), None, video=False)["fell"]

@@ -220,6 +220,9 @@ class PybulletConfig:
     # fraction of its URDF limit (> 1: never; the shipped rule before the deficit filter was 0.999)
     hold_adaptation_torque_ratio: float = 2.0
     hold_adaptation_axes: str = "xyz"  # which world components of theta_hat are held then
+    # point feet: cap each stance foot's normal force in the MPC at this fraction of what its leg's joint
+    # torque limits allow in the current configuration (0: off, the MPC's f_max only)
+    force_cap_ratio: float = 0.0
 
     def __post_init__(self) -> None:
         _positive("friction", self.friction)
@@ -233,6 +236,8 @@ class PybulletConfig:
         if not _is_number(self.touchdown_height_m) or self.touchdown_height_m < 0:
             raise ConfigError("touchdown_height_m", f"must be a number >= 0 [m] (0: off), got {self.touchdown_height_m!r}")
         _positive("hold_adaptation_torque_ratio", self.hold_adaptation_torque_ratio)
+        if not _is_number(self.force_cap_ratio) or not 0.0 <= self.force_cap_ratio <= 1.0:
+            raise ConfigError("force_cap_ratio", f"must be a number in [0, 1] (0: off), got {self.force_cap_ratio!r}")
         if self.adaptation_deficit_source not in ("wbc", "measured"):
             raise ConfigError("adaptation_deficit_source", f"got {self.adaptation_deficit_source!r}, allowed: wbc, measured")
         if not self.hold_adaptation_axes or set(self.hold_adaptation_axes) - set("xyz"):

@@ -585,6 +585,7 @@ class AdaptiveMpcController:
         adapt: bool | np.ndarray = True,
         force_deficit: np.ndarray | None = None,
         rotation: np.ndarray | None = None,
+        force_cap: np.ndarray | None = None,
     ) -> TickOutput:
         """One MPC tick at time t [s] on the measured state x = (c, h_l, h_w) (world).
 
@@ -650,6 +651,7 @@ class AdaptiveMpcController:
             f_prev=self._f_applied,
             hw_ref=hw_ref,
             moment_hat=tau_hat,
+            force_cap=force_cap,
         )
         self._warm = None
         t_part = clock()

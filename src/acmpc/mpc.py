@@ -38,6 +38,7 @@ from .sparse import SparsePattern
 from .validation import vector
 
 ETA_REFERENCES = ("turn", "zero")
+ETA_TANGENTS = ("predicted", "measured")
 INF = np.inf
 
 
@@ -103,6 +104,9 @@ class MpcSettings:
     lyapunov: str = "first"
     eta: str = "first"
     eta_form: str = "linearized"
+    # where the linearised form's tangent plane of ||eta(1)|| <= r touches the ball: along the previous
+    # solution's eta(1) ("predicted", the real-time iteration's point) or along the measured eta(0) ("measured")
+    eta_tangent: str = "predicted"
     alpha_bar: float = 0.3
     eta_reference: str = "turn"  # "turn": eta = h_w - (0, 0, I_zz heading_rate) (the commanded turn); "zero": eta = h_w
     step_lower: tuple[float, float] = (-0.1, -0.05)  # (x, y) [m]: y for the left foot (- = inwards), mirrored for the right
@@ -141,6 +145,8 @@ class MpcSettings:
         _enum(EtaForm, self.eta_form, "eta_form")
         if self.eta_reference not in ETA_REFERENCES:
             raise ConfigError("eta_reference", f"got {self.eta_reference!r}, allowed: {', '.join(ETA_REFERENCES)}")
+        if self.eta_tangent not in ETA_TANGENTS:
+            raise ConfigError("eta_tangent", f"got {self.eta_tangent!r}, allowed: {', '.join(ETA_TANGENTS)}")
         if not isinstance(self.sqp_iterations, int) or self.sqp_iterations < 1:
             raise ConfigError("sqp_iterations", f"must be an integer >= 1, got {self.sqp_iterations!r}")
         if not isinstance(self.step_slots, int) or self.step_slots < 1:
@@ -212,6 +218,7 @@ class TickInput:
     f_prev: np.ndarray
     hw_ref: np.ndarray | None = None
     moment_hat: np.ndarray | None = None  # (3,) [N m] estimated external moment about the CoM, constant over the horizon
+    force_cap: np.ndarray | None = None  # (P,) [N] per contact point: most normal force its limb can push (None: f_max)
 
     def eta_ref(self) -> np.ndarray:
         """hw_ref as an (N+1, 3) array (zeros when not given)."""
@@ -450,6 +457,7 @@ class MpcQP:
         self._schedule_key: bytes | None = None  # `_schedule_terms`: the schedule G's pyramids were written for
         self._schedule_value: tuple[np.ndarray, ...] = ()
         self._polyhedral = settings.eta_form_enum is EtaForm.POLYHEDRAL
+        self._tangent_measured = settings.eta_tangent == "measured"
 
     # ------------------------------------------------------------------ pattern
     def _build_patterns(self) -> None:
@@ -726,6 +734,10 @@ class MpcQP:
         # inequalities
         G = self._G
         h_pyr, lb, ub = self._schedule_terms(con)
+        if tick.force_cap is not None:  # what each limb's actuators can push (e.g. from its joint torque limits)
+            fu_z = ub[L.off_f : L.off_u].reshape(N, P, 3)[..., 2]
+            cap = np.maximum(np.asarray(tick.force_cap, float), s.f_min + 1.0)
+            fu_z[:] = np.where(con.active, np.minimum(fu_z, cap[None, :]), fu_z)
         h = np.zeros(L.n_in)
         h[: 4 * L.P * N] = h_pyr
         z1_0 = c0 - tick.com_ref[0]
@@ -750,7 +762,7 @@ class MpcQP:
                 h[L.off_eta_row : L.off_eta_row + 6] = r0 / np.sqrt(3.0) + rows @ href[1]
                 first_rows = 6
             else:
-                d1 = _direction(eta_lin[1], eta0)
+                d1 = _direction(eta0, eta_lin[1]) if self._tangent_measured else _direction(eta_lin[1], eta0)
                 G.set("eta_first", d1)
                 h[L.off_eta_row] = r0 + d1 @ href[1]
                 first_rows = 1
