@@ -219,8 +219,9 @@ def test_unknown_lateral_offset_of_a_quadruped_payload_is_estimated_as_a_moment(
 def test_measured_force_deficit_keeps_a_loaded_sideways_trot(tmp_path: Path) -> None:
     """Laikago with its unknown 18 kg box trotting sideways at -0.1 m/s: with the estimator's deficit
     taken from PyBullet's measured ground force (`pybullet.adaptation_deficit_source = "measured"`)
-    it trots the whole run; with the whole-body QP's forces (the default) a slow lateral oscillation
-    of theta_hat_y and the CoM grew until it fell at 10.1 s (README, known issues)."""
+    it trots the whole run.  With the whole-body QP's forces (the default) a slow lateral oscillation
+    of theta_hat_y and the CoM grew until it fell at 10.1 s, before theta was put at the box's mount
+    (`controller.payload_mount`); now the default trots it too (2.2 cm rms, README known issues)."""
     sc = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
                        ["walk.forward_speed=0.0", "walk.lateral_speed=-0.1", 'pybullet.adaptation_deficit_source="measured"',
                         "output.plots=false", "output.video=false"])
@@ -258,8 +259,10 @@ def test_go2_box_height_is_known_through_its_mount(tmp_path: Path) -> None:
     light trunk rolled +-25-40 deg and fell at 2.7 s.  With the mount the configs give
     (`controller.payload_mount`, 8 cm: 2 cm below the box's true height) the trunk levels; the lateral
     offset is still unknown and estimated as a moment."""
+    # the legs' force cap (on by default since) is off: this pins the mount's effect (with the cap the
+    # run stands too: |roll| 1.3 deg, |pitch| 3.2 deg after 6 s)
     base = ["payload.offset=[-0.02135, 0.026919, 0.1]", "walk.forward_speed=0.2", "walk.yaw_rate=0.18",
-            "output.plots=false", "output.video=false"]
+            "pybullet.force_cap_ratio=0", "output.plots=false", "output.video=false"]
     sc = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml", base)
     assert sc.controller.payload_mount == (0.0, 0.0, 0.08)
     s = run_pybullet(build_pybullet(sc), tmp_path, video=False)

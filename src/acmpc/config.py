@@ -220,9 +220,10 @@ class PybulletConfig:
     # fraction of its URDF limit (> 1: never; the shipped rule before the deficit filter was 0.999)
     hold_adaptation_torque_ratio: float = 2.0
     hold_adaptation_axes: str = "xyz"  # which world components of theta_hat are held then
-    # point feet: cap each stance foot's normal force in the MPC at this fraction of what its leg's joint
-    # torque limits allow in the current configuration (0: off, the MPC's f_max only)
-    force_cap_ratio: float = 0.0
+    # point feet: cap each foot's normal force in the MPC at this fraction of what its leg's joint torque
+    # limits allow in the current configuration (0: off, the MPC's f_max only).  0.9 stays below the
+    # whole-body QP's 0.98 torque margin: room for the tangential forces and the leg's own dynamics
+    force_cap_ratio: float = 0.9
 
     def __post_init__(self) -> None:
         _positive("friction", self.friction)
