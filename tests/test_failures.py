@@ -74,3 +74,16 @@ def test_bad_time_budget_is_a_config_error(value: str) -> None:
 
     with pytest.raises(ConfigError, match="mpc.time_budget_ms"):
         load_scenario(ROOT / "configs" / "stand.toml", [f"mpc.time_budget_ms={value}"])
+
+
+def test_force_cap_of_the_wrong_shape_is_a_clear_error() -> None:
+    """A plant's force cap must have one entry >= 0 per contact point; a cap is honoured by the tick."""
+    setup = stand("duration_s=1.0")
+    ctrl = setup.controller
+    n = ctrl.contacts.n_points
+    with pytest.raises(ValueError, match=r"force_cap: expected 8 numbers"):
+        ctrl.step(0.0, setup.x0.copy(), force_cap=np.full(4, 300.0))
+    with pytest.raises(ValueError, match="force_cap"):
+        ctrl.step(0.0, setup.x0.copy(), force_cap=np.full(n, -1.0))
+    out = ctrl.step(0.0, setup.x0.copy(), force_cap=np.full(n, 150.0))
+    assert out.info.status == "solved" and out.forces[:, 2].max() <= 150.0 + 1e-6

@@ -596,7 +596,13 @@ class AdaptiveMpcController:
         commanded since the last tick differed from this controller's (mean); the
         estimator then adapts on z2 minus the response to it (`DeficitFilter`).
         ``rotation`` (3, 3): the floating base's orientation (world), for the attitude
-        feedback of `acmpc.attitude` (ignored with zero ``attitude.kp``)."""
+        feedback of `acmpc.attitude` (ignored with zero ``attitude.kp``).  ``force_cap``
+        (contact points,) [N]: the most normal force each point's limb can push now (e.g.
+        from its joint torque limits), an upper bound on its f_z over the horizon (None: f_max)."""
+        if force_cap is not None:
+            cap = np.asarray(force_cap, dtype=float)
+            if cap.shape != (self.contacts.n_points,) or np.any(np.isnan(cap)) or np.any(cap < 0):
+                raise ValueError(f"force_cap: expected {self.contacts.n_points} numbers >= 0 [N] (inf: no cap), got {force_cap!r}")
         t_tick = time.perf_counter()
         if np.all(np.isfinite(x)):
             self._reanchor_after_catch(t)
