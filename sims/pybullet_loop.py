@@ -32,7 +32,7 @@ from acmpc.robot import QuadrupedParams, centroidal_state
 from acmpc.runlog import RunLog
 from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
 
-from .pybullet_env import HumanoidEnv, Terrain, VideoRecorder
+from .pybullet_env import BoxPayload, HumanoidEnv, Terrain, VideoRecorder
 
 EARLY_TOUCHDOWN_PHASE = 0.8  # an early contact after this fraction of the swing ends it
 LATE_TOUCHDOWN_MAX_S = 0.15  # [s] how long a late foot keeps descending before it is declared in stance
@@ -101,6 +101,9 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         env.close()
         raise ConfigError("payload.link", f"no link {sc.payload.link!r} in the {robot.name} model")
     add_disturbances(env, sc, push_start_s=setup.push_start_s)
+    held = [pl for pl in env.payloads if isinstance(pl, BoxPayload) and len(pl.links) == 2]
+    if sc.wbc.hand_loop and held:  # the box in both hands: a closed loop (its mass stays unknown)
+        wbc.close_loop(*held[0].links)
     # the plan starts where the robot stands
     return PybulletRun(setup=setup, env=env, wbc=wbc)
 

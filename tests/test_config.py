@@ -62,6 +62,8 @@ def test_overrides_reach_the_dataclasses() -> None:
         ({"pybullet": {"force_cap_ratio": "most"}}, "pybullet.force_cap_ratio"),
         ({"mpc": {"eta_tangent": "previous"}}, "mpc.eta_tangent"),
         ({"controller": {"payload_mount": [0.0, 0.0, "high"]}}, "controller.payload_mount"),
+        ({"wbc": {"w_loop": -1.0}}, "wbc.w_loop"),
+        ({"wbc": {"hand_loop": "both"}}, "wbc.hand_loop"),
     ],
 )
 def test_bad_values_name_the_field(data: dict, field: str) -> None:

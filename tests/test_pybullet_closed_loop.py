@@ -43,6 +43,20 @@ def test_stand_then_two_steps_with_a_box(box_two_steps) -> None:
     assert split["mpc"] + split["pybullet_step"] + split["wbc"] + split["rest"] == pytest.approx(split["total"])
 
 
+def test_box_in_both_hands_closes_the_loop_on_request(tmp_path: Path) -> None:
+    """``wbc.hand_loop``: the whole-body QP knows the hands hold one rigid box (off by default)."""
+    sets = ["walk.n_steps=2", "walk.initial_stand_s=2.0", "walk.final_stand_s=1.0", "output.plots=false"]
+    cfg = ROOT / "configs" / "pybullet" / "walk_payload.toml"
+    free = build_pybullet(load_scenario(cfg, sets))
+    assert free.wbc.loop is None
+    free.env.close()
+    run = build_pybullet(load_scenario(cfg, [*sets, "wbc.hand_loop=true"]))
+    assert run.wbc.loop is not None
+    s = run_pybullet(run, tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0, s
+    assert s["theta_rel_err"] <= 0.1 and s["com_height_err_final_m"] <= 0.005, s
+
+
 def test_held_adaptation_is_logged_and_counted(tmp_path: Path) -> None:
     """With the optional torque rule on at a low ratio, theta_hat is held on many ticks: each is logged and keeps it."""
     sc = load_scenario(ROOT / "configs" / "pybullet" / "walk_payload.toml", [

@@ -9,6 +9,7 @@ import pinocchio as pin
 import pytest
 
 from acmpc.contacts import ContactSet, ContactSurface
+from acmpc.exceptions import ConfigError
 from acmpc.robot import load_pinocchio_model, load_robot, robot_preset
 from acmpc.wbc import WbcCommand, WbcSettings, WholeBodyController
 
@@ -161,3 +162,50 @@ def test_limits_that_cannot_be_met_are_dropped_not_fatal(talos) -> None:
     assert out.status == "solved"
     assert out.limits_relaxed
     assert np.all(np.abs(out.tau) <= wbc.tau_max * (1 + 1e-6))
+
+
+def _box_command(robot, model, q, box_kg: float) -> WbcCommand:
+    """Standing with a box of ``box_kg`` in both hands: its weight estimated exactly, half on each hand."""
+    cmd = standing_command(robot, extra_mass=box_kg)
+    cmd.com = np.asarray(pin.centerOfMass(model, model.createData(), q))
+    half = np.array([0.0, 0.0, -0.5 * box_kg * 9.81])
+    cmd.external = tuple((f, np.zeros(3), half) for f in robot.spec.hand_frames)
+    return cmd
+
+
+def test_closed_loop_rows_hold_and_the_internal_wrench_moves_no_momentum(talos) -> None:
+    spec, model, robot = talos
+    rng = np.random.default_rng(3)
+    q = np.asarray(robot.q_ref).copy()
+    q[7:] += rng.normal(scale=0.02, size=model.nq - 7)
+    v = rng.normal(scale=0.1, size=model.nv)
+    wbc = make(talos)
+    wbc.close_loop(*spec.hand_frames)
+    out = wbc.compute(q, v, _box_command(robot, model, q, 10.0))
+    assert out.status == "solved"
+    J_rel, rhs = wbc._loop_rows(v)  # the kinematics of the last compute: this (q, v)
+    # a motion of the floating base moves both hands rigidly: the loop's wrench has no base component
+    assert np.abs(J_rel[:, :6]).max() <= 1e-9
+    np.testing.assert_allclose(J_rel @ out.v_dot, rhs, atol=1e-6)
+    with pytest.raises(ConfigError, match="robot.hand_frames"):
+        wbc.close_loop("no_such_frame", spec.hand_frames[1])
+
+
+def test_a_closed_loop_holds_a_box_the_arms_alone_cannot(talos) -> None:
+    """22.57 kg in the hands at q_ref: each elbow would need ~116 % of its torque limit alone; with the
+    loop the two arms squeeze the box and stay within their limits without accelerating away (a stiff
+    arm posture, so that holding still is what the QP wants)."""
+    spec, model, robot = talos
+    q, v = np.asarray(robot.q_ref), np.zeros(model.nv)
+    arms = np.array([model.joints[j].idx_v for j in range(2, model.njoints) if model.names[j].startswith("arm_")])
+    free = make(talos, w_posture_arms=10.0)
+    held = make(talos, w_posture_arms=10.0)
+    held.close_loop(*spec.hand_frames)
+    cmd = _box_command(robot, model, q, 22.57)
+    a = free.compute(q, v, cmd)
+    b = held.compute(q, v, cmd)
+    assert a.status == b.status == "solved"
+    assert np.all(np.abs(b.tau) <= held.tau_max * (1 + 1e-6))
+    # without the loop the arms can only meet their torque limits by dropping the box (accelerating)
+    assert np.abs(a.v_dot[arms]).max() > 10 * max(np.abs(b.v_dot[arms]).max(), 0.1), (
+        np.abs(a.v_dot[arms]).max(), np.abs(b.v_dot[arms]).max())

@@ -27,6 +27,11 @@ margin is driven back.  If the limits make the QP infeasible (they can
 conflict with the torque limits and the contacts), it is solved again
 without them and the tick is counted (`WbcOutput.limits_relaxed`).
 
+Closed loop (`WholeBodyController.close_loop`, ``hand_loop``): an object held rigidly by two
+links (the box in both hands) adds 6 rows ``J_rel v_dot = -Jdot_rel v - kd_loop J_rel v`` (the two
+links' relative motion at the second frame) and 6 variables, the internal wrench lambda between
+them, to ``x``; it enters the dynamics as ``J_rel' lambda``, which has no floating-base part.
+
 Tasks: CoM (PD to the reference), swing feet (PD on position, and on
 orientation for a sole), torso and pelvis orientation (upright, planned heading; the
 torso leans back against the payload moment), posture (PD to the reference
@@ -89,6 +94,9 @@ class WbcSettings:
     limit_margin_rad: float = 0.0175  # [rad] (1 deg) kept from each position limit
     velocity_horizon_s: float = 0.02  # [s] look-ahead of the velocity-limit bounds
     limit_rows_below: float = 50.0  # [rad/s^2] a joint's bound rows enter the QP when a bound is within this of 0 (all if violated)
+    hand_loop: bool = False  # an object held rigidly by two links (the box in both hands) closes a loop: see `close_loop`
+    w_loop: float = 1.0e-4  # [1/N^2] weight on the loop's internal wrench (forces [N], moments [N m])
+    kd_loop: float = 20.0  # [1/s] damping of the two links' relative velocity in the loop rows
     solver: str = "quadprog"
 
     def __post_init__(self) -> None:
@@ -98,7 +106,7 @@ class WbcSettings:
                 raise ConfigError(f"wbc.{name}", f"must be a number > 0, got {v!r}")
         if not isinstance(self.limit_margin_rad, (int, float)) or self.limit_margin_rad < 0:
             raise ConfigError("wbc.limit_margin_rad", f"must be a number >= 0 [rad], got {self.limit_margin_rad!r}")
-        for name in ("w_force", "w_com", "w_swing", "w_torso", "w_pelvis", "w_posture", "w_posture_arms", "w_reg"):
+        for name in ("w_force", "w_com", "w_swing", "w_torso", "w_pelvis", "w_posture", "w_posture_arms", "w_reg", "w_loop", "kd_loop"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
                 raise ConfigError(f"wbc.{name}", f"must be a number >= 0, got {v!r}")
@@ -216,6 +224,42 @@ class WholeBodyController:
         self._upper = np.triu(np.ones((self.nv, self.nv), dtype=bool))  # the mass matrix's stored triangle
         self._frame_ids: dict[str, int] = {}
         self._layouts: dict[tuple[bool, ...], _Layout] = {}
+        self.loop: tuple[int, int] | None = None  # `close_loop`: the frame ids of the two holding links
+
+    def close_loop(self, frame_a: str, frame_b: str) -> None:
+        """Both frames hold one rigid object (the box in both hands): a closed kinematic loop.
+
+        The QP then keeps the two frames' relative velocity at zero (6 equality rows, damped by
+        ``kd_loop``) and gets the loop's internal wrench lambda (6 variables, weight ``w_loop``),
+        acting as +lambda on ``frame_b``'s link and -lambda on ``frame_a``'s, both at ``frame_b``'s
+        origin (world axes): self-equilibrating, so it moves no momentum.  Without it the two arms
+        are driven as if they were free, and the simulator's loop constraint answers any mismatch
+        with squeeze forces the QP never sees; with it, the torques of the two arms may share the
+        object's load (e.g. when one arm is at its torque limit).  The object's weight and inertia
+        stay unknown (they are in ``WbcCommand.external``, the estimate).
+        """
+        for name in (frame_a, frame_b):
+            if not self.model.existFrame(name):
+                raise ConfigError("robot.hand_frames", f"no frame {name!r} in the model")
+        if frame_a == frame_b:
+            raise ConfigError("robot.hand_frames", f"a loop needs two different frames, got {frame_a!r} twice")
+        self.loop = (self.frame_id(frame_a), self.frame_id(frame_b))
+        self._layouts = {}
+
+    def _loop_rows(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J_rel 6xnv, rhs 6): the loop's relative acceleration rows J_rel v_dot = rhs (world axes,
+        at frame b's origin): frame b's motion minus that of frame a's link point at frame b."""
+        Ja, da, va, Ma = self._frame(self.loop[0], v)
+        Jb, db, vb, Mb = self._frame(self.loop[1], v)
+        r = Mb.translation - Ma.translation
+        w = va[3:]
+        J_rel = Jb.copy()
+        J_rel[:3] -= Ja[:3] - skew(r) @ Ja[3:]
+        J_rel[3:] -= Ja[3:]
+        drift = db.copy()
+        drift[:3] -= da[:3] + cross(da[3:], r) + cross(w, cross(w, r))
+        drift[3:] -= da[3:]
+        return J_rel, -drift - self.settings.kd_loop * (J_rel @ v)
 
     def frame_id(self, name: str) -> int:
         """Pinocchio frame id of ``name`` (looked up once)."""
@@ -290,6 +334,7 @@ class WholeBodyController:
         lay = self._layout(tuple(bool(x) for x in cmd.stance))
         groups = self.contacts.groups
         nf, n, ne = lay.nf, lay.n, lay.n_eq
+        nfv = nv + nf  # first loop column (the loop's internal wrench, if any, after the forces)
         # kinematics of every surface with a stance or swing row
         frames = {}
         for foot in range(self.contacts.n_surfaces):
@@ -328,7 +373,13 @@ class WholeBodyController:
             f_des = np.zeros(0)
         # floating-base dynamics rows: M_b v_dot + h_b = J_b' f + tau_ext_b
         C[:6, :nv] = M[:6]
-        C[:6, nv:] = -JcT[:6]
+        C[:6, nv:nfv] = -JcT[:6]
+        if lay.n_loop:  # the closed loop: relative acceleration rows, internal wrench columns
+            J_rel, c_rel = self._loop_rows(v)
+            l0 = lay.loop_start
+            C[l0 : l0 + 6, :nv] = J_rel
+            c[l0 : l0 + 6] = c_rel
+            C[:6, nfv:] = -J_rel[:, :6].T
         # no slip: J_foot v_dot = -Jdot_foot v - kd v_foot (6 rows for a sole, 3 for a point foot)
         for slot, foot in enumerate(lay.stance_feet):
             J, drift, vel, _ = frames[foot]
@@ -389,10 +440,12 @@ class WholeBodyController:
         wp = self.posture_weights
         dq = pin.difference(self.model, q, self.q_posture)[6:]
         g[6:nv] -= wp * (s.kp_posture * dq - s.kd_posture * v[6:])
-        g[nv:] = -s.w_force * f_des
+        g[nv:nfv] = -s.w_force * f_des
+        g[nfv:] = 0.0
         diag = np.full(n, s.w_reg)
         diag[6:nv] += wp
-        diag[nv:] += s.w_force
+        diag[nv:nfv] += s.w_force
+        diag[nfv:] += s.w_loop
         H.flat[:: n + 1] += diag
         # estimated external forces (the payload estimate) enter as generalised forces
         # (a force F at offset o from a frame: the wrench (F, o x F) about the frame, tau = J' wrench)
@@ -423,7 +476,9 @@ class WholeBodyController:
         ha = h[6:] - tau_ext[6:]
         T = C[lay.n_fixed + na : e0]
         T[:, :nv] = Ma
-        T[:, nv:] = -JcT[6:]
+        T[:, nv:nfv] = -JcT[6:]
+        if lay.n_loop:
+            T[:, nfv:] = -J_rel[:, 6:].T
         np.negative(T, out=C[lay.n_fixed : lay.n_fixed + na])
         c[lay.n_fixed : lay.n_fixed + na] = ha - self.tau_max
         c[lay.n_fixed + na : e0] = -self.tau_max - ha
@@ -468,8 +523,10 @@ class WholeBodyController:
         forces = np.zeros((self.contacts.n_points, 3))
         if x is not None:
             v_dot = x[:nv]
-            f = x[nv:]
+            f = x[nv:nfv]
             tau = Ma @ v_dot + ha - JcT[6:] @ f
+            if lay.n_loop:
+                tau = tau - J_rel[:, 6:].T @ x[nfv:]
             forces[lay.points] = f.reshape(-1, 3)
             self.last_tau = tau
         else:
@@ -505,14 +562,15 @@ class WholeBodyController:
 class _Layout:
     """Where each stance pattern's quantities sit in the QP (index arrays, built once per pattern).
 
-    Force columns: ``nv + 3 k`` for the k-th stance point (surfaces in order).  Constraint rows:
-    6 floating-base rows, the no-slip rows of each stance surface (from ``eq_start``), then 5 pyramid
-    rows per stance point (``n_eq`` to ``n_fixed``).
+    Force columns: ``nv + 3 k`` for the k-th stance point (surfaces in order), then the closed
+    loop's 6 internal-wrench columns if there is one (`WholeBodyController.close_loop`).  Constraint
+    rows: 6 floating-base rows, the no-slip rows of each stance surface (from ``eq_start``), the 6 loop
+    rows (from ``loop_start``), then 5 pyramid rows per stance point (``n_eq`` to ``n_fixed``).
     """
 
     stance_feet: tuple[int, ...]
     nf: int  # force variables
-    n: int  # nv + nf
+    n: int  # nv + nf + n_loop
     points: np.ndarray  # (P,) indices of the stance points in the robot's point list
     slot_of_point: np.ndarray  # (P,) which stance surface (position in stance_feet) each point is on
     corners: np.ndarray  # (P, 3) [m] the points (sole frame; a point foot's: world offset)
@@ -529,6 +587,8 @@ class _Layout:
     pyr_rows: np.ndarray  # (15 P,) row and column of each pyramid entry (a (5, 3) block per point)
     pyr_cols: np.ndarray
     c_pyr: np.ndarray  # (5 P,) right-hand side of the pyramid rows
+    n_loop: int = 0  # 6 with a closed loop, else 0
+    loop_start: int = 0  # its first row
 
     @staticmethod
     def build(wbc: "WholeBodyController", stance: tuple[bool, ...]) -> "_Layout":
@@ -540,14 +600,16 @@ class _Layout:
         pf_slot = np.array([len(groups[f]) == 1 for f in feet], bool)
         rows = tuple(3 if len(groups[f]) == 1 else 6 for f in feet)  # a point foot may roll about its contact
         starts = tuple(int(x) for x in 6 + np.cumsum((0,) + rows)[:-1])
-        n_eq = 6 + sum(rows)
+        n_loop = 6 if wbc.loop is not None else 0
+        loop_start = 6 + sum(rows)
+        n_eq = loop_start + n_loop
         P = len(points)
         k, i, j = np.meshgrid(np.arange(P), np.arange(5), np.arange(3), indexing="ij")
         A0 = np.zeros((3 * P, 6 * len(feet)))
         for pt in range(P):
             A0[3 * pt : 3 * pt + 3, 6 * slot[pt] : 6 * slot[pt] + 3] = np.eye(3)
         return _Layout(
-            stance_feet=feet, nf=3 * P, n=wbc.nv + 3 * P, points=points, slot_of_point=slot, corners=corners,
+            stance_feet=feet, nf=3 * P, n=wbc.nv + 3 * P + n_loop, points=points, slot_of_point=slot, corners=corners,
             point_foot_point=pf_slot[slot] if P else np.zeros(0, bool), point_foot_slot=pf_slot,
             eq_start=starts, eq_rows=rows, n_eq=n_eq, n_fixed=n_eq + 5 * P, A0=A0,
             skew_rows=3 * np.arange(P)[:, None, None] + np.arange(3)[None, :, None] + np.zeros(3, int),
@@ -555,4 +617,5 @@ class _Layout:
             fixed_rows=np.arange(n_eq + 5 * P),
             pyr_rows=(n_eq + 5 * k + i).ravel(), pyr_cols=(wbc.nv + 3 * k + j).ravel(),
             c_pyr=np.tile(np.array([0.0, 0.0, 0.0, 0.0, wbc.settings.f_min]), P),
+            n_loop=n_loop, loop_start=loop_start,
         )
