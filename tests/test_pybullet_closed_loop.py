@@ -44,7 +44,7 @@ def test_stand_then_two_steps_with_a_box(box_two_steps) -> None:
 
 
 def test_box_in_both_hands_closes_the_loop_on_request(tmp_path: Path) -> None:
-    """``wbc.hand_loop``: the whole-body QP knows the hands hold one rigid box (off by default)."""
+    """``wbc.hand_loop`` (off by default): the whole-body QP knows the hands hold one rigid box."""
     sets = ["walk.n_steps=2", "walk.initial_stand_s=2.0", "walk.final_stand_s=1.0", "output.plots=false"]
     cfg = ROOT / "configs" / "pybullet" / "walk_payload.toml"
     free = build_pybullet(load_scenario(cfg, sets))
@@ -52,6 +52,8 @@ def test_box_in_both_hands_closes_the_loop_on_request(tmp_path: Path) -> None:
     free.env.close()
     run = build_pybullet(load_scenario(cfg, [*sets, "wbc.hand_loop=true"]))
     assert run.wbc.loop is not None
+    arms = np.array([n.startswith("arm_") for n in run.env.joint_names])
+    assert np.all(run.wbc.posture_weights[arms] == run.wbc.settings.w_posture_arms_loop)
     s = run_pybullet(run, tmp_path, video=False)
     assert not s["fell"] and s["wbc_failures"] == 0, s
     assert s["theta_rel_err"] <= 0.1 and s["com_height_err_final_m"] <= 0.005, s
@@ -130,7 +132,8 @@ def test_sideways_push_caught_far_out_is_followed_by_a_side_step() -> None:
     lands far out; with the later footsteps left on the old path the other foot may come only 5 cm
     inwards, the stance stays as wide as the push moved the robot, and it falls when the catching foot
     lifts again.  With re-anchoring (and the 30 cm outward bound) the walk goes on from where the feet
-    landed; without either it falls."""
+    landed; without either it falls (with the default whole-body QP; with the box as a closed loop,
+    `wbc.hand_loop = true`, this trial also stands without re-anchoring)."""
     sc = _campaign_trial("push_lateral", 175.0, 17)
     assert abs(np.linalg.norm(sc.push.force) - 175.0) < 0.1 and sc.controller.reanchor
     s = run_pybullet(build_pybullet(sc), None, video=False)

@@ -96,6 +96,7 @@ class WbcSettings:
     limit_rows_below: float = 50.0  # [rad/s^2] a joint's bound rows enter the QP when a bound is within this of 0 (all if violated)
     hand_loop: bool = False  # an object held rigidly by two links (the box in both hands) closes a loop: see `close_loop`
     w_loop: float = 1.0e-4  # [1/N^2] weight on the loop's internal wrench (forces [N], moments [N m])
+    w_posture_arms_loop: float = 1.0  # the arm joints' posture weight while a loop is closed (they hold the object)
     kd_loop: float = 20.0  # [1/s] damping of the two links' relative velocity in the loop rows
     solver: str = "quadprog"
 
@@ -106,7 +107,7 @@ class WbcSettings:
                 raise ConfigError(f"wbc.{name}", f"must be a number > 0, got {v!r}")
         if not isinstance(self.limit_margin_rad, (int, float)) or self.limit_margin_rad < 0:
             raise ConfigError("wbc.limit_margin_rad", f"must be a number >= 0 [rad], got {self.limit_margin_rad!r}")
-        for name in ("w_force", "w_com", "w_swing", "w_torso", "w_pelvis", "w_posture", "w_posture_arms", "w_reg", "w_loop", "kd_loop"):
+        for name in ("w_force", "w_com", "w_swing", "w_torso", "w_pelvis", "w_posture", "w_posture_arms", "w_reg", "w_loop", "kd_loop", "w_posture_arms_loop"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
                 raise ConfigError(f"wbc.{name}", f"must be a number >= 0, got {v!r}")
@@ -192,6 +193,7 @@ class WholeBodyController:
             jt = model.joints[j]
             if model.names[j].startswith("arm_") and jt.nv:
                 arm[jt.idx_v - 6 : jt.idx_v - 6 + jt.nv] = True
+        self._arm = arm
         self.posture_weights = np.where(arm, settings.w_posture_arms, settings.w_posture)
         self.tau_max = settings.torque_margin * np.asarray(model.effortLimit[6:], float)
         fallback = "clarabel" if settings.solver == "quadprog" else settings.solver  # bounded IPM (proxqp stalled here)
@@ -232,7 +234,8 @@ class WholeBodyController:
         The QP then keeps the two frames' relative velocity at zero (6 equality rows, damped by
         ``kd_loop``) and gets the loop's internal wrench lambda (6 variables, weight ``w_loop``),
         acting as +lambda on ``frame_b``'s link and -lambda on ``frame_a``'s, both at ``frame_b``'s
-        origin (world axes): self-equilibrating, so it moves no momentum.  Without it the two arms
+        origin (world axes): self-equilibrating, so it moves no momentum.  The arm joints' posture
+        weight becomes ``w_posture_arms_loop``.  Without it the two arms
         are driven as if they were free, and the simulator's loop constraint answers any mismatch
         with squeeze forces the QP never sees; with it, the torques of the two arms may share the
         object's load (e.g. when one arm is at its torque limit).  The object's weight and inertia
@@ -245,6 +248,8 @@ class WholeBodyController:
             raise ConfigError("robot.hand_frames", f"a loop needs two different frames, got {frame_a!r} twice")
         self.loop = (self.frame_id(frame_a), self.frame_id(frame_b))
         self._layouts = {}
+        # the arms now carry the object as one body: their posture is its pose, held stiffer
+        self.posture_weights = np.where(self._arm, self.settings.w_posture_arms_loop, self.settings.w_posture)
 
     def _loop_rows(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(J_rel 6xnv, rhs 6): the loop's relative acceleration rows J_rel v_dot = rhs (world axes,
