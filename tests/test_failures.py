@@ -87,3 +87,15 @@ def test_force_cap_of_the_wrong_shape_is_a_clear_error() -> None:
         ctrl.step(0.0, setup.x0.copy(), force_cap=np.full(n, -1.0))
     out = ctrl.step(0.0, setup.x0.copy(), force_cap=np.full(n, 150.0))
     assert out.info.status == "solved" and out.forces[:, 2].max() <= 150.0 + 1e-6
+
+
+def test_fallback_forces_respect_the_force_cap() -> None:
+    """A failed solve falls back to the spread weight, clipped to the tick's force cap like the QP's."""
+    setup = stand("duration_s=1.0")
+    ctrl = setup.controller
+    ctrl.backend = StatusBackend(QPStatus.INFEASIBLE)
+    n = ctrl.contacts.n_points
+    free = ctrl.step(0.0, setup.x0.copy())
+    assert free.info.fallback and free.forces[:, 2].max() > 100.0  # about a 1/8 of the weight per corner
+    out = ctrl.step(0.02, setup.x0.copy(), force_cap=np.full(n, 100.0))
+    assert out.info.fallback and out.forces[:, 2].max() <= 100.0 + 1e-9

@@ -599,6 +599,7 @@ class AdaptiveMpcController:
         feedback of `acmpc.attitude` (ignored with zero ``attitude.kp``).  ``force_cap``
         (contact points,) [N]: the most normal force each point's limb can push now (e.g.
         from its joint torque limits), an upper bound on its f_z over the horizon (None: f_max)."""
+        cap = None
         if force_cap is not None:
             cap = np.asarray(force_cap, dtype=float)
             if cap.shape != (self.contacts.n_points,) or np.any(np.isnan(cap)) or np.any(cap < 0):
@@ -701,7 +702,7 @@ class AdaptiveMpcController:
         fallback = view is None
         if fallback:
             self.failures += 1
-            forces = self._fallback_forces(t, u_t, active0)
+            forces = self._fallback_forces(t, u_t, active0, cap)
         else:
             forces = view.forces[0] * active0[:, None]
             self._prev, self._prev_t = view, t
@@ -830,12 +831,13 @@ class AdaptiveMpcController:
             )
         return Linearization(com=com, forces=forces, delta=delta, h_ang=h_ang, h_lin=h_lin, u_s=u_s)
 
-    def _fallback_forces(self, t: float, u_t: np.ndarray, active: np.ndarray) -> np.ndarray:
+    def _fallback_forces(self, t: float, u_t: np.ndarray, active: np.ndarray, cap: np.ndarray | None = None) -> np.ndarray:
         """Forces when the QP gave nothing usable (world, (P, 3) [N]).
 
         The previous plan shifted to time t while it still covers t and carries
         the weight on the corners active now; otherwise u_t spread evenly over
-        the active corners.  Either way clipped into the friction pyramids.
+        the active corners.  Either way clipped into the friction pyramids and
+        to ``cap`` (per point, [N] on f_z; the tick's force cap), as the QP would.
         """
         s = self.settings
         forces = np.zeros((self.contacts.n_points, 3))
@@ -846,6 +848,8 @@ class AdaptiveMpcController:
             forces = np.zeros((self.contacts.n_points, 3))
             forces[active] = u_t / active.sum()
         fz = np.clip(forces[:, 2], s.f_min, s.f_max)
+        if cap is not None:
+            fz = np.minimum(fz, np.maximum(cap, s.f_min))
         forces[:, 2] = fz
         tang = np.linalg.norm(forces[:, 0:2], axis=1)
         limit = s.mu_bar * fz  # the disc |f_t| <= mu_bar f_z lies inside the pyramid for any yaw
