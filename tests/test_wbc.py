@@ -33,6 +33,14 @@ def standing_command(robot, extra_mass: float = 0.0) -> WbcCommand:
     return WbcCommand(stance=(True, True), forces=f, com=model_com, com_vel=np.zeros(3), com_acc=np.zeros(3), heading=0.0, swing=(None, None))
 
 
+def perturbed_state(model, robot, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """q_ref with every joint moved by ~0.02 rad, and a random velocity (~0.1)."""
+    rng = np.random.default_rng(seed)
+    q = np.asarray(robot.q_ref).copy()
+    q[7:] += rng.normal(scale=0.02, size=model.nq - 7)
+    return q, rng.normal(scale=0.1, size=model.nv)
+
+
 def test_static_stance_realises_the_forces(talos) -> None:
     spec, model, robot = talos
     wbc = make(talos)
@@ -51,10 +59,7 @@ def test_static_stance_realises_the_forces(talos) -> None:
 
 def test_pruned_torque_rows_give_the_full_solution(talos) -> None:
     spec, model, robot = talos
-    rng = np.random.default_rng(0)
-    q = np.asarray(robot.q_ref).copy()
-    q[7:] += rng.normal(scale=0.02, size=model.nq - 7)
-    v = rng.normal(scale=0.1, size=model.nv)
+    q, v = perturbed_state(model, robot, 0)
     cmd = standing_command(robot, extra_mass=10.0)
     cmd.com = np.asarray(pin.centerOfMass(model, model.createData(), q)) + np.array([0.01, 0.0, 0.0])
     full = make(talos, torque_rows_above=0.0)
@@ -175,10 +180,7 @@ def _box_command(robot, model, q, box_kg: float) -> WbcCommand:
 
 def test_closed_loop_rows_hold_and_the_internal_wrench_moves_no_momentum(talos) -> None:
     spec, model, robot = talos
-    rng = np.random.default_rng(3)
-    q = np.asarray(robot.q_ref).copy()
-    q[7:] += rng.normal(scale=0.02, size=model.nq - 7)
-    v = rng.normal(scale=0.1, size=model.nv)
+    q, v = perturbed_state(model, robot, 3)
     wbc = make(talos)
     wbc.close_loop(*spec.hand_frames)
     out = wbc.compute(q, v, _box_command(robot, model, q, 10.0))

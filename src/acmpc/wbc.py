@@ -235,11 +235,11 @@ class WholeBodyController:
         ``kd_loop``) and gets the loop's internal wrench lambda (6 variables, weight ``w_loop``),
         acting as +lambda on ``frame_b``'s link and -lambda on ``frame_a``'s, both at ``frame_b``'s
         origin (world axes): self-equilibrating, so it moves no momentum.  The arm joints' posture
-        weight becomes ``w_posture_arms_loop``.  Without it the two arms
-        are driven as if they were free, and the simulator's loop constraint answers any mismatch
-        with squeeze forces the QP never sees; with it, the torques of the two arms may share the
-        object's load (e.g. when one arm is at its torque limit).  The object's weight and inertia
-        stay unknown (they are in ``WbcCommand.external``, the estimate).
+        weight becomes ``w_posture_arms_loop`` (joints named ``arm_*``, as ``w_posture_arms``).
+        Without the loop the two arms are driven as if they were free, and the simulator's loop
+        constraint answers any mismatch with squeeze forces the QP never sees; with it, the torques
+        of the two arms may share the object's load (e.g. when one arm is at its torque limit).  The
+        object's weight and inertia stay unknown (they are in ``WbcCommand.external``, the estimate).
         """
         for name in (frame_a, frame_b):
             if not self.model.existFrame(name):
