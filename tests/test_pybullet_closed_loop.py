@@ -132,15 +132,18 @@ def test_sideways_push_caught_far_out_is_followed_by_a_side_step() -> None:
     lands far out; with the later footsteps left on the old path the other foot may come only 5 cm
     inwards, the stance stays as wide as the push moved the robot, and it falls when the catching foot
     lifts again.  With re-anchoring (and the 30 cm outward bound) the walk goes on from where the feet
-    landed; without either it falls (with the default whole-body QP; with the box as a closed loop,
-    `wbc.hand_loop = true`, this trial also stands without re-anchoring)."""
-    sc = _campaign_trial("push_lateral", 175.0, 17)
+    landed; without either it falls.  Pinned with the step-timing capture point that counts the
+    angular momentum (`controller.step_timing_angular_momentum = true`, the default until 2026-12-17):
+    with the LIPM capture point (now the default) or with the box as a closed loop (`wbc.hand_loop`),
+    this catch does not land far enough out to need re-anchoring."""
+    angular = ("controller.step_timing_angular_momentum=true",)
+    sc = _campaign_trial("push_lateral", 175.0, 17, extra=angular)
     assert abs(np.linalg.norm(sc.push.force) - 175.0) < 0.1 and sc.controller.reanchor
     s = run_pybullet(build_pybullet(sc), None, video=False)
     assert not s["fell"], s
     assert any(r["reason"] == "reanchor" for r in s["replans"]), s["replans"]
     for off in ("controller.reanchor=false", "mpc.step_upper=[0.1, 0.2]"):
-        other = _campaign_trial("push_lateral", 175.0, 17, extra=(off,))
+        other = _campaign_trial("push_lateral", 175.0, 17, extra=(*angular, off))
         assert run_pybullet(build_pybullet(other), None, video=False)["fell"], f"with {off} this push topples the robot"
 
 

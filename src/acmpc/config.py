@@ -134,7 +134,7 @@ class ControllerConfig:
     step_timing_min_double_support_s: float = 0.05  # [s]
     step_timing_min_single_support_s: float = 0.4  # [s] the stance foot's shortest next swing
     step_timing_lateral_only: bool = True  # only a sideways capture deficit counts
-    step_timing_angular_momentum: bool = True  # the capture point counts the angular momentum to take out
+    step_timing_angular_momentum: bool = False  # the capture point counts the angular momentum to take out
     reanchor: bool = True
     reanchor_threshold_m: float = 0.08  # [m] sideways offset of a landed footstep that re-anchors the walk
     # [m] trunk frame: where the controller assumes a quadruped's trunk payload (payload.kind = "box") acts:

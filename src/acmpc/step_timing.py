@@ -60,7 +60,7 @@ class StepTimingSettings:
     min_single_support_s: float = 0.4
     candidates: int = 8
     lateral_only: bool = True
-    angular_momentum: bool = True
+    angular_momentum: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
