@@ -21,7 +21,7 @@ from .attitude import AttitudeGains, MomentEstimator, attitude_error, attitude_m
 from .contacts import ContactSet
 from .exceptions import ConfigError
 from .model import cross, rot_z
-from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput
+from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput, force_cap_bound
 from .planning import (GRAVITY_ACC, ComReference, ContactPlan, FeetGeometry, Footstep, TrotGeometry, WalkCommand, replan_trot,
                        replan_walk, retime_walk)
 from .qp import QPBackend, QPStatus
@@ -658,7 +658,7 @@ class AdaptiveMpcController:
             f_prev=self._f_applied,
             hw_ref=hw_ref,
             moment_hat=tau_hat,
-            force_cap=force_cap,
+            force_cap=cap,
         )
         self._warm = None
         t_part = clock()
@@ -837,7 +837,7 @@ class AdaptiveMpcController:
         The previous plan shifted to time t while it still covers t and carries
         the weight on the corners active now; otherwise u_t spread evenly over
         the active corners.  Either way clipped into the friction pyramids and
-        to ``cap`` (per point, [N] on f_z; the tick's force cap), as the QP would.
+        to ``cap`` (per point, [N] on f_z; the tick's force cap) with the QP's bound.
         """
         s = self.settings
         forces = np.zeros((self.contacts.n_points, 3))
@@ -849,7 +849,7 @@ class AdaptiveMpcController:
             forces[active] = u_t / active.sum()
         fz = np.clip(forces[:, 2], s.f_min, s.f_max)
         if cap is not None:
-            fz = np.minimum(fz, np.maximum(cap, s.f_min))
+            fz = np.minimum(fz, force_cap_bound(cap, s.f_min))
         forces[:, 2] = fz
         tang = np.linalg.norm(forces[:, 0:2], axis=1)
         limit = s.mu_bar * fz  # the disc |f_t| <= mu_bar f_z lies inside the pyramid for any yaw

@@ -736,7 +736,7 @@ class MpcQP:
         h_pyr, lb, ub = self._schedule_terms(con)
         if tick.force_cap is not None:  # what each limb's actuators can push (e.g. from its joint torque limits)
             fu_z = ub[L.off_f : L.off_u].reshape(N, P, 3)[..., 2]
-            cap = np.maximum(np.asarray(tick.force_cap, float), s.f_min + 1.0)
+            cap = force_cap_bound(tick.force_cap, s.f_min)
             fu_z[:] = np.where(con.active, np.minimum(fu_z, cap[None, :]), fu_z)
         h = np.zeros(L.n_in)
         h[: 4 * L.P * N] = h_pyr
@@ -922,6 +922,12 @@ class MpcQP:
             "lyapunov_all": g,
             "eta_all": eta,
         }
+
+
+def force_cap_bound(cap: np.ndarray, f_min: float) -> np.ndarray:
+    """The f_z upper bound [N] a force cap gives each point: the cap, kept 1 N above f_min so that a
+    cap at or below f_min leaves the bounds consistent (lb < ub)."""
+    return np.maximum(np.asarray(cap, float), f_min + 1.0)
 
 
 def _direction(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
