@@ -28,6 +28,7 @@ from acmpc.config import Scenario
 from acmpc.contacts import ContactSet, ContactSurface
 from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY, cross, rot_z
+from acmpc.mpc import LimbTorque, skew
 from acmpc.robot import QuadrupedParams, centroidal_state
 from acmpc.runlog import RunLog
 from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
@@ -104,8 +105,19 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     held = [pl for pl in env.payloads if isinstance(pl, BoxPayload) and len(pl.links) == 2]
     if sc.wbc.hand_loop and held:  # the box in both hands: a closed loop (its mass stays unknown)
         wbc.close_loop(*held[0].links)
+    if pb.limb_torque_ratio > 0:
+        setup.controller.use_limb_torque(max(len(c) for c in limb_joint_columns(model, wbc.sole_ids)))
     # the plan starts where the robot stands
     return PybulletRun(setup=setup, env=env, wbc=wbc)
+
+
+def limb_joint_columns(model: pin.Model, frame_ids) -> list[np.ndarray]:
+    """The velocity indices of the 1-DoF joints between the floating base and each frame (its limb)."""
+    out = []
+    for fid in frame_ids:
+        chain = model.supports[model.frames[fid].parentJoint]
+        out.append(np.array([model.joints[j].idx_v for j in chain if j > 1 and model.joints[j].nv == 1], int))
+    return out
 
 
 def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> None:
@@ -323,6 +335,7 @@ class PybulletPlant:
         self.plan_stance: list[bool] = []
         self.deficit = np.zeros(3)
         self.force_cap: np.ndarray | None = None  # [N] per point foot (`_force_cap`), this MPC tick's
+        self._limb_cols: list[np.ndarray] | None = None  # velocity indices of each foot's limb joints
         self._log: RunLog | None = None
 
     def start(self, log: RunLog) -> None:
@@ -362,7 +375,41 @@ class PybulletPlant:
         self.force_cap = self._force_cap()
         return MpcInputs(x=self.x, payload_point=self.p_theta, adapt=~self.held_axes if self.saturated else True,
                          force_deficit=self.deficit if sc.pybullet.adaptation_deficit else None,
-                         rotation=self.rotation, force_cap=self.force_cap)
+                         rotation=self.rotation, force_cap=self.force_cap, limb_torque=self._limb_torque())
+
+    def _limb_torque(self) -> LimbTorque | None:
+        """Each stance limb's joint torques as tau = h + B f over its contact points' forces (quasi-static:
+        tau = h_limb - sum_i J_i' f_i with J_i the point's world-aligned position Jacobian, h the Coriolis and
+        gravity terms), bounded by ``pybullet.limb_torque_ratio`` times the URDF limits; None when off."""
+        ratio = self.sc.pybullet.limb_torque_ratio
+        R = self.ctrl.qp.limb_rows
+        if ratio <= 0 or not R:
+            return None
+        env, wbc = self.run.env, self.run.wbc
+        model, data = env.model, env.data
+        if self._limb_cols is None:
+            self._limb_cols = limb_joint_columns(model, wbc.sole_ids)
+        pin.computeJointJacobians(model, data, self.q)
+        pin.updateFramePlacements(model, data)
+        nle = pin.nonLinearEffects(model, data, self.q, self.v)
+        n_s, n_g = len(wbc.sole_ids), self.ctrl.qp.group_size
+        jac = np.zeros((n_s, R, n_g, 3))
+        lo = np.full((n_s, R), -1.0)
+        hi = np.full((n_s, R), 1.0)
+        valid = np.array([self.run.feet[f].in_stance for f in self.feet], bool)
+        for g, fid in enumerate(wbc.sole_ids):
+            if not valid[g]:
+                continue
+            cols = self._limb_cols[g]
+            J6 = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+            rot = data.oMf[fid].rotation
+            for i, corner in enumerate(wbc.corners[g]):
+                Ji = J6[:3, cols] - skew(rot @ corner) @ J6[3:, cols]  # the point's world position Jacobian
+                jac[g, : cols.size, i, :] = -Ji.T
+            lim = ratio * model.effortLimit[cols]
+            lo[g, : cols.size] = -lim - nle[cols]
+            hi[g, : cols.size] = lim - nle[cols]
+        return LimbTorque(jac=jac, lo=lo, hi=hi, valid=valid)
 
     def _force_cap(self) -> np.ndarray | None:
         """(feet,) [N]: the normal force each point foot's leg can push in this configuration.
@@ -484,6 +531,7 @@ class PybulletPlant:
             video_render_s=render_s,
             wbc_failures=self.wbc_fail,
             wbc_limits_relaxed=self.limits_relaxed,
+            limb_rows_dropped=self.ctrl.limb_rows_dropped,
             position_limit_ticks={n: int(c) for n, c in zip(env.joint_names, self.at_limit_ticks) if c},
             adaptation_held_ticks=self.held_ticks,
             wbc_solve_ms={"median": float(np.median(wbc_ms)) if wbc_ms else None, "p99": float(np.percentile(wbc_ms, 99)) if wbc_ms else None},

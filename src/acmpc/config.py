@@ -224,6 +224,12 @@ class PybulletConfig:
     # limits allow in the current configuration (0: off, the MPC's f_max only).  0.9 stays below the
     # whole-body QP's 0.98 torque margin: room for the tangential forces and the leg's own dynamics
     force_cap_ratio: float = 0.9
+    # every stance limb: its joint torques, linear in its contact forces through the limb's Jacobian (plus
+    # the limb's own gravity and Coriolis terms), stay within this fraction of the URDF torque limits in
+    # the MPC's first `mpc.limb_torque_knots` knots (0: off).  The whole-body QP cannot realise forces
+    # the joints cannot push; without these rows the MPC plans them anyway (e.g. 300-450 N sideways on
+    # one Talos sole after a push, of which the whole-body QP realised 0-110 N)
+    limb_torque_ratio: float = 0.0
 
     def __post_init__(self) -> None:
         _positive("friction", self.friction)
@@ -239,6 +245,8 @@ class PybulletConfig:
         _positive("hold_adaptation_torque_ratio", self.hold_adaptation_torque_ratio)
         if not _is_number(self.force_cap_ratio) or not 0.0 <= self.force_cap_ratio <= 1.0:
             raise ConfigError("force_cap_ratio", f"must be a number in [0, 1] (0: off), got {self.force_cap_ratio!r}")
+        if not _is_number(self.limb_torque_ratio) or not 0.0 <= self.limb_torque_ratio <= 1.0:
+            raise ConfigError("limb_torque_ratio", f"must be a number in [0, 1] (0: off), got {self.limb_torque_ratio!r}")
         if self.adaptation_deficit_source not in ("wbc", "measured"):
             raise ConfigError("adaptation_deficit_source", f"got {self.adaptation_deficit_source!r}, allowed: wbc, measured")
         if not self.hold_adaptation_axes or set(self.hold_adaptation_axes) - set("xyz"):

@@ -21,7 +21,7 @@ from .attitude import AttitudeGains, MomentEstimator, attitude_error, attitude_m
 from .contacts import ContactSet
 from .exceptions import ConfigError
 from .model import cross, rot_z
-from .mpc import HorizonContacts, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput, force_cap_bound
+from .mpc import HorizonContacts, LimbTorque, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput, force_cap_bound
 from .planning import (GRAVITY_ACC, ComReference, ContactPlan, FeetGeometry, Footstep, TrotGeometry, WalkCommand, replan_trot,
                        replan_walk, retime_walk)
 from .qp import QPBackend, QPStatus
@@ -189,6 +189,7 @@ class AdaptiveMpcController:
         self._f_applied = np.zeros((contacts.n_points, 3))
         self.period = 1.0 / settings.rate_hz
         self.failures = 0
+        self.limb_rows_dropped = 0  # ticks whose joint-torque rows were dropped (the QP was infeasible with them)
         self.shift_com = shift_com
         self.warm_start = warm_start  # hand the backend the shifted previous solution as its initial guess
         self.recorder = None  # optional callable(t, tick, lin, problem, x, status, solve_ms), e.g. acmpc.record.QPRecorder
@@ -213,6 +214,12 @@ class AdaptiveMpcController:
         self._anchor_pending = False  # a catching step landed: re-anchor at the next double support
 
     # ----------------------------------------------------------- contacts
+    def use_limb_torque(self, joints: int) -> None:
+        """Bound each stance limb's joint torques in the QP (``joints`` rows per limb, its joint count; the
+        plant passes `LimbTorque` to `step`); rebuilds the QP builder before the first tick."""
+        self.settings = dataclasses.replace(self.settings, limb_torque_joints=int(joints))
+        self.qp = MpcQP(self.settings, self.gains, self.mass, self.contacts.groups)
+
     def horizon_contacts(self, t: float) -> HorizonContacts:
         """Contact schedule and geometry at the knots t + k dt, k = 0..N-1.
 
@@ -586,6 +593,7 @@ class AdaptiveMpcController:
         force_deficit: np.ndarray | None = None,
         rotation: np.ndarray | None = None,
         force_cap: np.ndarray | None = None,
+        limb_torque: LimbTorque | None = None,
     ) -> TickOutput:
         """One MPC tick at time t [s] on the measured state x = (c, h_l, h_w) (world).
 
@@ -598,7 +606,10 @@ class AdaptiveMpcController:
         ``rotation`` (3, 3): the floating base's orientation (world), for the attitude
         feedback of `acmpc.attitude` (ignored with zero ``attitude.kp``).  ``force_cap``
         (contact points,) [N]: the most normal force each point's limb can push now (e.g.
-        from its joint torque limits), an upper bound on its f_z over the horizon (None: f_max)."""
+        from its joint torque limits), an upper bound on its f_z over the horizon (None: f_max).
+        ``limb_torque``: the stance limbs' joint-torque bounds on their forces (`acmpc.mpc.LimbTorque`,
+        used when ``mpc.limb_torque_joints`` > 0); a QP they make infeasible is solved again without
+        them (counted in ``limb_rows_dropped``)."""
         cap = None
         if force_cap is not None:
             cap = np.asarray(force_cap, dtype=float)
@@ -659,6 +670,7 @@ class AdaptiveMpcController:
             hw_ref=hw_ref,
             moment_hat=tau_hat,
             force_cap=cap,
+            limb_torque=limb_torque if self.qp.limb_rows else None,
         )
         self._warm = None
         t_part = clock()
@@ -686,6 +698,18 @@ class AdaptiveMpcController:
             iterations += 1
             if self.recorder is not None and iterations == 1:
                 self.recorder(t, tick, lin, reduced.problem, result.x, result.status.value, solve_ms)
+            if (result.status is not QPStatus.SOLVED or result.x is None) and tick.limb_torque is not None and z_good is None:
+                self.limb_rows_dropped += 1  # the torque rows made it infeasible: solve without them
+                tick = dataclasses.replace(tick, limb_torque=None)
+                tb = time.perf_counter()
+                reduced = self.qp.build(tick, lin)
+                build_ms += 1e3 * (time.perf_counter() - tb)
+                t_part = clock()
+                result = self.backend.solve(reduced.problem, None if initvals is None else reduced.restrict(initvals))
+                backend_s += clock() - t_part
+                setup_s += result.setup_time_s
+                inner_s += result.solve_time_s
+                solve_ms += 1e3 * (result.solve_time_s + result.setup_time_s)
             if result.status is not QPStatus.SOLVED or result.x is None:
                 status = result.status.value if hasattr(result.status, "value") else str(result.status)
                 break  # keep the last good SQP iterate, if any

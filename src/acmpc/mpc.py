@@ -115,6 +115,11 @@ class MpcSettings:
     sqp_iterations: int = 1
     step_slots: int = 3
     time_budget_ms: float = 0.0  # [ms] a tick whose build + solve takes longer falls back (0: no budget)
+    # joint-torque rows (`LimbTorque`): at the first ``limb_torque_knots`` knots each stance limb's joint
+    # torques, linear in its points' forces, stay within the bounds the plant gives (`TickInput.limb_torque`);
+    # ``limb_torque_joints`` rows per limb (its joint count; 0: no rows; set by the plant's setup)
+    limb_torque_knots: int = 1
+    limb_torque_joints: int = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 2:
@@ -149,6 +154,11 @@ class MpcSettings:
             raise ConfigError("eta_tangent", f"got {self.eta_tangent!r}, allowed: {', '.join(ETA_TANGENTS)}")
         if not isinstance(self.sqp_iterations, int) or self.sqp_iterations < 1:
             raise ConfigError("sqp_iterations", f"must be an integer >= 1, got {self.sqp_iterations!r}")
+        for name in ("limb_torque_knots", "limb_torque_joints"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0 or (name == "limb_torque_knots" and not 1 <= v <= self.horizon):
+                allowed = f"1..{self.horizon} (the horizon)" if name == "limb_torque_knots" else ">= 0"
+                raise ConfigError(name, f"must be an integer in {allowed}, got {v!r}")
         if not isinstance(self.step_slots, int) or self.step_slots < 1:
             raise ConfigError("step_slots", f"must be an integer >= 1, got {self.step_slots!r}")
         if 1.0 / self.rate_hz > self.dt + 1e-12:
@@ -219,12 +229,30 @@ class TickInput:
     hw_ref: np.ndarray | None = None
     moment_hat: np.ndarray | None = None  # (3,) [N m] estimated external moment about the CoM, constant over the horizon
     force_cap: np.ndarray | None = None  # (P,) [N] per contact point: most normal force its limb can push (None: f_max)
+    limb_torque: "LimbTorque | None" = None  # joint-torque bounds of the stance limbs (None: no such rows)
 
     def eta_ref(self) -> np.ndarray:
         """hw_ref as an (N+1, 3) array (zeros when not given)."""
         if self.hw_ref is None:
             return np.zeros_like(self.com_ref)
         return np.asarray(self.hw_ref, float)
+
+
+@dataclass(frozen=True)
+class LimbTorque:
+    """Each contact surface's limb joint torques, linear in its points' forces (world frame).
+
+    tau = tau_bias + sum_i jac[g, :, i] @ f_i over the surface's points i (in `MpcQP.groups` order);
+    the MPC keeps lo - tau_bias <= tau - tau_bias <= hi - tau_bias, i.e. ``lo <= B f <= hi`` with
+    ``jac`` (G, R, n, 3) [m] (B; rows of limbs with fewer than R joints are zero), ``lo``, ``hi``
+    (G, R) [N m] with the bias already subtracted; ``valid`` (G,) bool: rows given for this surface
+    (a limb in stance now; its rows hold while it stays on that footstep).  Quasi-static: the limb's
+    own acceleration is not in it (keep a margin)."""
+
+    jac: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    valid: np.ndarray
 
 
 @dataclass
@@ -296,6 +324,7 @@ class Layout:
     n_eta_slack: int
     n_eta_rows: int
     P: int  # contact points
+    n_limb_rows: int = 0  # joint-torque rows (knots x surfaces x 2 joints)
 
     @property
     def off_f(self) -> int:
@@ -355,8 +384,12 @@ class Layout:
         return self.off_lyap_row + self.n_lyap
 
     @property
-    def n_in(self) -> int:
+    def off_limb_row(self) -> int:
         return self.off_eta_row + self.n_eta_rows
+
+    @property
+    def n_in(self) -> int:
+        return self.off_limb_row + self.n_limb_rows
 
 
 @dataclass
@@ -424,7 +457,14 @@ class MpcQP:
         n_eta = {ConstraintScope.OFF: 0, ConstraintScope.FIRST: 1, ConstraintScope.HORIZON: N}[et]
         eta_rows_first = 6 if settings.eta_form_enum is EtaForm.POLYHEDRAL else 1
         n_eta_rows = 0 if n_eta == 0 else eta_rows_first + (N - 1 if et is ConstraintScope.HORIZON else 0)
-        self.layout = L = Layout(N=N, S=S, n_lyap=n_lyap, n_eta_slack=n_eta, n_eta_rows=n_eta_rows, P=P)
+        self.limb_rows = R = settings.limb_torque_joints
+        self.limb_knots = settings.limb_torque_knots if R else 0
+        sizes = {len(g) for g in self.groups}
+        if R and len(sizes) != 1:
+            raise ConfigError("limb_torque_joints", f"joint-torque rows need surfaces of equal point counts, got {sorted(sizes)}")
+        self.group_size = sizes.pop()
+        n_limb = 2 * R * len(self.groups) * self.limb_knots
+        self.layout = L = Layout(N=N, S=S, n_lyap=n_lyap, n_eta_slack=n_eta, n_eta_rows=n_eta_rows, P=P, n_limb_rows=n_limb)
         self.k1 = gains.k1_vec
         self.k2 = gains.k2_vec
         self.beta = gains.beta_vec
@@ -525,6 +565,12 @@ class MpcQP:
                 G.add("eta_next", rows[:, None], L.x(k_pos[:, None] + 1, 6 + a3))
                 G.add("eta_prev", rows[:, None], L.x(k_pos[:, None], 6 + a3))
                 G.add("eta_slack", rows, L.off_se + k_pos)
+        if L.n_limb_rows:  # rows (k, g, +-, joint) on the forces f(k) of surface g's points
+            R, K, n_g = self.limb_rows, self.limb_knots, self.group_size
+            grp = np.array(self.groups)  # (G, n_g)
+            rows = L.off_limb_row + np.arange(L.n_limb_rows).reshape(K, len(self.groups), 2 * R)
+            G.add("limb", rows[:, :, :, None, None],
+                  L.f(np.arange(K)[:, None, None, None, None], grp[None, :, None, :, None], np.arange(3)))
         G.finalize()
         if L.n_lyap:
             G.set("lyap_slack", -1.0)
@@ -619,7 +665,7 @@ class MpcQP:
         and is cached on it.
         """
         q, h, b, lb, ub = self._fill(tick, lin)
-        key, cols, g_rows, a_rows, drop = self._reduction(tick.contacts)
+        key, cols, g_rows, a_rows, drop = self._reduction(tick.contacts, self._limb_keep(tick))
         problem = qpsolvers.Problem(
             self._Ppat.submatrix(cols, cols, key=key),
             q[cols],
@@ -632,9 +678,25 @@ class MpcQP:
         )
         return ReducedQP(problem=problem, cols=cols, n_full=self.layout.n)
 
-    def _reduction(self, con: HorizonContacts) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    def _limb_keep(self, tick: TickInput) -> np.ndarray | None:
+        """(K, G) bool: the joint-torque rows this tick keeps (a surface with rows, in contact on the footstep
+        it stands on now); None without rows."""
+        if not self.layout.n_limb_rows:
+            return None
+        keep = np.zeros((self.limb_knots, len(self.groups)), bool)
+        lt = tick.limb_torque
+        if lt is not None:
+            con = tick.contacts
+            first = np.array([g[0] for g in self.groups])
+            K = self.limb_knots
+            keep[:] = np.asarray(lt.valid, bool)[None, :] & con.active[:K, first] & (con.slot[:K, first] < 0)
+        return keep
+
+    def _reduction(self, con: HorizonContacts, limb_keep: np.ndarray | None = None) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """(key, kept columns, kept inequality rows, equality rows, structural zeros of A) for a schedule (cached)."""
         key = con.active.tobytes() + con.slot.astype(np.int64).tobytes() + np.asarray(con.slot_used, bool).tobytes()
+        if limb_keep is not None:
+            key += b"L" + limb_keep.tobytes()
         hit = self._reduction_cache.get(key)
         if hit is not None:
             return hit
@@ -644,6 +706,9 @@ class MpcQP:
         keep[L.d(np.arange(L.S)[:, None], np.arange(2))] = np.asarray(con.slot_used, bool)[:, None]
         rows = np.ones(L.n_in, bool)
         rows[: 4 * L.P * L.N] = np.repeat(con.active.ravel(), 4)
+        if L.n_limb_rows:
+            keep_rows = np.zeros(1, bool) if limb_keep is None else limb_keep
+            rows[L.off_limb_row :] = np.repeat(np.broadcast_to(keep_rows, (self.limb_knots, len(self.groups))).ravel(), 2 * self.limb_rows)
         cols = self._col_order[keep[self._col_order]]
         g_rows = self._g_row_order[rows[self._g_row_order]]
         on_slot = np.zeros((L.N, L.S), bool)
@@ -740,6 +805,8 @@ class MpcQP:
             fu_z[:] = np.where(con.active, np.minimum(fu_z, cap[None, :]), fu_z)
         h = np.zeros(L.n_in)
         h[: 4 * L.P * N] = h_pyr
+        if L.n_limb_rows:
+            self._fill_limb_rows(tick.limb_torque, h)
         z1_0 = c0 - tick.com_ref[0]
         z2_0 = k1 * z1_0 + hl0 / m - tick.vel_ref[0]
         if L.n_lyap:
@@ -784,6 +851,28 @@ class MpcQP:
         q[self._ix_f0] += -2.0 * w_rate0[:, None] * tick.f_prev
 
         return q, h, b, lb, ub
+
+    def _fill_limb_rows(self, lt: "LimbTorque | None", h: np.ndarray) -> None:
+        """Write the joint-torque rows [B; -B] f <= [hi; -lo] (held over the first knots); zero rows
+        (dropped by the reduction) for surfaces without data."""
+        R, K, n_g, n_s = self.limb_rows, self.limb_knots, self.group_size, len(self.groups)
+        block = self._G.block("limb").reshape(K, n_s, 2 * R, n_g, 3)
+        hl = h[self.layout.off_limb_row :].reshape(K, n_s, 2 * R)
+        if lt is None:
+            block[:] = 0.0
+            hl[:] = 1.0
+            return
+        jac = np.asarray(lt.jac, float)
+        lo, hi = np.asarray(lt.lo, float), np.asarray(lt.hi, float)
+        if jac.shape != (n_s, R, n_g, 3) or lo.shape != (n_s, R) or hi.shape != (n_s, R) or np.asarray(lt.valid).shape != (n_s,):
+            raise ValueError(f"limb_torque: expected jac {(n_s, R, n_g, 3)}, lo/hi {(n_s, R)}, valid {(n_s,)}; "
+                             f"got {jac.shape}, {lo.shape}, {hi.shape}, {np.asarray(lt.valid).shape}")
+        if np.any(lo > hi):
+            raise ValueError("limb_torque: lo > hi for some joint (the bias alone exceeds its limit?)")
+        block[:, :, :R] = jac[None]
+        block[:, :, R:] = -jac[None]
+        hl[:, :, :R] = hi[None]
+        hl[:, :, R:] = -lo[None]
 
     def _schedule_terms(self, con: HorizonContacts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Write the friction pyramids' values into G; return (their h, lb, ub) (copies).

@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from .runlog import RunLog, friction_violation
+from .mpc import LimbTorque
 from .setup import Setup, run_meta, true_disturbance
 
 
@@ -40,6 +41,7 @@ class MpcInputs:
     force_deficit: np.ndarray | None = None  # [N] net contact force commanded minus the MPC's, since the last tick
     rotation: np.ndarray | None = None  # (3, 3) floating-base orientation (attitude feedback)
     force_cap: np.ndarray | None = None  # (P,) [N] most normal force each contact point's limb can push now
+    limb_torque: LimbTorque | None = None  # the stance limbs' joint-torque bounds on their forces (acmpc.mpc.LimbTorque)
 
 
 class Plant(Protocol):
@@ -98,7 +100,8 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
                 inp = plant.mpc_inputs(t)
                 t_mpc = time.perf_counter()
                 out = ctrl.step(t, inp.x, payload_point=inp.payload_point, adapt=inp.adapt,
-                                force_deficit=inp.force_deficit, rotation=inp.rotation, force_cap=inp.force_cap)
+                                force_deficit=inp.force_deficit, rotation=inp.rotation, force_cap=inp.force_cap,
+                                limb_torque=inp.limb_torque)
                 mpc_s += time.perf_counter() - t_mpc
                 com_plan, _, _ = ctrl.reference.sample(t)
                 yaw = out.yaw if out.yaw is not None else ctrl.horizon_contacts(t).yaw[0]
