@@ -122,3 +122,20 @@ def test_a_force_deficit_does_not_wind_the_estimate_up() -> None:
         worst_plain = max(worst_plain, float(np.abs(plain.theta_hat).max()))
     assert worst_plain > 20.0  # the plain law took the deficit for a disturbance
     np.testing.assert_allclose(comp.theta_hat, 0.0, atol=1e-9)
+
+
+def test_normalised_gradient() -> None:
+    """z2_scale = 0: theta_hat_dot = Gamma z2 exactly; z2_scale = s: Gamma z2 / (1 + (z2/s)^2), half the
+    seed's rate at z2 = s and less for larger transients (a push), the seed's law for small z2."""
+    m, dt = 90.0, 0.02
+    plain = ThetaEstimator.from_gains(AdaptiveGains(), m)
+    norm = ThetaEstimator.from_gains(AdaptiveGains(z2_scale=(0.1, 0.1, 0.2)), m)
+    gamma = AdaptiveGains().gamma_vec(m)
+    z = np.array([0.1, -0.5, 1e-3])
+    np.testing.assert_allclose(plain.update(z, dt), dt * gamma * z)
+    got = norm.update(z, dt)
+    np.testing.assert_allclose(got[0], dt * gamma[0] * 0.05)  # z2 = s: half
+    np.testing.assert_allclose(got[1], dt * gamma[1] * -0.5 / 26.0)  # 5 s: 1/26 of the seed's
+    np.testing.assert_allclose(got[2], dt * gamma[2] * 1e-3, rtol=1e-4)  # small: the seed's
+    with pytest.raises(ConfigError, match="z2_scale"):
+        AdaptiveGains(z2_scale=(0.1, -0.1, 0.0))

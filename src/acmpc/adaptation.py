@@ -59,6 +59,9 @@ class AdaptiveGains:
     beta: tuple[float, float, float] | None = None
     theta_min: tuple[float, float, float] = (-300.0, -300.0, -600.0)
     theta_max: tuple[float, float, float] = (300.0, 300.0, 300.0)
+    # [m/s] per axis: normalised gradient, theta_hat_dot = Gamma z2 / (1 + (z2 / z2_scale)^2); a push's large
+    # transient z2 adapts at most Gamma z2_scale / 2 (0: off, the seed's law theta_hat_dot = Gamma z2)
+    z2_scale: tuple[float, float, float] = (0.0, 0.0, 0.0)
     enabled: bool = True
 
     def __post_init__(self) -> None:
@@ -66,6 +69,8 @@ class AdaptiveGains:
             v = _vec3(getattr(self, name), name)
             if np.any(v <= 0):
                 raise ConfigError(name, f"must be > 0 on every axis, got {v.tolist()}")
+        if np.any(_vec3(self.z2_scale, "z2_scale") < 0):
+            raise ConfigError("z2_scale", f"must be >= 0 [m/s] on every axis (0: off), got {list(self.z2_scale)}")
         k1, k2 = self.k1_vec, self.k2_vec
         beta = self.beta_vec
         if np.any(beta <= 0):
@@ -160,6 +165,7 @@ class ThetaEstimator:
     upper: np.ndarray
     theta_hat: np.ndarray = field(default_factory=lambda: np.zeros(3))
     enabled: bool = True
+    z2_scale: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [m/s] normalisation per axis (0: off)
 
     @classmethod
     def from_gains(cls, gains: AdaptiveGains, mass: float, theta0: np.ndarray | None = None) -> "ThetaEstimator":
@@ -168,6 +174,7 @@ class ThetaEstimator:
             gamma=gains.gamma_vec(mass),
             lower=_vec3(gains.theta_min, "theta_min"),
             upper=_vec3(gains.theta_max, "theta_max"),
+            z2_scale=_vec3(gains.z2_scale, "z2_scale"),
             theta_hat=th,
             enabled=gains.enabled,
         )
@@ -175,5 +182,8 @@ class ThetaEstimator:
     def update(self, z2: np.ndarray, dt: float) -> np.ndarray:
         """Advance theta_hat by one step of ``dt`` [s] (explicit Euler, then projection)."""
         if self.enabled:
+            if np.any(self.z2_scale > 0):
+                ratio = np.divide(z2, self.z2_scale, out=np.zeros(3), where=self.z2_scale > 0)
+                z2 = z2 / (1.0 + ratio * ratio)
             self.theta_hat = np.clip(self.theta_hat + dt * self.gamma * z2, self.lower, self.upper)
         return self.theta_hat
