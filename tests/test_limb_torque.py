@@ -131,3 +131,4 @@ def test_pybullet_rows_are_the_limbs_jacobians_and_bias() -> None:
         assert run.setup.controller.qp.limb_rows == 6
     finally:
         run.env.close()
+
