@@ -96,6 +96,7 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         torso,
         np.asarray(robot.q_ref, float),
         sc.wbc,
+        arm_frames=() if isinstance(robot, QuadrupedParams) else tuple(robot.spec.hand_frames),
     )
     loaded = sc.payload.mass > 0 or np.any(np.asarray(sc.payload.force) != 0)
     if loaded and sc.payload.kind == "point" and not model.existFrame(sc.payload.link):

@@ -11,7 +11,7 @@ import pytest
 from acmpc.contacts import ContactSet, ContactSurface
 from acmpc.exceptions import ConfigError
 from acmpc.robot import load_pinocchio_model, load_robot, robot_preset
-from acmpc.wbc import WbcCommand, WbcSettings, WholeBodyController
+from acmpc.wbc import WbcCommand, WbcSettings, WholeBodyController, arm_joints
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,8 @@ def talos():
 def make(talos, **kw) -> WholeBodyController:
     spec, model, robot = talos
     contacts = ContactSet(tuple(ContactSurface(sole.frame, sole.corners) for sole in (robot.left, robot.right)))
-    return WholeBodyController(model, contacts, "torso_2_link", np.asarray(robot.q_ref), dataclasses.replace(WbcSettings(), **kw))
+    return WholeBodyController(model, contacts, "torso_2_link", np.asarray(robot.q_ref), dataclasses.replace(WbcSettings(), **kw),
+                               arm_frames=spec.hand_frames)
 
 
 def standing_command(robot, extra_mass: float = 0.0) -> WbcCommand:
@@ -94,6 +95,19 @@ def test_arm_posture_weight_selects_the_arm_joints(talos) -> None:
     for name, w in zip(names, wbc.posture_weights):
         assert w == (2.0 if name.startswith("arm_") else 0.1), name
     assert int(np.sum(wbc.posture_weights == 2.0)) == 14
+
+
+def test_arm_joints_from_the_hand_frames() -> None:
+    """The arm joints are found from the hand frames, not from joint names: G1's shoulders to wrists,
+    not its waist (shared by both hands) nor its legs."""
+    spec = robot_preset("g1")
+    model = load_pinocchio_model(spec)
+    arm = arm_joints(model, spec.hand_frames)
+    names = [model.names[j] for j in range(2, model.njoints) if arm[model.joints[j].idx_v - 6]]
+    assert names and all(("shoulder" in n or "elbow" in n or "wrist" in n) for n in names), names
+    assert len(names) == 14 and not any("waist" in n or "hip" in n for n in names)
+    with pytest.raises(ConfigError, match="robot.hand_frames"):
+        arm_joints(model, ("no_such_hand",))
 
 
 def _joint(model, name: str) -> tuple[int, int]:

@@ -72,7 +72,7 @@ class WbcSettings:
     w_torso: float = 10.0
     w_pelvis: float = 10.0  # pelvis (base link) orientation: planned heading, upright (0: no task)
     w_posture: float = 1.0e-1
-    w_posture_arms: float = 1.0e-1  # the posture weight of the arm joints (names starting with "arm_")
+    w_posture_arms: float = 1.0e-1  # the posture weight of the arm joints (`WholeBodyController` ``arm_frames``)
     w_reg: float = 1.0e-5
     kp_com: float = 50.0
     kd_com: float = 14.0
@@ -159,6 +159,23 @@ def _rot_y(a: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
+def arm_joints(model: "pin.Model", hand_frames: tuple[str, ...]) -> np.ndarray:
+    """(nv - 6,) bool: the actuated velocities of the joints that support exactly one of ``hand_frames``
+    (each arm's chain from where it leaves the shared trunk to its hand)."""
+    count = np.zeros(model.njoints, int)
+    for name in hand_frames:
+        if not model.existFrame(name):
+            raise ConfigError("robot.hand_frames", f"no frame {name!r} in the model")
+        for j in model.supports[model.frames[model.getFrameId(name)].parentJoint]:
+            count[j] += 1
+    arm = np.zeros(model.nv - 6, dtype=bool)
+    for j in range(2, model.njoints):  # 0: universe, 1: the free flyer
+        jt = model.joints[j]
+        if count[j] == 1 and jt.nv:
+            arm[jt.idx_v - 6 : jt.idx_v - 6 + jt.nv] = True
+    return arm
+
+
 class WholeBodyController:
     """Inverse-dynamics QP for a free-flyer legged robot: any set of contact surfaces (soles, point feet).
 
@@ -175,7 +192,10 @@ class WholeBodyController:
         q_posture: np.ndarray,
         settings: WbcSettings = WbcSettings(),
         backend: QPBackend | None = None,
+        arm_frames: tuple[str, ...] = (),
     ):
+        """``arm_frames``: the hand (gripper) frames; a joint between the base and exactly one of them is an
+        arm joint (`arm_joints`: shared joints, a torso or waist, are not), weighted ``w_posture_arms``."""
         self.model = model
         self.data = model.createData()
         self.settings = settings
@@ -188,11 +208,7 @@ class WholeBodyController:
         self.corners = tuple(surf.points for surf in contacts.surfaces)  # (k, 3) frame offsets per surface
         self.q_posture = np.asarray(q_posture, float).copy()
         self.nv = model.nv
-        arm = np.zeros(model.nv - 6, dtype=bool)
-        for j in range(2, model.njoints):  # 0: universe, 1: the free flyer
-            jt = model.joints[j]
-            if model.names[j].startswith("arm_") and jt.nv:
-                arm[jt.idx_v - 6 : jt.idx_v - 6 + jt.nv] = True
+        arm = arm_joints(model, arm_frames)
         self._arm = arm
         self.posture_weights = np.where(arm, settings.w_posture_arms, settings.w_posture)
         self.tau_max = settings.torque_margin * np.asarray(model.effortLimit[6:], float)
@@ -235,7 +251,7 @@ class WholeBodyController:
         ``kd_loop``) and gets the loop's internal wrench lambda (6 variables, weight ``w_loop``),
         acting as +lambda on ``frame_b``'s link and -lambda on ``frame_a``'s, both at ``frame_b``'s
         origin (world axes): self-equilibrating, so it moves no momentum.  The arm joints' posture
-        weight becomes ``w_posture_arms_loop`` (joints named ``arm_*``, as ``w_posture_arms``).
+        weight becomes ``w_posture_arms_loop`` (the ``arm_frames`` joints, as ``w_posture_arms``).
         Without the loop the two arms are driven as if they were free, and the simulator's loop
         constraint answers any mismatch with squeeze forces the QP never sees; with it, the torques
         of the two arms may share the object's load (e.g. when one arm is at its torque limit).  The
