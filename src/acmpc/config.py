@@ -227,8 +227,9 @@ class PybulletConfig:
     # every stance limb: its joint torques, linear in its contact forces through the limb's Jacobian (plus
     # the limb's own gravity and Coriolis terms), stay within this fraction of the URDF torque limits in
     # the MPC's first `mpc.limb_torque_knots` knots (0: off).  The whole-body QP cannot realise forces
-    # the joints cannot push; without these rows the MPC plans them anyway (e.g. 300-450 N sideways on
-    # one Talos sole after a push, of which the whole-body QP realised 0-110 N)
+    # the joints cannot push; without these rows the MPC plans them anyway (300-470 N sideways on one
+    # Talos sole after a push, of which the whole-body QP realised 0-126 N).  Off: on the campaign cells
+    # it measured worse (sims/CAMPAIGN.md, what the whole-body QP realises after a sideways push)
     limb_torque_ratio: float = 0.0
 
     def __post_init__(self) -> None:

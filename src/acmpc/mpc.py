@@ -242,12 +242,12 @@ class TickInput:
 class LimbTorque:
     """Each contact surface's limb joint torques, linear in its points' forces (world frame).
 
-    tau = tau_bias + sum_i jac[g, :, i] @ f_i over the surface's points i (in `MpcQP.groups` order);
-    the MPC keeps lo - tau_bias <= tau - tau_bias <= hi - tau_bias, i.e. ``lo <= B f <= hi`` with
-    ``jac`` (G, R, n, 3) [m] (B; rows of limbs with fewer than R joints are zero), ``lo``, ``hi``
-    (G, R) [N m] with the bias already subtracted; ``valid`` (G,) bool: rows given for this surface
-    (a limb in stance now; its rows hold while it stays on that footstep).  Quasi-static: the limb's
-    own acceleration is not in it (keep a margin)."""
+    tau = tau_bias + B f with B f = sum_i jac[g, :, i] @ f_i over surface g's points i (in `MpcQP.groups`
+    order); the plant gives ``lo`` = tau_min - tau_bias and ``hi`` = tau_max - tau_bias and the QP keeps
+    lo <= B f <= hi.  ``jac`` (G, R, n, 3) [m] (rows of limbs with fewer than R joints are zero), ``lo``,
+    ``hi`` (G, R) [N m]; ``valid`` (G,) bool: rows given for this surface (a limb in stance now; its rows
+    hold while it stays on that footstep).  Quasi-static: the limb's own acceleration is not in it
+    (keep a margin)."""
 
     jac: np.ndarray
     lo: np.ndarray
@@ -324,7 +324,7 @@ class Layout:
     n_eta_slack: int
     n_eta_rows: int
     P: int  # contact points
-    n_limb_rows: int = 0  # joint-torque rows (knots x surfaces x 2 joints)
+    n_limb_rows: int = 0  # joint-torque rows (knots x surfaces x 2 x joints per limb)
 
     @property
     def off_f(self) -> int:
@@ -868,7 +868,7 @@ class MpcQP:
             raise ValueError(f"limb_torque: expected jac {(n_s, R, n_g, 3)}, lo/hi {(n_s, R)}, valid {(n_s,)}; "
                              f"got {jac.shape}, {lo.shape}, {hi.shape}, {np.asarray(lt.valid).shape}")
         if np.any(lo > hi):
-            raise ValueError("limb_torque: lo > hi for some joint (the bias alone exceeds its limit?)")
+            raise ValueError("limb_torque: lo > hi for some joint (expected lo <= hi [N m])")
         block[:, :, :R] = jac[None]
         block[:, :, R:] = -jac[None]
         hl[:, :, :R] = hi[None]
