@@ -685,32 +685,26 @@ class AdaptiveMpcController:
         initvals = self._warm if self.warm_start else None
         z_good: np.ndarray | None = None
         for _ in range(s.sqp_iterations):
-            tb = time.perf_counter()
-            reduced = self.qp.build(tick, lin)
-            build_ms += 1e3 * (time.perf_counter() - tb)
-            x_init = None if initvals is None else reduced.restrict(initvals)
-            t_part = clock()
-            result = self.backend.solve(reduced.problem, x_init)
-            backend_s += clock() - t_part
-            setup_s += result.setup_time_s
-            inner_s += result.solve_time_s
-            solve_ms += 1e3 * (result.solve_time_s + result.setup_time_s)
-            iterations += 1
-            if self.recorder is not None and iterations == 1:
-                self.recorder(t, tick, lin, reduced.problem, result.x, result.status.value, solve_ms)
-            if (result.status is not QPStatus.SOLVED or result.x is None) and tick.limb_torque is not None and z_good is None:
-                self.limb_rows_dropped += 1  # the torque rows made it infeasible: solve without them
-                tick = dataclasses.replace(tick, limb_torque=None)
+            for attempt in range(2):  # again without the joint-torque rows if they made the first QP infeasible
                 tb = time.perf_counter()
                 reduced = self.qp.build(tick, lin)
                 build_ms += 1e3 * (time.perf_counter() - tb)
+                x_init = None if initvals is None else reduced.restrict(initvals)
                 t_part = clock()
-                result = self.backend.solve(reduced.problem, None if initvals is None else reduced.restrict(initvals))
+                result = self.backend.solve(reduced.problem, x_init)
                 backend_s += clock() - t_part
                 setup_s += result.setup_time_s
                 inner_s += result.solve_time_s
                 solve_ms += 1e3 * (result.solve_time_s + result.setup_time_s)
-            if result.status is not QPStatus.SOLVED or result.x is None:
+                if self.recorder is not None and iterations == 0 and attempt == 0:
+                    self.recorder(t, tick, lin, reduced.problem, result.x, result.status.value, solve_ms)
+                solved = result.status is QPStatus.SOLVED and result.x is not None
+                if solved or tick.limb_torque is None or z_good is not None:
+                    break
+                self.limb_rows_dropped += 1
+                tick = dataclasses.replace(tick, limb_torque=None)
+            iterations += 1
+            if not solved:
                 status = result.status.value if hasattr(result.status, "value") else str(result.status)
                 break  # keep the last good SQP iterate, if any
             t_part = clock()
