@@ -423,7 +423,7 @@ def _solve_qp(backend: QPBackend, qp: MpcQP, tick: TickInput, lin: Linearization
     if init_full is not None:
         init = reduced.restrict(init_full)
     try:
-        r = backend.solve(reduced.problem, init)
+        r = backend.solve(reduced.problem, init, pattern=reduced.pattern)
     except Exception as exc:  # noqa: BLE001
         return None, build_s, 0.0, 0.0, f"exception: {exc}"
     if r.status is not QPStatus.SOLVED or r.x is None:

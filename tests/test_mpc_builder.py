@@ -160,6 +160,27 @@ def test_pattern_is_fixed_across_ticks() -> None:
     assert len(patterns) == 1
 
 
+def test_reduced_pattern_token_follows_the_reduced_patterns() -> None:
+    """`ReducedQP.pattern` (the backends' token): equal exactly when the reduced P, A and G have the same
+    patterns; reused values (the cached reduced P, the schedule-only A blocks) equal a fresh build's."""
+    rng = np.random.default_rng(5)
+    N, S = 6, 3
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS, SOLES)
+    ticks = [random_tick(rng, N, S) for _ in range(3)]
+    ticks.append(ticks[0])  # the first schedule again, after others
+    seen: dict[bytes, tuple] = {}
+    for i, tick in enumerate(ticks):
+        lin = lin_at(qp, random_point(qp, tick, rng), tick)
+        red = qp.build(tick, lin)
+        pr = red.problem
+        pat = tuple(M.indices.tobytes() + M.indptr.tobytes() for M in (pr.P, pr.A, pr.G))
+        assert seen.setdefault(red.pattern, pat) == pat
+        fresh = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS, SOLES).build(tick, lin).problem
+        for name in ("P", "A", "G"):
+            np.testing.assert_array_equal(getattr(pr, name).toarray(), getattr(fresh, name).toarray(), err_msg=f"{name}, tick {i}")
+    assert len(seen) == 3  # three random schedules, the fourth a repeat
+
+
 def test_reduced_problem_solves_the_full_one() -> None:
     """Dropping inactive corners and unused slots changes nothing but the size."""
     from acmpc.qp import QPSettings, make_backend

@@ -361,6 +361,36 @@ def test_persistent_sequence_with_pattern_change(name, dense, pool):
 
 
 @pytest.mark.parametrize("name", PERSISTENT)
+def test_pattern_token_stands_for_the_index_arrays(name):
+    """`QPBackend.solve(..., pattern=token)`: the caller's token replaces the comparison of the index
+    arrays.  The sequence above with one token per pattern gives the same solutions, set-ups and pool hits
+    as without tokens; a change of which bounds are finite still re-sets the solver up under one token."""
+    fam = QPFamily(seed=6)
+    alt = moved_entry(fam.mask_A, np.random.default_rng(16)), moved_entry(fam.mask_G, np.random.default_rng(17))
+    runs = []
+    for use_token in (False, True):
+        rng = np.random.default_rng(16)
+        be = make_backend(name, QPSettings(eps_abs=1e-7))
+        xs = []
+        for k in range(20):
+            moved = k in (10, 15)
+            prob = fam.problem(rng, mask_A=alt[0], mask_G=alt[1]) if moved else fam.problem(rng)
+            res = be.solve(prob, pattern=(b"moved" if moved else b"base") if use_token else None)
+            assert_matches(res, prob, reference(prob), f"{name} tick {k} token {use_token}")
+            xs.append(res.x)
+        runs.append((xs, be.n_setups, be.n_updates, be.n_pool_hits))
+    assert runs[0][1:] == runs[1][1:] == (2, 18, 3)
+    assert all(np.array_equal(a, b) for a, b in zip(runs[0][0], runs[1][0]))
+    # same token, bounds made infinite: the key still sees it
+    prob = fam.problem(np.random.default_rng(3))
+    unbounded = qpsolvers.Problem(prob.P, prob.q, prob.G, prob.h, prob.A, prob.b, None, None)
+    be = make_backend(name, QPSettings(eps_abs=1e-7))
+    be.solve(prob, pattern=b"base")
+    assert_matches(be.solve(unbounded, pattern=b"base"), unbounded, reference(unbounded), name)
+    assert be.n_setups == 2
+
+
+@pytest.mark.parametrize("name", PERSISTENT)
 def test_pattern_pool_keeps_at_most_its_size(name):
     fam = QPFamily(seed=11)
     rng = np.random.default_rng(21)

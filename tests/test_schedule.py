@@ -35,10 +35,13 @@ QUAD_DEMO = ROOT / "configs" / "pybullet" / "laikago_trot_schedule.toml"
 def test_a_quadruped_trot_follows_a_command_schedule(tmp_path: Path) -> None:
     """Laikago's schedule on the exact centroidal dynamics: a left turn while trotting, sideways, stop,
     back; the trot replans at each change (`replan_trot`), ends at the commanded heading, and the
-    12 kg box is still estimated."""
+    12 kg box is still estimated.  The run goes on 2 s past the demo's 15.5 s: the stop at the end of the
+    walk back leaves the CoM swaying +-2 cm with the horizontal estimate (up to 16 N, gone by 16.5 s,
+    measured on 2026-12-17), and where in that sway the demo's last instant falls differs between
+    machines (AVX2 / AVX-512 builds of the solver)."""
     from acmpc.centroidal_sim import build_setup, run_centroidal
 
-    setup = build_setup(load_scenario(QUAD_DEMO, ['sim="centroidal"', "output.plots=false"]))
+    setup = build_setup(load_scenario(QUAD_DEMO, ['sim="centroidal"', "output.plots=false", "duration_s=17.5"]))
     s = run_centroidal(setup, tmp_path)
     assert not s["fell"] and s["qp_failures"] == 0
     assert [(r["t"], r["n_steps"]) for r in s["replans"]] == [(2.5, 13), (7.5, 8), (10.5, 0), (11.5, 6)]
@@ -48,7 +51,7 @@ def test_a_quadruped_trot_follows_a_command_schedule(tmp_path: Path) -> None:
     log = np.load(tmp_path / "log.npz")
     t, com = log["t"], log["com"]
     side = com[np.searchsorted(t, 10.5)] - com[np.searchsorted(t, 7.5)]
-    back = com[-1] - com[np.searchsorted(t, 11.5)]
+    back = com[np.searchsorted(t, 15.5)] - com[np.searchsorted(t, 11.5)]  # to the demo's end
     # heading 90 deg: sideways to the right is world +x, backwards is world -y
     assert side[0] > 0.2 and abs(side[1]) < 0.05 and back[1] < -0.2 and abs(back[0]) < 0.05
     assert s["theta_rel_err"] < 0.01 and s["com_height_err_final_m"] < 0.005

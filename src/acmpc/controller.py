@@ -9,6 +9,7 @@ spread over the active corners and clipped into their friction pyramids.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import itertools
 import math
 import time
@@ -171,6 +172,7 @@ class AdaptiveMpcController:
         self.settings = settings
         self.gains = gains
         self.backend = backend
+        self._pattern_kw: tuple[object, bool] | None = None  # (backend, whether its solve takes a pattern token)
         self.qp = MpcQP(settings, gains, mass, contacts.groups)
         self.estimator = ThetaEstimator.from_gains(gains, mass)
         self.deficit = DeficitFilter(gains.k2_vec, self.mass)
@@ -691,7 +693,7 @@ class AdaptiveMpcController:
                 build_ms += 1e3 * (time.perf_counter() - tb)
                 x_init = None if initvals is None else reduced.restrict(initvals)
                 t_part = clock()
-                result = self.backend.solve(reduced.problem, x_init)
+                result = self._solve(reduced, x_init)
                 backend_s += clock() - t_part
                 setup_s += result.setup_time_s
                 inner_s += result.solve_time_s
@@ -770,6 +772,16 @@ class AdaptiveMpcController:
             attitude_err=att_err,
         )
         return TickOutput(forces=forces, active=active0.copy(), points=contacts.points[0].copy(), info=info, yaw=contacts.yaw[0].copy())
+
+    def _solve(self, reduced, x_init: np.ndarray | None):
+        """The backend's solve of the tick's QP, with its pattern token where the backend takes one (those of
+        `acmpc.qp` do; one of the caller's own may not)."""
+        backend = self.backend
+        if self._pattern_kw is None or self._pattern_kw[0] is not backend:
+            self._pattern_kw = (backend, "pattern" in inspect.signature(backend.solve).parameters)
+        if self._pattern_kw[1]:
+            return backend.solve(reduced.problem, x_init, pattern=reduced.pattern)
+        return backend.solve(reduced.problem, x_init)
 
     def _invalid_state(self, t: float, t_tick: float, com_ref: np.ndarray) -> TickOutput:
         """A non-finite measurement: no estimate update, no QP; the shifted previous plan is applied."""

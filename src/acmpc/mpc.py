@@ -405,6 +405,7 @@ class ReducedQP:
     problem: qpsolvers.Problem
     cols: np.ndarray  # (n_reduced,) int, full-layout column of each problem variable
     n_full: int
+    pattern: bytes | None = None  # equal only for equal sparsity patterns (the schedule): `QPBackend.solve`'s token
 
     @property
     def keep(self) -> np.ndarray:
@@ -491,10 +492,14 @@ class MpcQP:
         self._q_const[L.off_sv : L.off_sv + L.n_lyap] = settings.w_slack_lyapunov
         self._q_const[L.off_se : L.off_se + L.n_eta_slack] = settings.w_slack_eta
         self._reduction_cache: dict[bytes, tuple] = {}
+        # what, besides the schedule key, fixes the reduced matrices' patterns (the backend's pattern token)
+        self._pattern_prefix = repr((L, self.groups)).encode() + b"|"
         self._hessian_active: bytes | None = None  # the schedule P's values were last written for
+        self._p_reduced: tuple | None = None  # ((reduction key, P's schedule), reduced P) of the last build
         self._w_rate0 = np.zeros(P)
         self._mu_bar = settings.mu_bar
         self._schedule_key: bytes | None = None  # `_schedule_terms`: the schedule G's pyramids were written for
+        self._a_schedule_key: bytes | None = None  # `_fill`: the active corners A's force-sum blocks were written for
         self._schedule_value: tuple[np.ndarray, ...] = ()
         self._polyhedral = settings.eta_form_enum is EtaForm.POLYHEDRAL
         self._tangent_measured = settings.eta_tangent == "measured"
@@ -666,8 +671,11 @@ class MpcQP:
         """
         q, h, b, lb, ub = self._fill(tick, lin)
         key, cols, g_rows, a_rows, drop = self._reduction(tick.contacts, self._limb_keep(tick))
+        if self._p_reduced is None or self._p_reduced[0] != (key, self._hessian_active):
+            # P's values change only with the schedule (`_hessian`): the reduced P is reused until then
+            self._p_reduced = ((key, self._hessian_active), self._Ppat.submatrix(cols, cols, key=key))
         problem = qpsolvers.Problem(
-            self._Ppat.submatrix(cols, cols, key=key),
+            self._p_reduced[1],
             q[cols],
             self._G.submatrix(g_rows, cols, key=key),
             h[g_rows],
@@ -676,7 +684,7 @@ class MpcQP:
             lb[cols],
             ub[cols],
         )
-        return ReducedQP(problem=problem, cols=cols, n_full=self.layout.n)
+        return ReducedQP(problem=problem, cols=cols, n_full=self.layout.n, pattern=self._pattern_prefix + key)
 
     def _limb_keep(self, tick: TickInput) -> np.ndarray | None:
         """(K, G) bool: the joint-torque rows this tick keeps (a surface with rows, in contact on the footstep
@@ -757,7 +765,11 @@ class MpcQP:
         f_bar = lin.forces * act[:, :, None]
 
         A = self._A
-        A.set("hl_f", np.broadcast_to((-dt * act)[:, :, None], (N, P, 3)))
+        act_key = con.active.tobytes()
+        if act_key != self._a_schedule_key:  # blocks that depend only on which corners are active
+            A.set("hl_f", np.broadcast_to((-dt * act)[:, :, None], (N, P, 3)))
+            A.set("us_f", np.broadcast_to(-act[:, :, None], (N, P, 3)))
+            self._a_schedule_key = act_key
         _write_skew(A.block("hw_f").reshape(N, P, 3, 3), (-dt * act)[:, :, None] * a_bar)  # -dt act S(a_bar)
         f_sum = f_bar.sum(axis=1)  # (N, 3) (inactive already zero)
         _write_skew(A.block("hw_c").reshape(N - 1, 3, 3), -dt * f_sum[1:])  # -dt sum_j S(f_bar)
@@ -770,7 +782,6 @@ class MpcQP:
             hw_d[..., 1] = cross(f_slot, planar[None, :, :, 1])
         else:
             hw_d[:] = 0.0
-        A.set("us_f", np.broadcast_to(-act[:, :, None], (N, P, 3)))
 
         b = np.zeros(L.n_eq)
         dyn = b[: 9 * N].reshape(N, 9)

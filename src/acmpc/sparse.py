@@ -47,7 +47,12 @@ class SparsePattern:
     def set(self, name: str, values) -> None:
         """Write block ``name``'s values (broadcast to the block's size)."""
         sl = self._slices[name]
-        self.values[sl] = np.broadcast_to(np.asarray(values, dtype=float).ravel() if np.ndim(values) else values, (sl.stop - sl.start,))
+        size = sl.stop - sl.start
+        v = np.asarray(values, dtype=float)
+        if v.size == size:  # the block's own size: a plain copy
+            self.values[sl] = v.reshape(size)
+        else:
+            self.values[sl] = np.broadcast_to(v.ravel() if v.ndim else v, (size,))
 
     def block(self, name: str) -> np.ndarray:
         """Writable view of block ``name``'s values (flat, in the order its triplets were added)."""

@@ -30,10 +30,14 @@ class QPBackend(abc.ABC):
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, settings={self.settings!r})"
 
-    def solve(self, problem: qpsolvers.Problem, initvals: np.ndarray | None = None) -> QPResult:
+    def solve(self, problem: qpsolvers.Problem, initvals: np.ndarray | None = None, pattern: bytes | None = None) -> QPResult:
+        """Solve ``problem`` (never raises).  ``pattern``: a token the caller guarantees to be equal only
+        for problems whose P, A and G have the same sparsity patterns (e.g. the MPC's contact schedule,
+        `acmpc.mpc.ReducedQP.pattern`); persistent backends then compare it instead of the index arrays."""
         t0 = time.perf_counter()
         try:
             canon = _Canon(problem)
+            canon.pattern = pattern
             msg = canon.data_error()
             if msg is not None:
                 return self._early(QPStatus.FAILED, msg, t0)

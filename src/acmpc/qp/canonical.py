@@ -96,6 +96,7 @@ class _Canon:
         self.box_idx = np.flatnonzero(np.isfinite(self.lb) | np.isfinite(self.ub))
         self.m_in = self.h.size
         self.m_eq = self.b.size
+        self.pattern: bytes | None = None  # the caller's pattern token (`QPBackend.solve`), if any
 
     # -- checks ------------------------------------------------------------
     def data_error(self) -> str | None:
@@ -133,7 +134,14 @@ class _Canon:
 
     # -- structure -----------------------------------------------------------
     def key(self, with_pattern: bool = True) -> tuple:
-        """Everything that must be identical for an in-place update."""
+        """Everything that must be identical for an in-place update.
+
+        With the caller's pattern token it is one bytes string: the token stands for the index arrays."""
+        if self.pattern is not None:
+            return (b"".join((
+                repr((self.n, self.m_eq, self.m_in, self.has_lb, self.has_ub, with_pattern)).encode(),
+                np.isfinite(self.lb).tobytes(), np.isfinite(self.ub).tobytes(), np.isfinite(self.h).tobytes(),
+                b"|" + self.pattern if with_pattern else b"")),)
         parts: list[Any] = [self.n, self.m_eq, self.m_in, self.has_lb, self.has_ub]
         parts += [np.isfinite(self.lb), np.isfinite(self.ub), np.isfinite(self.h)]
         if with_pattern:
@@ -156,12 +164,12 @@ class _Canon:
             return float("inf")
         r = 0.0
         if self.A is not None:
-            r = max(r, float(np.max(np.abs(self.A @ x - self.b))))
+            r = max(r, float(np.abs(self.A @ x - self.b).max()))
         if self.G is not None:
             with np.errstate(invalid="ignore"):
-                r = max(r, float(np.max(np.maximum(self.G @ x - self.h, 0.0))))
+                r = max(r, float((self.G @ x - self.h).max()))
         if self.n:
-            r = max(r, float(np.max(np.maximum(self.lb - x, 0.0))), float(np.max(np.maximum(x - self.ub, 0.0))))
+            r = max(r, float((self.lb - x).max()), float((x - self.ub).max()))
         return r
 
     def residual_scale(self) -> float:
@@ -195,6 +203,8 @@ def _keys_equal(a: tuple | None, b: tuple | None) -> bool:
 
 def _key_digest(key: tuple) -> bytes:
     """Bytes that identify a `_Canon.key` (for looking patterns up)."""
+    if len(key) == 1 and isinstance(key[0], bytes):  # a key made with the caller's pattern token
+        return b"T:" + key[0]
     return b"|".join(k.tobytes() + str(k.dtype).encode() if isinstance(k, np.ndarray) else repr(k).encode() for k in key)
 
 
