@@ -96,6 +96,13 @@ class Region:
         local = np.clip(R.T @ (np.asarray(p, float) - self.centre), self.lo, self.hi)
         return self.centre + R @ local
 
+    def contains(self, p: np.ndarray) -> bool:
+        """Whether p (2,) [m] world lies in the region (edges included)."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        dx, dy = float(p[0]) - float(self.centre[0]), float(p[1]) - float(self.centre[1])
+        u, v = c * dx + s * dy, -s * dx + c * dy
+        return bool(self.lo[0] <= u <= self.hi[0] and self.lo[1] <= v <= self.hi[1])
+
     def corners(self) -> np.ndarray:
         """(4, 2) [m] world corners."""
         lo, hi = self.lo, self.hi
@@ -142,6 +149,8 @@ def capture_deficit(
     p0 = stance.clamp(xi)
     xi1 = p0 + (xi - p0) * math.exp(omega * t1)
     reach1 = landing_reach.grown(sole_lo, sole_hi)
+    if reach1.contains(xi1) or stance.contains(xi1):  # inside the hull (the common case: no hull to build)
+        return 0.0
     d1 = hull_distance(xi1, np.vstack([stance.corners(), reach1.corners()]), axis)
     if d1 == 0.0 or next_reach is None:
         return d1
