@@ -59,6 +59,7 @@ class PybulletRun:
     env: HumanoidEnv
     wbc: WholeBodyController
     feet: list[FootSwitch] = field(default_factory=list)  # one per contact surface (foot)
+    limb_cols: list[np.ndarray] | None = None  # with joint-torque rows: each foot's limb velocity indices
 
     def __post_init__(self) -> None:
         if not self.feet:
@@ -106,10 +107,12 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     held = [pl for pl in env.payloads if isinstance(pl, BoxPayload) and len(pl.links) == 2]
     if sc.wbc.hand_loop and held:  # the box in both hands: a closed loop (its mass stays unknown)
         wbc.close_loop(*held[0].links)
+    limb_cols = None
     if pb.limb_torque_ratio > 0:
-        setup.controller.use_limb_torque(max(len(c) for c in limb_joint_columns(model, wbc.sole_ids)))
+        limb_cols = limb_joint_columns(model, wbc.sole_ids)
+        setup.controller.use_limb_torque(max(len(c) for c in limb_cols))
     # the plan starts where the robot stands
-    return PybulletRun(setup=setup, env=env, wbc=wbc)
+    return PybulletRun(setup=setup, env=env, wbc=wbc, limb_cols=limb_cols)
 
 
 def limb_joint_columns(model: pin.Model, frame_ids) -> list[np.ndarray]:
@@ -388,8 +391,8 @@ class PybulletPlant:
             return None
         env, wbc = self.run.env, self.run.wbc
         model, data = env.model, env.data
-        if self._limb_cols is None:
-            self._limb_cols = limb_joint_columns(model, wbc.sole_ids)
+        if self._limb_cols is None:  # made by `build_pybullet`; a run built by hand may lack them
+            self._limb_cols = self.run.limb_cols or limb_joint_columns(model, wbc.sole_ids)
         pin.computeJointJacobians(model, data, self.q)
         pin.updateFramePlacements(model, data)
         nle = pin.nonLinearEffects(model, data, self.q, self.v)

@@ -159,13 +159,18 @@ def _rot_y(a: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
+def _require_frame(model: "pin.Model", name: str) -> None:
+    """A ConfigError naming ``robot.hand_frames`` if the model has no frame ``name``."""
+    if not model.existFrame(name):
+        raise ConfigError("robot.hand_frames", f"no frame {name!r} in the model")
+
+
 def arm_joints(model: "pin.Model", hand_frames: tuple[str, ...]) -> np.ndarray:
     """(nv - 6,) bool: the actuated velocities of the joints that support exactly one of ``hand_frames``
     (each arm's chain from where it leaves the shared trunk to its hand)."""
     count = np.zeros(model.njoints, int)
     for name in hand_frames:
-        if not model.existFrame(name):
-            raise ConfigError("robot.hand_frames", f"no frame {name!r} in the model")
+        _require_frame(model, name)
         for j in model.supports[model.frames[model.getFrameId(name)].parentJoint]:
             count[j] += 1
     arm = np.zeros(model.nv - 6, dtype=bool)
@@ -258,8 +263,7 @@ class WholeBodyController:
         object's weight and inertia stay unknown (they are in ``WbcCommand.external``, the estimate).
         """
         for name in (frame_a, frame_b):
-            if not self.model.existFrame(name):
-                raise ConfigError("robot.hand_frames", f"no frame {name!r} in the model")
+            _require_frame(self.model, name)
         if frame_a == frame_b:
             raise ConfigError("robot.hand_frames", f"a loop needs two different frames, got {frame_a!r} twice")
         self.loop = (self.frame_id(frame_a), self.frame_id(frame_b))
