@@ -51,7 +51,6 @@ import scipy.sparse as sp  # noqa: E402
 
 from acmpc.mpc import (  # noqa: E402
     EtaForm,
-    HorizonContacts,
     Linearization,
     MpcQP,
     QPSolutionView,
@@ -59,6 +58,7 @@ from acmpc.mpc import (  # noqa: E402
     yaw_planar,
 )
 from acmpc.qp import QPBackend, QPSettings, QPStatus, make_backend  # noqa: E402
+from acmpc.record import tick_from_arrays  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -96,8 +96,7 @@ def load_tick(path: str | Path) -> tuple[TickInput, Linearization, dict[str, Any
         files = z.files
         if not any(k.startswith("tick_") for k in files):
             raise ValueError(f"{path}: no tick_* arrays (not recorded by acmpc.record)")
-        con = HorizonContacts(**{k[len("tick_contacts_"):]: z[k] for k in files if k.startswith("tick_contacts_")})
-        tick = TickInput(contacts=con, **{k[5:]: z[k] for k in files if k.startswith("tick_") and not k.startswith("tick_contacts_")})
+        tick = tick_from_arrays(z)
         lin = Linearization(**{k[4:]: z[k] for k in files if k.startswith("lin_")})
         meta = {k[5:]: z[k].item() if z[k].shape == () else z[k] for k in files if k.startswith("meta_")}
         meta["x_run"] = z["x_run"] if "x_run" in files else None

@@ -11,13 +11,13 @@ load with ``allow_pickle=False``), the solution the run's backend returned
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
 import qpsolvers
 
-from .mpc import Linearization, TickInput
+from .mpc import HorizonContacts, LimbTorque, Linearization, TickInput
 
 
 def _dense(M) -> np.ndarray:
@@ -48,6 +48,37 @@ def load_problem(path: Path) -> qpsolvers.Problem:
     return qpsolvers.Problem.load(str(path))
 
 
+def tick_arrays(tick: TickInput) -> dict[str, np.ndarray]:
+    """The tick's inputs as plain arrays: ``tick_<field>``, ``tick_contacts_<field>`` (the HorizonContacts),
+    ``tick_limb_torque_<field>`` (the joint-torque rows, if any); a field (or sub-field) that is None is left
+    out (its default).  `tick_from_arrays` reads them back."""
+    out: dict[str, np.ndarray] = {}
+    for f in fields(tick):
+        value = getattr(tick, f.name)
+        if value is None:
+            continue
+        if f.name in ("contacts", "limb_torque"):
+            for sub, arr in asdict(value).items():
+                if arr is not None:
+                    out[f"tick_{f.name}_{sub}"] = np.asarray(arr)
+        else:
+            out[f"tick_{f.name}"] = np.asarray(value)
+    return out
+
+
+def tick_from_arrays(z) -> TickInput:
+    """The TickInput of arrays written by `tick_arrays` (a mapping, e.g. an open ``.npz``)."""
+    files = list(z.keys()) if hasattr(z, "keys") else list(z.files)
+
+    def group(prefix: str) -> dict[str, np.ndarray]:
+        return {k[len(prefix):]: z[k] for k in files if k.startswith(prefix)}
+
+    con = HorizonContacts(**group("tick_contacts_"))
+    limb = group("tick_limb_torque_")
+    plain = {k: v for k, v in group("tick_").items() if not k.startswith(("contacts_", "limb_torque_"))}
+    return TickInput(contacts=con, limb_torque=LimbTorque(**limb) if limb else None, **plain)
+
+
 class QPRecorder:
     """Saves every tick's QP (as solved) to ``out_dir``."""
 
@@ -71,12 +102,7 @@ class QPRecorder:
             "meta_status": np.asarray(status),
             "meta_solve_ms": np.asarray(solve_ms, float),
         }
-        for name, value in asdict(tick).items():
-            if isinstance(value, dict):  # the HorizonContacts
-                for sub, arr in value.items():
-                    extra[f"tick_contacts_{sub}"] = np.asarray(arr)
-            else:
-                extra[f"tick_{name}"] = np.asarray(value)
+        extra.update(tick_arrays(tick))
         for name, value in asdict(lin).items():
             extra[f"lin_{name}"] = np.asarray(value)
         save_problem(self.out_dir / f"{self.prefix}_{k:05d}.npz", problem, **extra)
