@@ -263,3 +263,34 @@ def test_nlp_reference_beats_the_feasible_qp_plan(walking_tick):
     cost_sqp = nr.true_cost(qp, tick, nr.exact_rollout(qp, tick, z), nlp.full)
     assert cost_sqp <= cost_qp + 1e-6 * abs(cost_qp)
     assert abs(cost_sqp - out.cost) <= 1e-3 * out.cost
+
+
+def test_wrench_restriction_is_feasible_for_the_corner_qp(tmp_path) -> None:
+    """`solvers/wrench_timing.py`: the QP restricted to sole wrenches (corner forces T w) has fewer variables;
+    its solution, mapped back to corner forces, satisfies the corner QP's constraints and costs no less."""
+    from acmpc.centroidal_sim import build_setup, run_centroidal
+    from acmpc.config import load_scenario
+    from acmpc.qp import QPSettings, make_backend
+    from acmpc.record import QPRecorder
+    from acmpc_solvers.nlp_reference import load_tick
+    from acmpc_solvers.wrench_timing import wrench_restriction
+
+    cfg = ROOT / "configs" / "walk_payload.toml"
+    setup = build_setup(load_scenario(cfg, ["duration_s=0.2", "output.plots=false"]))
+    setup.controller.recorder = QPRecorder(tmp_path)
+    run_centroidal(setup)
+    qp = setup.controller.qp
+    tick, lin, _ = load_tick(sorted(tmp_path.glob("tick_*.npz"))[5])
+    red, restricted, M = wrench_restriction(qp, tick, lin)
+    assert restricted.q.size < red.problem.q.size and M.shape == (red.problem.q.size, restricted.q.size)
+    solver = make_backend("clarabel", QPSettings(eps_abs=1e-9))
+    full, sub = solver.solve(red.problem), make_backend("clarabel", QPSettings(eps_abs=1e-9)).solve(restricted)
+    assert full.status.value == "solved" and sub.status.value == "solved"
+    x = M @ sub.x
+    pr = red.problem
+    scale = max(1.0, np.abs(pr.h[np.isfinite(pr.h)]).max(), np.abs(pr.b).max())
+    assert np.abs(pr.A @ x - pr.b).max() <= 1e-6 * scale
+    assert (pr.G @ x - pr.h).max() <= 1e-6 * scale
+    assert (pr.lb - x).max() <= 1e-6 * scale and (x - pr.ub).max() <= 1e-6 * scale
+    cost = lambda z: 0.5 * z @ (pr.P @ z) + pr.q @ z  # noqa: E731
+    assert cost(x) >= cost(full.x) - 1e-6 * max(1.0, abs(cost(full.x)))
