@@ -11,7 +11,7 @@ single runs).  Default scenarios: the humanoid (`configs/walk_payload.toml`)
 and the quadruped (`configs/laikago_trot_payload.toml`).
 
     python solvers/bench_tick.py [--config configs/walk_payload.toml ...] [--set key=value ...]
-        [--solvers piqp,proxqp,...] [--out solvers/results/tick_bench.json]
+        [--solvers piqp,proxqp,...] [--out solvers/results/tick_bench.json] [--profile K]
 """
 
 from __future__ import annotations
@@ -48,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--solvers", default=None, help="comma-separated backends (default: every installed one)")
     ap.add_argument("--out", default=str(ROOT / "solvers" / "results" / "tick_bench.json"))
+    ap.add_argument("--profile", type=int, default=0, metavar="K",
+                    help="after the table: cProfile of the controller tick (first scenario, first backend), its K "
+                         "functions with the most time of their own (the Python around the solve, function by function)")
     args = ap.parse_args(argv)
     configs = args.config or [str(ROOT / "configs" / "walk_payload.toml"), str(ROOT / "configs" / "laikago_trot_payload.toml")]
     names = args.solvers.split(",") if args.solvers else available_backends()
@@ -112,7 +115,43 @@ def main(argv: list[str] | None = None) -> int:
             total = sum(med.values()) or 1.0
             print(f"| {Path(r['config']).stem} | {r['solver']} | " + " | ".join(f"{med.get(p, float('nan')):.3f} ({100 * med.get(p, 0.0) / total:.0f} %)" for p in parts) + " |")
     print(f"\nwritten {out}")
+    if args.profile > 0:
+        profile_tick(configs[0], names[0], args.overrides, args.profile)
     return 0
+
+
+def profile_tick(config: str, solver: str, overrides: list[str], top: int) -> None:
+    """Print the ``top`` functions by own time inside the controller's tick (cProfile; its overhead
+    inflates small functions, so read the order and the call counts, not the absolute times)."""
+    import cProfile
+    import pstats
+
+    sc = load_scenario(config, ["output.plots=false", "output.progress=false", f"solver.name={solver}", *overrides])
+    setup = build_setup(sc)
+    ctrl = setup.controller
+    prof = cProfile.Profile()
+    step = ctrl.step
+
+    def profiled(*a, **kw):
+        prof.enable()
+        try:
+            return step(*a, **kw)
+        finally:
+            prof.disable()
+
+    ctrl.step = profiled
+    s = run_centroidal(setup)
+    ticks = max(int(s["mpc_ticks"]), 1)
+    stats = pstats.Stats(prof)
+    rows = sorted(stats.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]  # (cc, nc, tottime, cumtime, callers)
+    total = sum(v[2] for v in stats.stats.values())
+    print(f"\nprofile of the tick, {Path(config).stem}, {solver}: {1e3 * total / ticks:.2f} ms per tick under cProfile; "
+          f"own time per tick [us], calls per tick")
+    print("| function | own [us / tick] | share | calls / tick |")
+    print("|---|---|---|---|")
+    for (file, line, func), (_, ncalls, tottime, _, _) in rows:
+        where = f"{_rel(file)}:{line}" if file != "~" else "built-in"
+        print(f"| `{func}` ({where}) | {1e6 * tottime / ticks:.1f} | {100 * tottime / total:.0f} % | {ncalls / ticks:.1f} |")
 
 
 if __name__ == "__main__":

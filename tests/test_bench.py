@@ -294,3 +294,22 @@ def test_wrench_restriction_is_feasible_for_the_corner_qp(tmp_path) -> None:
     assert (pr.lb - x).max() <= 1e-6 * scale and (x - pr.ub).max() <= 1e-6 * scale
     cost = lambda z: 0.5 * z @ (pr.P @ z) + pr.q @ z  # noqa: E731
     assert cost(x) >= cost(full.x) - 1e-6 * max(1.0, abs(cost(full.x)))
+
+
+def test_bench_tick_writes_its_table_and_profiles_the_tick(tmp_path, capsys) -> None:
+    """`solvers/bench_tick.py` on a short walk: the JSON row per backend with the tick's parts, and with
+    ``--profile`` the functions of the tick by own time (the solver's call among them)."""
+    import json
+
+    from acmpc_solvers.bench_tick import main as bench_tick
+
+    out = tmp_path / "tick.json"
+    assert bench_tick(["--config", str(ROOT / "configs" / "walk_payload.toml"), "--solvers", "piqp",
+                       "--set", "duration_s=1.0", "--out", str(out), "--profile", "5"]) == 0
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["solver"] == "piqp" and row["qp_failures"] == 0 and row["mpc_ticks"] == 50
+    assert set(row["parts_median_ms"]) >= {"build", "solver_setup", "solve", "backend", "rest"}
+    text = capsys.readouterr().out
+    lines = [ln for ln in text[text.index("profile of the tick"):].splitlines() if ln.startswith("| `")]
+    assert len(lines) == 5
+    assert any("piqp" in ln and "solve" in ln for ln in lines)  # the solver's own call is among them
