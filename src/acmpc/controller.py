@@ -173,6 +173,7 @@ class AdaptiveMpcController:
         self.gains = gains
         self.backend = backend
         self._pattern_kw: tuple[object, bool] | None = None  # (backend, whether its solve takes a pattern token)
+        self._gains_vec: tuple | None = None  # (gains, (k1, k2, beta)) of `_gain_vectors`
         self.qp = MpcQP(settings, gains, mass, contacts.groups)
         self.estimator = ThetaEstimator.from_gains(gains, mass)
         self.deficit = DeficitFilter(gains.k2_vec, self.mass)
@@ -618,21 +619,21 @@ class AdaptiveMpcController:
             if cap.shape != (self.contacts.n_points,) or np.any(np.isnan(cap)) or np.any(cap < 0):
                 raise ValueError(f"force_cap: expected {self.contacts.n_points} numbers >= 0 [N] (inf: no cap), got {force_cap!r}")
         t_tick = time.perf_counter()
-        if np.all(np.isfinite(x)):
+        x_finite = bool(np.isfinite(x).all())
+        if x_finite:
             self._reanchor_after_catch(t)
             self._adapt_step_timing(t, x)
             self._recover_if_pushed(t, x)
         s = self.settings
         N, dt = s.horizon, s.dt
         m = self.mass
-        gains = self.gains
-        k1, k2, beta = gains.k1_vec, gains.k2_vec, gains.beta_vec
+        k1, k2, beta = self._gain_vectors()
         times = t + dt * np.arange(N + 1)
         clock = time.perf_counter
         t_part = clock()
         com_ref, vel_ref, acc_ref = self.reference.sample(times)
         ref_s = clock() - t_part
-        if not np.all(np.isfinite(x)) or (payload_point is not None and not np.all(np.isfinite(payload_point))):
+        if not x_finite or (payload_point is not None and not np.all(np.isfinite(payload_point))):
             return self._invalid_state(t, t_tick, com_ref[0])
         t_part = clock()
         headings = self._headings(times)
@@ -772,6 +773,13 @@ class AdaptiveMpcController:
             attitude_err=att_err,
         )
         return TickOutput(forces=forces, active=active0.copy(), points=contacts.points[0].copy(), info=info, yaw=contacts.yaw[0].copy())
+
+    def _gain_vectors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(k1, k2, beta) per axis of ``self.gains`` (frozen: read once per gains object, not validated every tick)."""
+        if self._gains_vec is None or self._gains_vec[0] is not self.gains:
+            g = self.gains
+            self._gains_vec = (g, (g.k1_vec, g.k2_vec, g.beta_vec))
+        return self._gains_vec[1]
 
     def _solve(self, reduced, x_init: np.ndarray | None):
         """The backend's solve of the tick's QP, with its pattern token where the backend takes one (those of
