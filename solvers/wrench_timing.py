@@ -1,15 +1,17 @@
-"""Timing experiment: how fast would the MPC's QP solve with a 6-D wrench per sole instead of 4 corner forces?
+"""Timing experiments: how fast would the MPC's QP solve with a 6-D wrench per sole instead of 4 corner
+forces (``--mode wrench``), or with its later forces held over pairs of knots (``--mode blocking``)?
 
-Not a controller option.  Each recorded tick's reduced QP (`acmpc.mpc.MpcQP.build`) is restricted to the
+Not controller options.  Each recorded tick's reduced QP (`acmpc.mpc.MpcQP.build`) is restricted to the
 corner forces of the least-norm distribution of a sole wrench w = (F, tau about the sole's centre):
 f = T w, T = A^+ with A = [I ... I; [r_1]x ... [r_4]x] (6 x 12).  Each sole and knot then has 6 variables
 instead of 12; the corner pyramids become rows on w (through T) and the corners' f_z >= f_min bounds rows
 too.  The restricted QP is feasible for the original one (its corner forces are T w) but more
 conservative than a contact-wrench cone (the least-norm distribution keeps f_z >= 0 only for a centre of
 pressure inside the sole's inscribed diamond), so it is a timing proxy for a wrench formulation, not that
-formulation.  Both QPs go to piqp (sparse, multistage KKT, stage order kept), fresh set-up, best of 3 solves.
+formulation.  ``--mode blocking`` ties the forces of knots 4-5, 6-7, 8-9 (where a pair has the same active
+corners): move blocking, which changes the plan's freedom (and so the results) too.  Both QPs go to piqp (sparse, multistage KKT, stage order kept), fresh set-up, best of 3 solves.
 
-    python -m acmpc_solvers.wrench_timing [--dir out/qps/centroidal] [--stride 2]
+    python -m acmpc_solvers.wrench_timing [--mode wrench|blocking] [--dir out/qps/centroidal] [--stride 2]
 
 Record the QPs first: ``acmpc run configs/walk_payload.toml --record-qps out/qps/centroidal --no-plots``.
 """
@@ -81,6 +83,40 @@ def wrench_restriction(qp: MpcQP, tick: TickInput, lin: Linearization) -> tuple[
     return red, restricted, M
 
 
+def blocking_restriction(qp: MpcQP, tick: TickInput, lin: Linearization, first: int = 4) -> tuple[ReducedQP, qpsolvers.Problem, sp.csc_matrix]:
+    """(the tick's reduced QP, its move-blocked restriction, M): from knot ``first`` on, the forces of knots
+    k and k+1 (k = first, first+2, ...) are one set of variables where both knots have the same active corners
+    (the later knot's columns are tied to the earlier's); every other column is kept."""
+    L = qp.layout
+    red = qp.build(tick, lin)
+    pr = red.problem
+    n = pr.q.size
+    col_of = {int(c): i for i, c in enumerate(red.cols)}
+    tied: dict[int, int] = {}  # later knot's column -> earlier knot's column
+    act = np.asarray(tick.contacts.active, bool)
+    for k in range(first, L.N - 1, 2):
+        if not np.array_equal(act[k], act[k + 1]):
+            continue
+        for j in np.flatnonzero(act[k]):
+            for a in range(3):
+                c0, c1 = col_of.get(int(L.f(k, j, a))), col_of.get(int(L.f(k + 1, j, a)))
+                if c0 is not None and c1 is not None:
+                    tied[c1] = c0
+    new_of: dict[int, int] = {}
+    new = 0
+    for c in range(n):
+        if c not in tied:
+            new_of[c] = new
+            new += 1
+    rows = list(range(n))
+    cols_m = [new_of[tied.get(c, c)] for c in range(n)]
+    M = sp.csc_matrix((np.ones(n), (rows, cols_m)), shape=(n, new))
+    keep = np.array([c not in tied for c in range(n)])
+    restricted = qpsolvers.Problem((M.T @ pr.P @ M).tocsc(), M.T @ pr.q, (pr.G @ M).tocsc(), pr.h, (pr.A @ M).tocsc(), pr.b,
+                                   pr.lb[keep], pr.ub[keep])
+    return red, restricted, M
+
+
 def _piqp(pr: qpsolvers.Problem, repeats: int = 3) -> tuple[float, int, bool, np.ndarray]:
     """(best solve time [ms], iterations, solved, x) with piqp sparse, multistage KKT."""
     import piqp
@@ -108,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dir", default="out/qps/centroidal", help="recorded ticks (acmpc run --record-qps)")
     ap.add_argument("--config", default="configs/walk_payload.toml", help="the scenario they were recorded with")
     ap.add_argument("--stride", type=int, default=2)
+    ap.add_argument("--mode", choices=("wrench", "blocking"), default="wrench",
+                    help="wrench: one 6-D wrench per sole; blocking: forces held over knot pairs from knot 4 on")
     args = ap.parse_args(argv)
     files = sorted(glob.glob(os.path.join(args.dir, "*.npz")))[:: args.stride]
     if not files:
@@ -116,14 +154,14 @@ def main(argv: list[str] | None = None) -> int:
     out = []
     for f in files:
         tick, lin, _ = load_tick(f)
-        red, restricted, _ = wrench_restriction(qp, tick, lin)
+        red, restricted, _ = (wrench_restriction if args.mode == "wrench" else blocking_restriction)(qp, tick, lin)
         a, b = _piqp(red.problem), _piqp(restricted)
         out.append((red.problem.q.size, restricted.q.size, red.problem.G.shape[0], restricted.G.shape[0], *a[:3], *b[:3]))
     R = np.array(out, float)
     med = np.median(R, axis=0)
     print(f"{len(R)} ticks of {args.dir}: variables {med[0]:.0f} -> {med[1]:.0f}, inequality rows {med[2]:.0f} -> {med[3]:.0f}")
     print(f"corners: piqp {med[4]:.3f} ms median (p90 {np.percentile(R[:, 4], 90):.3f}), {med[5]:.0f} iterations, solved {100 * R[:, 6].mean():.0f} %")
-    print(f"wrench:  piqp {med[7]:.3f} ms median (p90 {np.percentile(R[:, 7], 90):.3f}), {med[8]:.0f} iterations, solved {100 * R[:, 9].mean():.0f} %")
+    print(f"{args.mode}:  piqp {med[7]:.3f} ms median (p90 {np.percentile(R[:, 7], 90):.3f}), {med[8]:.0f} iterations, solved {100 * R[:, 9].mean():.0f} %")
     print(f"ratio of medians {med[4] / med[7]:.2f}x")
     return 0
 

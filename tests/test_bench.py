@@ -265,15 +265,17 @@ def test_nlp_reference_beats_the_feasible_qp_plan(walking_tick):
     assert abs(cost_sqp - out.cost) <= 1e-3 * out.cost
 
 
-def test_wrench_restriction_is_feasible_for_the_corner_qp(tmp_path) -> None:
-    """`solvers/wrench_timing.py`: the QP restricted to sole wrenches (corner forces T w) has fewer variables;
-    its solution, mapped back to corner forces, satisfies the corner QP's constraints and costs no less."""
+@pytest.mark.parametrize("mode", ["wrench", "blocking"])
+def test_wrench_restriction_is_feasible_for_the_corner_qp(tmp_path, mode) -> None:
+    """`solvers/wrench_timing.py`: the QP restricted to sole wrenches (corner forces T w) or to forces held over
+    knot pairs has fewer variables; its solution, mapped back, satisfies the corner QP's constraints and costs
+    no less."""
     from acmpc.centroidal_sim import build_setup, run_centroidal
     from acmpc.config import load_scenario
     from acmpc.qp import QPSettings, make_backend
     from acmpc.record import QPRecorder
     from acmpc_solvers.nlp_reference import load_tick
-    from acmpc_solvers.wrench_timing import wrench_restriction
+    from acmpc_solvers.wrench_timing import blocking_restriction, wrench_restriction
 
     cfg = ROOT / "configs" / "walk_payload.toml"
     setup = build_setup(load_scenario(cfg, ["duration_s=0.2", "output.plots=false"]))
@@ -281,7 +283,7 @@ def test_wrench_restriction_is_feasible_for_the_corner_qp(tmp_path) -> None:
     run_centroidal(setup)
     qp = setup.controller.qp
     tick, lin, _ = load_tick(sorted(tmp_path.glob("tick_*.npz"))[5])
-    red, restricted, M = wrench_restriction(qp, tick, lin)
+    red, restricted, M = (wrench_restriction if mode == "wrench" else blocking_restriction)(qp, tick, lin)
     assert restricted.q.size < red.problem.q.size and M.shape == (red.problem.q.size, restricted.q.size)
     solver = make_backend("clarabel", QPSettings(eps_abs=1e-9))
     full, sub = solver.solve(red.problem), make_backend("clarabel", QPSettings(eps_abs=1e-9)).solve(restricted)
