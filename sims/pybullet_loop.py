@@ -339,7 +339,6 @@ class PybulletPlant:
         self.plan_stance: list[bool] = []
         self.deficit = np.zeros(3)
         self.force_cap: np.ndarray | None = None  # [N] per point foot (`_force_cap`), this MPC tick's
-        self._limb_cols: list[np.ndarray] | None = None  # velocity indices of each foot's limb joints
         self._log: RunLog | None = None
 
     def start(self, log: RunLog) -> None:
@@ -391,8 +390,8 @@ class PybulletPlant:
             return None
         env, wbc = self.run.env, self.run.wbc
         model, data = env.model, env.data
-        if self._limb_cols is None:  # made by `build_pybullet`; a run built by hand may lack them
-            self._limb_cols = self.run.limb_cols or limb_joint_columns(model, wbc.sole_ids)
+        if self.run.limb_cols is None:  # made by `build_pybullet`; a run built by hand may lack them
+            self.run.limb_cols = limb_joint_columns(model, wbc.sole_ids)
         pin.computeJointJacobians(model, data, self.q)
         pin.updateFramePlacements(model, data)
         nle = pin.nonLinearEffects(model, data, self.q, self.v)
@@ -404,7 +403,7 @@ class PybulletPlant:
         for g, fid in enumerate(wbc.sole_ids):
             if not valid[g]:
                 continue
-            cols = self._limb_cols[g]
+            cols = self.run.limb_cols[g]
             J6 = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
             rot = data.oMf[fid].rotation
             for i, corner in enumerate(wbc.corners[g]):

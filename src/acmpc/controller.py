@@ -173,7 +173,6 @@ class AdaptiveMpcController:
         self.gains = gains
         self.backend = backend
         self._pattern_kw: tuple[object, bool] | None = None  # (backend, whether its solve takes a pattern token)
-        self._gains_vec: tuple | None = None  # (gains, (k1, k2, beta)) of `_gain_vectors`
         self.qp = MpcQP(settings, gains, mass, contacts.groups)
         self.estimator = ThetaEstimator.from_gains(gains, mass)
         self.deficit = DeficitFilter(gains.k2_vec, self.mass)
@@ -627,7 +626,8 @@ class AdaptiveMpcController:
         s = self.settings
         N, dt = s.horizon, s.dt
         m = self.mass
-        k1, k2, beta = self._gain_vectors()
+        qp = self.qp
+        k1, k2, beta = qp.k1, qp.k2, qp.beta  # the QP's own gain vectors (read once from self.gains)
         times = t + dt * np.arange(N + 1)
         clock = time.perf_counter
         t_part = clock()
@@ -773,13 +773,6 @@ class AdaptiveMpcController:
             attitude_err=att_err,
         )
         return TickOutput(forces=forces, active=active0.copy(), points=contacts.points[0].copy(), info=info, yaw=contacts.yaw[0].copy())
-
-    def _gain_vectors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(k1, k2, beta) per axis of ``self.gains`` (frozen: read once per gains object, not validated every tick)."""
-        if self._gains_vec is None or self._gains_vec[0] is not self.gains:
-            g = self.gains
-            self._gains_vec = (g, (g.k1_vec, g.k2_vec, g.beta_vec))
-        return self._gains_vec[1]
 
     def _solve(self, reduced, x_init: np.ndarray | None):
         """The backend's solve of the tick's QP, with its pattern token where the backend takes one (those of
