@@ -206,3 +206,23 @@ def test_quadruped_trots_with_an_unknown_payload(config: str, mass_frac: float) 
     assert s["friction_violation_max_N"] < 1e-6
     nominal = run(config, "controller.adaptive=false", "controller.stability_constraints=false")
     assert nominal["com_height_err_final_m"] > 0.02
+
+
+def test_current_contacts_follow_the_stance_and_the_footholds() -> None:
+    """The plant's contact lookup is cached on the stance and the footholds: it changes with a lift-off and with
+    where a footstep landed, and its arrays are read-only (shared between plant steps)."""
+    setup = build_setup(load_scenario(ROOT / "configs" / "walk_payload.toml", ["output.plots=false", "output.progress=false"]))
+    ctrl = setup.controller
+    first = next(f for f in ctrl.plan.footsteps if f.t_start > 0.0)  # the first step's landing
+    lift = max(f.t_end for f in ctrl.plan.footsteps_of(first.foot) if f.t_end <= first.t_start)
+    a0, p0 = ctrl.current_contacts(0.5)
+    assert a0.all() and not a0.flags.writeable and not p0.flags.writeable
+    a1, p1 = ctrl.current_contacts(0.5 * (lift + first.t_start))  # one foot swinging
+    assert 0 < a1.sum() < a1.size
+    t_land = first.t_start + 0.01
+    a2, p2 = ctrl.current_contacts(t_land)
+    ctrl.land(first, np.asarray(first.position, float) + [0.03, -0.02, 0.0], float(first.yaw))
+    a3, p3 = ctrl.current_contacts(t_land)
+    cols = ctrl.contacts.slice(first.foot)
+    np.testing.assert_allclose(p3[cols] - p2[cols], np.broadcast_to([0.03, -0.02, 0.0], p2[cols].shape), atol=1e-12)
+    assert a3.all()

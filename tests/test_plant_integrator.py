@@ -46,3 +46,21 @@ def test_cross_matches_numpy():
     a, b = rng.normal(size=(4, 5, 3)), rng.normal(size=(5, 3))
     np.testing.assert_array_equal(cross(a, b), np.cross(a, b))
     np.testing.assert_array_equal(cross(a[0, 0], b[1]), np.cross(a[0, 0], b[1]))
+
+
+@pytest.mark.parametrize("moving", [True, False, None])
+def test_held_contacts_give_the_same_step(moving: bool | None):
+    """`rk4_step_held` with `contact_moments` computed once (the centroidal plant holds the contacts between MPC
+    ticks) is `rk4_step` to the last bit, step after step."""
+    from acmpc.model import contact_moments, rk4_step_held
+
+    rng = np.random.default_rng(7)
+    contacts = ContactForces(points=rng.normal(0, 0.5, (8, 3)), forces=rng.normal(0, 200, (8, 3)), active=rng.random(8) < 0.6)
+    moments = contact_moments(contacts)
+    x_a = x_b = np.concatenate([[0.0, 0.0, 0.9], rng.normal(0, 5, 3), rng.normal(0, 2, 3)])
+    for k in range(20):
+        dist = None if moving is None else Disturbance(rng.normal(0, 100, 3), rng.normal(0, 0.5, 3))
+        offset = rng.normal(0, 0.3, 3) if moving else None
+        x_a = rk4_step(x_a, 1e-3, 90.0, contacts, dist, disturbance_offset=offset)
+        x_b = rk4_step_held(x_b, 1e-3, 90.0, moments, dist, disturbance_offset=offset)
+        assert np.array_equal(x_a, x_b)

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .model import ContactForces, Disturbance, rk4_step, rot_z
+from .model import ContactForces, Disturbance, contact_moments, rk4_step_held, rot_z
 from .runlog import RunLog
 from .runner import MpcInputs, run_closed_loop
 from .setup import Setup, build_setup, payload_offset, robot_contacts, run_meta, true_disturbance
@@ -39,6 +39,7 @@ class CentroidalPlant:
         self._theta = np.zeros(3)
         self._offset_w = np.zeros(3)
         self._advance_s = 0.0  # [s] wall time integrating the plant
+        self._held: tuple | None = None  # (forces, active, points, contact_moments): the contacts held over plant steps
 
     def meta(self) -> dict[str, Any]:
         return dict(plant_rate_hz=self.setup.scenario.plant.rate_hz)
@@ -77,12 +78,16 @@ class CentroidalPlant:
         push = sc.push.force_at(t, setup.push_start_s)
         if np.any(push):  # at the CoM, held over the plant step like the contact forces
             points, forces_all, active = np.vstack([points, x[0:3]]), np.vstack([self.forces, push]), np.append(active, True)
-        else:
-            forces_all = self.forces
-        contacts = ContactForces(points=points, forces=forces_all, active=active)
-        self.x = rk4_step(x, self.dt, setup.robot.mass, contacts, Disturbance(self._theta, x[0:3] + self._offset_w),
-                          disturbance_offset=self._offset_w)
-        return bool(not np.all(np.isfinite(self.x)) or self.x[2] < sc.plant.fall_height_ratio * setup.robot.com_height)
+            moments = contact_moments(ContactForces(points=points, forces=forces_all, active=active))
+        else:  # the same forces on the same contacts as the last step (until the next MPC tick or contact event)
+            held = self._held
+            if held is None or held[0] is not self.forces or held[1] is not active or held[2] is not points:
+                held = self._held = (self.forces, active, points,
+                                     contact_moments(ContactForces(points=points, forces=self.forces, active=active)))
+            moments = held[3]
+        self.x = rk4_step_held(x, self.dt, setup.robot.mass, moments, Disturbance(self._theta, x[0:3] + self._offset_w),
+                               disturbance_offset=self._offset_w)
+        return bool(not np.isfinite(self.x).all() or self.x[2] < sc.plant.fall_height_ratio * setup.robot.com_height)
 
     def elapsed(self) -> float:
         return (self.t + self.dt) if self.n_steps else 0.0

@@ -185,6 +185,9 @@ class AdaptiveMpcController:
         self._hc_value: HorizonContacts | None = None
         self.payload_offset = None if payload_offset is None else np.asarray(payload_offset, float)
         self.step_adjustments: dict[int, np.ndarray] = {}  # footstep index -> latest delta (2,) [m]
+        self._sole_boxes: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # foot -> its contact points' local box
+        self._cc_cache: tuple | None = None  # current_contacts: ((plan, footholds version, stance), active, points)
+        self._next_touchdown: tuple | None = None  # commit_touchdowns: (plan, footholds version, earliest pending touchdown [s])
         self._prev: QPSolutionView | None = None
         self._prev_t: float | None = None
         self._warm: np.ndarray | None = None
@@ -291,19 +294,37 @@ class AdaptiveMpcController:
         return hit
 
     def current_contacts(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(active (P,), contact points (P, 3) [m]) at time t from the plan and the footholds."""
+        """(active (P,), contact points (P, 3) [m]) at time t from the plan and the footholds.
+
+        Read-only arrays, shared between calls while the stance and the footholds stay the same."""
+        stance = self.plan.stance(t + 1e-9)
+        key = (self.plan, self._footholds_version, tuple(None if st is None else st.index for st in stance))
+        hit = self._cc_cache
+        if hit is not None and hit[0][0] is key[0] and hit[0][1:] == key[1:]:
+            return hit[1], hit[2]
         active = np.zeros(self.contacts.n_points, bool)
         points = np.zeros((self.contacts.n_points, 3))
-        for foot, step in enumerate(self.plan.stance(t + 1e-9)):
+        for foot, step in enumerate(stance):
             if step is None:
                 continue
             cols = self.contacts.slice(foot)
             active[cols] = True
             points[cols] = self._corner_points(step, planned=False)[0]
+        active.setflags(write=False)
+        points.setflags(write=False)
+        self._cc_cache = (key, active, points)
         return active, points
 
     def commit_touchdowns(self, t: float) -> None:
         """Land every footstep whose touchdown time has come at its adjusted location (centroidal sim)."""
+        nxt = self._next_touchdown
+        if nxt is not None and nxt[0] is self.plan and nxt[1] == self._footholds_version and t + 1e-9 < nxt[2]:
+            return  # no footstep of this plan still to land has its touchdown by t
+        self._commit_touchdowns(t)
+        pending = [f.t_start for f in self.plan.footsteps if f.index not in self.footholds.landed]
+        self._next_touchdown = (self.plan, self._footholds_version, min(pending, default=math.inf))
+
+    def _commit_touchdowns(self, t: float) -> None:
         for step in self.plan.footsteps:
             if step.t_start <= t + 1e-9 and step.index not in self.footholds.landed:
                 delta = self.step_adjustments.get(step.index, np.zeros(2))
@@ -442,9 +463,15 @@ class AdaptiveMpcController:
         self.command = dataclasses.replace(cmd, initial_stand_s=stand)
 
     def _sole_box(self, foot: int) -> tuple[np.ndarray, np.ndarray]:
-        """Local (x, y) lower and upper corners [m] of ``foot``'s contact points about its centre."""
-        pts = self.contacts.surfaces[foot].points[:, :2]
-        return pts.min(axis=0), pts.max(axis=0)
+        """Local (x, y) lower and upper corners [m] of ``foot``'s contact points about its centre (read-only)."""
+        hit = self._sole_boxes.get(foot)
+        if hit is None:
+            pts = self.contacts.surfaces[foot].points[:, :2]
+            hit = (pts.min(axis=0), pts.max(axis=0))
+            for a in hit:
+                a.setflags(write=False)
+            self._sole_boxes[foot] = hit
+        return hit
 
     def _reach(self, step: Footstep) -> Region:
         """Where the MPC may put ``step``'s centre: its plan plus the step bounds (19), mirrored for a right foot."""
@@ -787,7 +814,7 @@ class AdaptiveMpcController:
     def _invalid_state(self, t: float, t_tick: float, com_ref: np.ndarray) -> TickOutput:
         """A non-finite measurement: no estimate update, no QP; the shifted previous plan is applied."""
         self.failures += 1
-        active, points = self.current_contacts(t)
+        active, points = (a.copy() for a in self.current_contacts(t))
         held = self._f_applied.sum(axis=0)  # stands in for u_t: keep pushing what was pushed
         forces = self._fallback_forces(t, held, active)
         self._f_applied = forces.copy()

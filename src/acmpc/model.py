@@ -119,16 +119,33 @@ def rk4_step(
     (``p_theta = c + offset``, a payload carried by the robot); otherwise it is
     fixed at ``disturbance.point``.
     """
+    return rk4_step_held(x, dt, mass, contact_moments(contacts), disturbance, disturbance_offset)
+
+
+def contact_moments(contacts: ContactForces) -> tuple[np.ndarray, np.ndarray]:
+    """(net force F [N], sum_j p_j x f_j [N m]) of the active contacts, world: what `rk4_step_held` needs of
+    them (a caller holding the contacts over several steps computes it once)."""
+    f = contacts.forces * contacts.active[:, None]
+    return f.sum(axis=0), cross(contacts.points, f).sum(axis=0)
+
+
+def rk4_step_held(
+    x: np.ndarray,
+    dt: float,
+    mass: float,
+    moments: tuple[np.ndarray, np.ndarray],
+    disturbance: Disturbance | None = None,
+    disturbance_offset: np.ndarray | None = None,
+) -> np.ndarray:
+    """`rk4_step` with the contacts given as `contact_moments` (the same arithmetic)."""
 
     # With forces and points held, the rate is affine in the state:
     #   c' = h_l / m,  h_l' = F + m g,  h_w' = T0 - c x Fc,
     # with T0 = sum p_j x f_j (+ the disturbance's constant part) and Fc the
     # forces whose arm is measured from the CoM; the four RK4 stages then
     # cost scalar arithmetic only (same stages as `centroidal_rate`).
-    f = contacts.forces * contacts.active[:, None]
-    F = f.sum(axis=0)
-    T0 = cross(contacts.points, f).sum(axis=0)
-    Fc = F.copy()
+    F, T0 = moments
+    Fc = F
     g_total = F + mass * GRAVITY
     if disturbance is not None:
         g_total = g_total + disturbance.force
@@ -137,9 +154,9 @@ def rk4_step(
         else:  # (p - c) x theta = p x theta - c x theta
             T0 = T0 + cross(disturbance.point, disturbance.force)
             Fc = Fc + disturbance.force
-    fx, fy, fz = (float(v) for v in Fc)
-    tx, ty, tz = (float(v) for v in T0)
-    gx, gy, gz = (float(v) for v in g_total)
+    fx, fy, fz = Fc.tolist()
+    tx, ty, tz = T0.tolist()
+    gx, gy, gz = g_total.tolist()
     inv_m = 1.0 / mass
 
     def rate(xs: list[float]) -> list[float]:
@@ -150,7 +167,7 @@ def rk4_step(
             tx - (cy * fz - cz * fy), ty - (cz * fx - cx * fz), tz - (cx * fy - cy * fx),
         ]
 
-    x0 = [float(v) for v in x]
+    x0 = np.asarray(x, dtype=float).tolist()
     h = 0.5 * dt
     k1 = rate(x0)
     k2 = rate([a + h * b for a, b in zip(x0, k1)])

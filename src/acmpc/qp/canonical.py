@@ -160,14 +160,14 @@ class _Canon:
 
     # -- residual ------------------------------------------------------------
     def primal_residual(self, x: np.ndarray) -> float:
-        if x is None or x.shape != (self.n,) or not np.all(np.isfinite(x)):
+        if x is None or x.shape != (self.n,) or not np.isfinite(x).all():
             return float("inf")
+        # x and the matrices are finite (`data_error`), so G x - h has no inf - inf: no invalid operation
         r = 0.0
         if self.A is not None:
             r = max(r, float(np.abs(self.A @ x - self.b).max()))
         if self.G is not None:
-            with np.errstate(invalid="ignore"):
-                r = max(r, float((self.G @ x - self.h).max()))
+            r = max(r, float((self.G @ x - self.h).max()))
         if self.n:
             r = max(r, float((self.lb - x).max()), float((x - self.ub).max()))
         return r
