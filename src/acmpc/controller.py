@@ -237,7 +237,7 @@ class AdaptiveMpcController:
         tk = t + s.dt * np.arange(N) + 1e-9
         lookups = [plan.contacts_at(foot, tk) for foot in range(plan.n_feet)]
         steps = [plan.footsteps_of(foot) for foot in range(plan.n_feet)] if self._hc_plan is not plan else self._hc_steps
-        used = {steps[foot][int(i)] for foot, (idx, on) in enumerate(lookups) for i in np.unique(idx[on])}
+        used = {steps[foot][i] for foot, (idx, on) in enumerate(lookups) for i in set(idx[on].tolist())}
         adjustable = frozenset(st.index for st in used if st.t_start > t + 1e-9 and st.index not in self.footholds.landed)
         key = (self._footholds_version, adjustable, b"".join(idx.tobytes() + on.tobytes() for idx, on in lookups))
         if self._hc_plan is plan and self._hc_key == key:
@@ -712,7 +712,7 @@ class AdaptiveMpcController:
         status = "solved"
         view: QPSolutionView | None = None
         iterations = 0
-        initvals = self._warm if self.warm_start else None
+        initvals = self._warm if self._wants_initvals() else None
         z_good: np.ndarray | None = None
         for _ in range(s.sqp_iterations):
             for attempt in range(2):  # again without the joint-torque rows if they made the first QP infeasible
@@ -801,6 +801,11 @@ class AdaptiveMpcController:
         )
         return TickOutput(forces=forces, active=active0.copy(), points=contacts.points[0].copy(), info=info, yaw=contacts.yaw[0].copy())
 
+    def _wants_initvals(self) -> bool:
+        """Whether the backend is handed the shifted previous solution: ``warm_start`` and a backend that uses an
+        initial guess (``QPBackend.uses_initvals``; an interior point such as piqp does not)."""
+        return self.warm_start and getattr(self.backend, "uses_initvals", True)
+
     def _solve(self, reduced, x_init: np.ndarray | None):
         """The backend's solve of the tick's QP, with its pattern token where the backend takes one (those of
         `acmpc.qp` do; one of the caller's own may not)."""
@@ -877,16 +882,17 @@ class AdaptiveMpcController:
                 if fidx >= 0 and int(fidx) in self.step_adjustments:
                     delta[sidx] = self.step_adjustments[int(fidx)]
             states[0] = tick.x0
-            self._warm = self.qp.pack(
-                QPSolutionView(
-                    states=states,
-                    forces=forces * act[:, :, None],
-                    u_s=u_s,
-                    delta=delta,
-                    slack_lyapunov=np.zeros(self.qp.layout.n_lyap),
-                    slack_eta=np.zeros(self.qp.layout.n_eta_slack),
+            if self._wants_initvals():
+                self._warm = self.qp.pack(
+                    QPSolutionView(
+                        states=states,
+                        forces=forces * act[:, :, None],
+                        u_s=u_s,
+                        delta=delta,
+                        slack_lyapunov=np.zeros(self.qp.layout.n_lyap),
+                        slack_eta=np.zeros(self.qp.layout.n_eta_slack),
+                    )
                 )
-            )
         return Linearization(com=com, forces=forces, delta=delta, h_ang=h_ang, h_lin=h_lin, u_s=u_s)
 
     def _fallback_forces(self, t: float, u_t: np.ndarray, active: np.ndarray, cap: np.ndarray | None = None) -> np.ndarray:

@@ -23,6 +23,7 @@ class QPBackend(abc.ABC):
 
     name: str = "?"
     persistent: bool = False
+    uses_initvals: bool = True  # does ``solve`` use its initial guess (a caller may skip building one if not)
 
     def __init__(self, settings: QPSettings = QPSettings()):
         self.settings = settings

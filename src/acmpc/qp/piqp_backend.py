@@ -18,6 +18,7 @@ class _PIQPBackend(_PersistentBackend):
 
     name = "piqp"
     uses_dense = True
+    uses_initvals = False  # an interior point: it starts from its own point
     _pattern_attrs = ("_keep", "_gsub")
 
     # Rows of G with h = +inf are dropped (PIQP would print a warning to
