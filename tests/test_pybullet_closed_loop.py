@@ -200,11 +200,11 @@ def test_cli_pybullet_writes_video(tmp_path: Path) -> None:
     assert (tmp_path / "summary.json").exists()
 
 
-@pytest.mark.parametrize("config", ["laikago_trot.toml", "laikago_trot_uneven.toml", "go2_trot_payload.toml"])
+@pytest.mark.parametrize("config", ["laikago_trot.toml", "laikago_trot_uneven.toml", "go2_trot_payload.toml", "go1_trot_payload.toml"])
 def test_quadruped_trots_in_pybullet(config: str, tmp_path: Path) -> None:
     """Point feet, four trot steps in PyBullet through the same loop, whole-body QP and log: Laikago
     on flat ground and, with its unknown 18 kg box, over random blocks up to 4 cm the controller does
-    not know; Go2 with an unknown 7.7 kg box."""
+    not know; Go2 with an unknown 7.7 kg box; Go1, a robot of the user's own (not a preset), with 6 kg."""
     sc = load_scenario(ROOT / "configs" / "pybullet" / config, ["walk.n_steps=4", "output.plots=false", "output.video=false"])
     run = build_pybullet(sc)
     assert run.env.foot_names == ("FL", "FR", "RL", "RR") and run.wbc.contacts.n_points == 4

@@ -271,3 +271,47 @@ def test_a_quadruped_stance_can_be_overridden_and_is_checked():
         quadruped_spec(RobotConfig(name="laikago", joint_overrides={"no_joint": 0.1}))
     with pytest.raises(ConfigError, match="^robot.joint_overrides: FL_calf_joint = 5.0 rad outside its limits"):
         load_quadruped(quadruped_spec(RobotConfig(name="laikago", joint_overrides={"FL_calf_joint": 5.0})))
+
+
+def test_a_point_foot_robot_of_your_own():
+    """A quadruped that is not a preset is a config: its URDF, foot frames and standing joints.  Go2 described by
+    hand (under another name) loads to the preset's figures; the foot radius defaults to the foot frames'
+    collision spheres (Go1: 0.02 m in its URDF); the trunk to the URDF's root link."""
+    from acmpc.config import RobotConfig
+    from acmpc.robot import is_quadruped, load_quadruped, quadruped_preset, quadruped_spec
+
+    go2 = quadruped_preset("go2")
+    mine = RobotConfig(name="my_go2", urdf=go2.urdf, foot_frames=go2.foot_frames, foot_radius=go2.foot_radius,
+                       trunk_frame=go2.trunk_frame, joint_overrides=dict(go2.stance))
+    assert is_quadruped(mine) and is_quadruped(RobotConfig(name="go2")) and not is_quadruped(RobotConfig(name="talos"))
+    a, b = load_quadruped(quadruped_spec(mine)), load_quadruped(go2)
+    assert a.name == "my_go2" and a.mass == b.mass and a.com_height == pytest.approx(b.com_height, abs=1e-12)
+    np.testing.assert_allclose(a.feet, b.feet, atol=1e-12)
+    np.testing.assert_allclose(a.inertia, b.inertia, atol=1e-12)
+    legs = ("FL", "FR", "RL", "RR")
+    go1 = quadruped_spec(RobotConfig(name="go1", urdf="go1_description/urdf/go1.urdf", foot_frames=tuple(f"{l}_foot" for l in legs),
+                                     joint_overrides={**{f"{l}_thigh_joint": 0.8 for l in legs}, **{f"{l}_calf_joint": -1.6 for l in legs}}))
+    urdf = ET.parse(resolve_robot_path(go1.urdf)).getroot()
+    sphere = urdf.find("./link[@name='FL_foot']/collision/geometry/sphere")
+    assert go1.foot_radius == pytest.approx(float(sphere.get("radius")))
+    root = {j.find("child").get("link") for j in urdf.findall("joint")}
+    assert go1.trunk_frame in {l.get("name") for l in urdf.findall("link")} - root  # a link that is nobody's child
+    params = load_quadruped(go1)
+    np.testing.assert_allclose(params.feet[:, 2], -params.com_height, atol=1e-9)  # the feet on the ground
+
+
+@pytest.mark.parametrize("change,field", [
+    (dict(foot_frames=("FL_foot", "FR_foot", "RL_foot")), "robot.foot_frames"),
+    (dict(foot_frames=("FL_foot", "FR_foot", "RL_foot", "nope")), "robot.foot_frames"),
+    (dict(urdf=""), "robot.urdf"),
+    (dict(foot_radius=-0.01), "robot.foot_radius"),
+    (dict(trunk_frame="nope"), "robot.trunk_frame"),
+])
+def test_a_bad_point_foot_robot_is_refused_by_field(change: dict, field: str):
+    from acmpc.config import RobotConfig
+    from acmpc.robot import quadruped_spec
+
+    legs = ("FL", "FR", "RL", "RR")
+    base = dict(name="go1", urdf="go1_description/urdf/go1.urdf", foot_frames=tuple(f"{l}_foot" for l in legs))
+    with pytest.raises(ConfigError, match=f"^{field}:"):
+        quadruped_spec(RobotConfig(**{**base, **change}))

@@ -106,10 +106,10 @@ def body_mass(config: str, overrides: Iterable[str] = ()) -> float:
     from .config import load_scenario
     from .robot import load_robot, robot_spec
 
-    from .robot import load_quadruped, quadruped_names, quadruped_spec
+    from .robot import is_quadruped, load_quadruped, quadruped_spec
 
     sc = load_scenario(config, list(overrides))
-    if sc.robot.name in quadruped_names():
+    if is_quadruped(sc.robot):
         return float(load_quadruped(quadruped_spec(sc.robot)).mass)
     return float(load_robot(robot_spec(sc.robot)).mass)
 

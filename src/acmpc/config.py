@@ -63,8 +63,19 @@ class RobotConfig:
     sole_half_extents: tuple[float, float] | None = None  # (half length, half width) [m]; None: the preset's, or from the URDF
     left_hand_frame: str = ""
     right_hand_frame: str = ""
+    # a point-foot robot of your own (or a quadruped preset changed): its four foot frames (front-left,
+    # front-right, rear-left, rear-right), the foot sphere's radius [m] (None: the preset's, or the foot's
+    # collision sphere in the URDF), the link a trunk payload sits on ("": the preset's, or the URDF's root link)
+    foot_frames: tuple[str, ...] = ()
+    foot_radius: float | None = None
+    trunk_frame: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.foot_frames, (list, tuple)) or not all(isinstance(f, str) and f for f in self.foot_frames) \
+                or len(self.foot_frames) not in (0, 4):
+            raise ConfigError("robot.foot_frames", f"expected 4 frame names (front-left, front-right, rear-left, rear-right), got {self.foot_frames!r}")
+        if self.foot_radius is not None and (not _is_number(self.foot_radius) or not self.foot_radius >= 0):
+            raise ConfigError("robot.foot_radius", f"must be a number >= 0 [m], got {self.foot_radius!r}")
         for name, n in (("sole_offset", 3), ("sole_half_extents", 2)):
             v = getattr(self, name)
             if v is not None and (len(v) != n or not all(_is_number(x) for x in v)):
@@ -415,6 +426,10 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
         if not isinstance(value, str):
             raise ConfigError(key, f"expected a string, got {value!r}")
         return value
+    if isinstance(default, tuple) and len(default) == 0:  # a list of names (robot.foot_frames)
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(key, f"expected a list of names, got {value!r}")
+        return tuple(value)
     if isinstance(default, tuple) or default is None:
         if _is_number(value) and isinstance(default, tuple):
             return tuple(float(value) for _ in default)

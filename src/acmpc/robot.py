@@ -41,6 +41,7 @@ __all__ = [
     "QuadrupedSpec",
     "QuadrupedParams",
     "quadruped_preset",
+    "is_quadruped",
     "quadruped_names",
     "load_quadruped",
 ]
@@ -520,19 +521,76 @@ def quadruped_preset(name: str) -> QuadrupedSpec:
         raise ConfigError("robot.name", f"unknown quadruped {name!r}; allowed: {', '.join(_QUADRUPEDS)}") from None
 
 
+def is_quadruped(cfg) -> bool:
+    """Whether a `acmpc.config.RobotConfig` describes a point-foot robot: a quadruped preset, or ``foot_frames`` given."""
+    return cfg.name in _QUADRUPEDS or bool(cfg.foot_frames)
+
+
 def quadruped_spec(cfg) -> QuadrupedSpec:
-    """The quadruped preset ``cfg.name`` (a `acmpc.config.RobotConfig`) with ``cfg.joint_overrides`` ({joint: angle [rad]}) applied to
-    its standing configuration (e.g. a straighter stance for heavy loads); the joints must be the
-    preset's stance joints."""
-    spec = quadruped_preset(cfg.name)
-    if not cfg.joint_overrides:
-        return spec
-    stance = dict(spec.stance)
-    unknown = sorted(set(cfg.joint_overrides) - set(stance))
-    if unknown:
-        raise ConfigError("robot.joint_overrides", f"{', '.join(map(repr, unknown))} not a stance joint of {cfg.name}; allowed: {', '.join(stance)}")
-    stance.update({str(k): float(v) for k, v in cfg.joint_overrides.items()})
-    return dataclasses.replace(spec, stance=tuple(stance.items()))
+    """The `QuadrupedSpec` of a `acmpc.config.RobotConfig` (see `is_quadruped`).
+
+    A preset (``cfg.name``) with the fields the config sets: ``urdf``, ``foot_frames``, ``foot_radius``,
+    ``trunk_frame``, and ``joint_overrides`` ({joint: angle [rad]}) applied to its standing configuration
+    (e.g. a straighter stance for heavy loads; the joints must be the preset's stance joints).  A robot of
+    your own (a name that is not a preset) needs ``urdf`` and ``foot_frames``; its standing configuration is
+    the URDF's neutral one with ``joint_overrides`` applied, ``foot_radius`` defaults to the foot frames'
+    collision spheres and ``trunk_frame`` to the URDF's root link."""
+    if cfg.name in _QUADRUPEDS:
+        spec = quadruped_preset(cfg.name)
+        if cfg.joint_overrides:
+            stance = dict(spec.stance)
+            unknown = sorted(set(cfg.joint_overrides) - set(stance))
+            if unknown:
+                raise ConfigError("robot.joint_overrides", f"{', '.join(map(repr, unknown))} not a stance joint of {cfg.name}; allowed: {', '.join(stance)}")
+            stance.update({str(k): float(v) for k, v in cfg.joint_overrides.items()})
+            spec = dataclasses.replace(spec, stance=tuple(stance.items()))
+        changes = {k: getattr(cfg, k) for k in ("urdf", "trunk_frame") if getattr(cfg, k)}
+        if cfg.foot_frames:
+            changes["foot_frames"] = tuple(cfg.foot_frames)
+        if cfg.foot_radius is not None:
+            changes["foot_radius"] = float(cfg.foot_radius)
+        return dataclasses.replace(spec, **changes) if changes else spec
+    if not cfg.urdf:
+        raise ConfigError("robot.urdf", f"{cfg.name!r} is not a preset (quadrupeds: {', '.join(_QUADRUPEDS)}): "
+                                        "a point-foot robot of your own needs its URDF")
+    model = pin.buildModelFromUrdf(resolve_robot_path(cfg.urdf), pin.JointModelFreeFlyer())
+    for f in cfg.foot_frames:
+        _frame_id(model, f, "robot.foot_frames")
+    radius = float(cfg.foot_radius) if cfg.foot_radius is not None else _foot_sphere_radius(cfg.urdf, model, tuple(cfg.foot_frames))
+    trunk = cfg.trunk_frame or model.frames[_root_body_frame(model)].name
+    _frame_id(model, trunk, "robot.trunk_frame")
+    stance = tuple((str(k), float(v)) for k, v in cfg.joint_overrides.items())
+    return QuadrupedSpec(cfg.name, cfg.urdf, tuple(cfg.foot_frames), radius, stance, trunk)
+
+
+def _root_body_frame(model: pin.Model) -> int:
+    """Index of the body frame of the root link (the floating base's child)."""
+    for i, f in enumerate(model.frames):
+        if f.type == pin.FrameType.BODY and f.parentJoint == 1:
+            return i
+    raise ConfigError("robot.trunk_frame", "the URDF has no root link body frame; give robot.trunk_frame")
+
+
+def _foot_sphere_radius(urdf: str, model: pin.Model, feet: tuple[str, ...]) -> float:
+    """The radius [m] of the collision spheres centred on the foot frames (the same for all four), from the URDF."""
+    geom = pin.buildGeomFromUrdf(model, resolve_robot_path(urdf), pin.COLLISION, package_dirs=[str(_share_dir())])
+    radii = []
+    for f in feet:
+        fid = model.getFrameId(f)
+        oMf = model.frames[fid].placement
+        found = None
+        for g in geom.geometryObjects:
+            shape = g.geometry
+            if g.parentJoint != model.frames[fid].parentJoint or not hasattr(shape, "radius") or type(shape).__name__ != "Sphere":
+                continue
+            if np.linalg.norm(g.placement.translation - oMf.translation) < 1e-6:
+                found = float(shape.radius)
+        if found is None:
+            raise ConfigError("robot.foot_radius", f"no collision sphere centred on {f!r} in the URDF; give the foot radius [m]")
+        radii.append(found)
+    if max(radii) - min(radii) > 1e-9:
+        raise ConfigError("robot.foot_radius", f"the feet's collision spheres differ ({radii} m); give one radius [m]")
+    return radii[0]
 
 
 @dataclass(frozen=True, eq=False)

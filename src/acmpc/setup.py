@@ -18,7 +18,7 @@ from .exceptions import ConfigError, SolverUnavailableError
 from .model import GRAVITY
 from .planning import FeetGeometry, TrotGeometry, plan_trot, plan_walk
 from .qp import QPSettings, make_backend
-from .robot import QuadrupedParams, RobotParams, load_quadruped, load_robot, quadruped_names, quadruped_spec, robot_spec
+from .robot import QuadrupedParams, RobotParams, is_quadruped, load_quadruped, load_robot, quadruped_spec, robot_spec
 
 
 @dataclass
@@ -49,7 +49,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
     quadruped (four point feet) trots (`plan_trot`; replanning for a command schedule)."""
     feet: FeetGeometry | None
     trot: TrotGeometry | None = None
-    if sc.robot.name in quadruped_names():
+    if is_quadruped(sc.robot):
         robot = load_quadruped(quadruped_spec(sc.robot))
         contacts = ContactSet(tuple(point_foot(f) for f in robot.spec.foot_frames))
         trot = TrotGeometry(robot.feet[:, :2], robot.com_height)
