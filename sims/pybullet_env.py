@@ -72,6 +72,7 @@ __all__ = [
 ]
 
 _MOVABLE = (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC)
+LOWER_LEG_LINKS = 2  # moving links above a foot counted as its lower leg (ankle, shank) for `leg_clearance`
 
 
 # ---------------------------------------------------------------------------
@@ -391,6 +392,20 @@ class HumanoidEnv:
                 )
                 self.foot_link_names[side] = self._link_name[carrier]
             self._foot_of_link = {l: s for s, g in self.foot_links.items() for l in g}
+            # a humanoid's lower legs: each foot's links and the two moving links above them (ankle, shank),
+            # those with collision geometry; `leg_clearance` measures between the two sides
+            self.lower_legs: dict[str, tuple[int, ...]] = {}
+            if not self.quadruped:
+                for side, group in self.foot_links.items():
+                    links = set(group)
+                    top = self._rigid_root(min(group))
+                    for _ in range(LOWER_LEG_LINKS):
+                        top = self._parent.get(top, -1)
+                        if top < 0:
+                            break
+                        links |= self._rigid_group(self._rigid_root(top))
+                        top = self._rigid_root(top)
+                    self.lower_legs[side] = tuple(sorted(l for l in links if l >= 0 and p.getCollisionShapeData(self.robot, l, physicsClientId=c)))
 
             # state
             self.time = 0.0
@@ -896,6 +911,20 @@ class HumanoidEnv:
     def foot_wrenches(self) -> dict[str, np.ndarray]:
         """Per foot: (6,) world-axes wrench (force, moment about the sole frame origin) on the robot."""
         return {s: np.concatenate([c.total, c.torque]) for s, c in self.foot_contacts().items()}
+
+    def leg_clearance(self, reach: float = 0.05) -> float | None:
+        """Closest distance [m] between the two lower legs' collision geometry (negative: they interpenetrate,
+        which this world allows: the robot is loaded without self-collision); ``reach`` when farther apart;
+        None for a robot without two lower legs (point feet)."""
+        if len(self.lower_legs) != 2:
+            return None
+        a, b = self.lower_legs.values()
+        best = reach
+        for la in a:
+            for lb in b:
+                for q in p.getClosestPoints(self.robot, self.robot, reach, la, lb, physicsClientId=self.client):
+                    best = min(best, q[8])
+        return float(best)
 
     def foot_forces(self) -> dict[str, np.ndarray]:
         """Total ground force on each foot [N], world."""

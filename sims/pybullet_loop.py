@@ -340,6 +340,8 @@ class PybulletPlant:
         self.deficit = np.zeros(3)
         self.force_cap: np.ndarray | None = None  # [N] per point foot (`_force_cap`), this MPC tick's
         self._log: RunLog | None = None
+        self.leg_clearance_min = math.inf  # [m] closest the lower legs came (humanoids), at the MPC ticks
+        self.leg_penetration_ticks = 0  # MPC ticks with the lower legs through each other
 
     def start(self, log: RunLog) -> None:
         self._log = log
@@ -454,6 +456,11 @@ class PybulletPlant:
         )
         if self.force_cap is not None:  # [N] per foot: the MPC's cap on its normal force this tick
             log.record(force_cap=self.force_cap)
+        clearance = env.leg_clearance()  # [m] between the lower legs (< 0: through each other; no self-collision here)
+        if clearance is not None:
+            log.record(leg_clearance=clearance)
+            self.leg_clearance_min = min(self.leg_clearance_min, clearance)
+            self.leg_penetration_ticks += int(clearance < 0.0)
         if t >= SETTLE_S and all(run.feet[f].in_stance for f in self.feet) and all(self.plan_stance):
             meas = sum(foot_f[n] for n in env.foot_names)
             self.contact_err.append(float(np.linalg.norm(meas - forces.sum(0))))
@@ -537,6 +544,8 @@ class PybulletPlant:
             limb_rows_dropped=self.ctrl.limb_rows_dropped,
             position_limit_ticks={n: int(c) for n, c in zip(env.joint_names, self.at_limit_ticks) if c},
             adaptation_held_ticks=self.held_ticks,
+            leg_clearance_min_m=None if not math.isfinite(self.leg_clearance_min) else self.leg_clearance_min,
+            leg_penetration_ticks=self.leg_penetration_ticks if math.isfinite(self.leg_clearance_min) else None,
             wbc_solve_ms={"median": float(np.median(wbc_ms)) if wbc_ms else None, "p99": float(np.percentile(wbc_ms, 99)) if wbc_ms else None},
             torque_clip_counts={n: int(c) for n, c in zip(env.joint_names, env.clip_counts) if c},
             torque_saturated_ticks=_saturation(self._log, env.joint_names) if self._log is not None else {},

@@ -348,3 +348,29 @@ def test_laikago_on_blocks_keeps_its_load_within_what_its_legs_can_push(tmp_path
     assert mpc_fz.max() < 400.0  # measured: 332 N at most (633 N without the cap)
     off = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml", [*base, "pybullet.force_cap_ratio=0"])
     assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
+
+
+def test_lower_leg_clearance_is_measured_and_reported(tmp_path: Path) -> None:
+    """PyBullet loads the robot without self-collision, so nothing stops the legs passing through each other:
+    the loop measures the closest distance between the lower legs (knee down) every MPC tick.  A plain walk keeps
+    them apart; legs crossed by hand (hip roll inwards) give a negative distance; quadrupeds report None."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "walk.toml", ["walk.n_steps=2", "output.plots=false", "output.video=false"])
+    run = build_pybullet(sc)
+    env = run.env
+    assert set(env.lower_legs) == {"left", "right"} and all(len(v) >= 2 for v in env.lower_legs.values())
+    q, _ = env.state()
+    apart = env.leg_clearance()
+    assert 0.01 < apart <= 0.05
+    crossed = q.copy()
+    for name, angle in (("leg_left_2_joint", -0.35), ("leg_right_2_joint", 0.35)):  # both hips rolled inwards
+        crossed[env.model.joints[env.model.getJointId(name)].idx_q] = angle
+    env.reset_state(crossed)
+    assert env.leg_clearance() < 0.0
+    env.reset_state(q)
+    s = run_pybullet(run, tmp_path, video=False)
+    assert not s["fell"]
+    assert s["leg_penetration_ticks"] == 0 and s["leg_clearance_min_m"] > 0.01
+    log = np.load(tmp_path / "log.npz")
+    assert log["leg_clearance"].shape == (s["mpc_ticks"],)
+    quad = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "go2_stand.toml", ["output.video=false"]))
+    assert quad.env.leg_clearance() is None
