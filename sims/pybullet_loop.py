@@ -81,7 +81,7 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     robot = setup.robot
     pb = sc.pybullet
     terrain = Terrain(kind=pb.terrain, height_m=pb.terrain_height_m, block_m=pb.terrain_block_m, seed=pb.terrain_seed)
-    env = HumanoidEnv(robot.spec, gui=pb.gui, lateral_friction=pb.friction, params=robot, terrain=terrain)
+    env = HumanoidEnv(robot.spec, gui=pb.gui, lateral_friction=pb.friction, params=robot, terrain=terrain, leg_collisions=pb.leg_collisions)
     model = env.model
     # the whole-body QP's contacts: the same surfaces as the MPC's, their points in the foot frames (a
     # sole's corners; a point foot's sphere bottom, below its frame along world z: see acmpc.wbc)

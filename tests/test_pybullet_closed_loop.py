@@ -374,3 +374,27 @@ def test_lower_leg_clearance_is_measured_and_reported(tmp_path: Path) -> None:
     assert log["leg_clearance"].shape == (s["mpc_ticks"],)
     quad = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "go2_stand.toml", ["output.video=false"]))
     assert quad.env.leg_clearance() is None
+
+
+def test_leg_collisions_make_the_lower_legs_collide() -> None:
+    """`pybullet.leg_collisions`: the lower legs (knee down) collide with each other and nothing else of the
+    robot does: legs crossed by hand give leg-leg contacts, the standing robot none; point feet are refused."""
+    import pybullet as p
+
+    from acmpc.exceptions import ConfigError
+
+    run = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "walk.toml", ["output.video=false", "pybullet.leg_collisions=true"]))
+    env = run.env
+    q, _ = env.state()
+    p.performCollisionDetection(physicsClientId=env.client)
+    assert not p.getContactPoints(env.robot, env.robot, physicsClientId=env.client)
+    crossed = q.copy()
+    for name, angle in (("leg_left_2_joint", -0.35), ("leg_right_2_joint", 0.35)):
+        crossed[env.model.joints[env.model.getJointId(name)].idx_q] = angle
+    env.reset_state(crossed)
+    p.performCollisionDetection(physicsClientId=env.client)
+    pairs = {(c[3], c[4]) for c in p.getContactPoints(env.robot, env.robot, physicsClientId=env.client)}
+    legs = set(env.lower_legs["left"]) | set(env.lower_legs["right"])
+    assert pairs and all(a in legs and b in legs for a, b in pairs)
+    with pytest.raises(ConfigError, match="^pybullet.leg_collisions:"):
+        build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "go2_stand.toml", ["output.video=false", "pybullet.leg_collisions=true"]))
