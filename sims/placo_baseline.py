@@ -220,7 +220,8 @@ def run_placo(sc, out_dir: Path | None = None) -> dict[str, Any]:
     from acmpc_sims.pybullet_loop import add_disturbances
 
     params = load_robot(robot_spec(sc.robot))
-    env = HumanoidEnv(params.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=params)
+    env = HumanoidEnv(params.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=params,
+                      leg_collisions=sc.pybullet.leg_collisions)  # the same world as the MPC runs'
     wall0 = time.perf_counter()
     walker = PlacoWalker(sc, env, params)
     add_disturbances(env, sc, push_start_s=walker.push_start_s())

@@ -298,7 +298,7 @@ class HumanoidEnv:
             flags = p.URDF_USE_INERTIA_FROM_FILE
             if self_collision:
                 flags |= p.URDF_USE_SELF_COLLISION | p.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS
-            elif leg_collisions:
+            elif leg_collisions and not self.quadruped:
                 flags |= p.URDF_USE_SELF_COLLISION  # every pair but the lower legs' is filtered out below
             self.robot = p.loadURDF(self.urdf_path, [0.0, 0.0, 1.0], flags=flags, physicsClientId=c)
 
@@ -409,9 +409,7 @@ class HumanoidEnv:
                         links |= self._rigid_group(self._rigid_root(top))
                         top = self._rigid_root(top)
                     self.lower_legs[side] = tuple(sorted(l for l in links if l >= 0 and p.getCollisionShapeData(self.robot, l, physicsClientId=c)))
-            if leg_collisions and not self_collision:
-                if len(self.lower_legs) != 2:
-                    raise ConfigError("pybullet.leg_collisions", "needs a robot with two legs (a humanoid); got point feet")
+            if leg_collisions and not self_collision and len(self.lower_legs) == 2:  # point feet: nothing to do
                 cross = {(a, b) for a in self.lower_legs["left"] for b in self.lower_legs["right"]}
                 cross |= {(b, a) for a, b in cross}
                 for i in range(-1, self.num_links):

@@ -378,10 +378,8 @@ def test_lower_leg_clearance_is_measured_and_reported(tmp_path: Path) -> None:
 
 def test_leg_collisions_make_the_lower_legs_collide() -> None:
     """`pybullet.leg_collisions`: the lower legs (knee down) collide with each other and nothing else of the
-    robot does: legs crossed by hand give leg-leg contacts, the standing robot none; point feet are refused."""
+    robot does: legs crossed by hand give leg-leg contacts, the standing robot none; point feet ignore it."""
     import pybullet as p
-
-    from acmpc.exceptions import ConfigError
 
     run = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "walk.toml", ["output.video=false", "pybullet.leg_collisions=true"]))
     env = run.env
@@ -396,5 +394,9 @@ def test_leg_collisions_make_the_lower_legs_collide() -> None:
     pairs = {(c[3], c[4]) for c in p.getContactPoints(env.robot, env.robot, physicsClientId=env.client)}
     legs = set(env.lower_legs["left"]) | set(env.lower_legs["right"])
     assert pairs and all(a in legs and b in legs for a, b in pairs)
-    with pytest.raises(ConfigError, match="^pybullet.leg_collisions:"):
-        build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "go2_stand.toml", ["output.video=false", "pybullet.leg_collisions=true"]))
+    quad = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "go2_stand.toml", ["output.video=false", "pybullet.leg_collisions=true"]))
+    assert quad.env.lower_legs == {}
+    off = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "walk.toml", ["output.video=false", "pybullet.leg_collisions=false"]))
+    off.env.reset_state(crossed)
+    p.performCollisionDetection(physicsClientId=off.env.client)
+    assert not p.getContactPoints(off.env.robot, off.env.robot, physicsClientId=off.env.client)  # they pass through

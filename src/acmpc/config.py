@@ -216,7 +216,7 @@ class PybulletConfig:
     terrain_block_m: float = 0.2  # [m] blocks: cell width
     terrain_seed: int = 0
     swing_height_m: float = 0.05  # [m] swing-foot clearance at mid-swing
-    leg_collisions: bool = False  # humanoids: the two lower legs collide with each other (otherwise they pass through)
+    leg_collisions: bool = True  # humanoids: the two lower legs collide with each other (false: they pass through, as before 2026-12-17)
     touchdown_force_N: float = 30.0  # [N] a foot's measured normal force that counts as a touchdown
     # [m] a foot past its planned touchdown whose frame is this close to its standing height is down
     # (0: force only); light point feet can stand on the ground below touchdown_force_N
