@@ -187,7 +187,9 @@ def test_reduced_problem_solves_the_full_one() -> None:
 
     rng = np.random.default_rng(11)
     N, S = 6, 2
-    qp = MpcQP(MpcSettings(horizon=N, step_slots=S), AdaptiveGains(), MASS, SOLES)
+    # bounds that hold the decoupled (dropped) variables' optimum, 0, strictly inside: with the default inward
+    # bound 0 the unused slot's y sits on its bound, where an interior point stops 2.5e-5 short of it
+    qp = MpcQP(MpcSettings(horizon=N, step_slots=S, step_lower=(-0.1, -0.05)), AdaptiveGains(), MASS, SOLES)
     tick = random_tick(rng, N, S)
     tick.contacts.points[..., 2] = 0.0
     tick.contacts.slot_used[1] = False

@@ -135,8 +135,11 @@ def test_sideways_push_caught_far_out_is_followed_by_a_side_step() -> None:
     landed; without either it falls.  Pinned with the step-timing capture point that counts the
     angular momentum (`controller.step_timing_angular_momentum = true`, the default until 2026-12-17):
     with the LIPM capture point (now the default) or with the box as a closed loop (`wbc.hand_loop`),
-    this catch does not land far enough out to need re-anchoring."""
-    angular = ("controller.step_timing_angular_momentum=true",)
+    this catch does not land far enough out to need re-anchoring.  Pinned with the defaults it was found
+    with until 2026-12-17: no leg collisions (`pybullet.leg_collisions = false`) and the 5 cm inward footstep
+    bound; with leg collisions this catch fails, the lower legs meet (sims/CAMPAIGN.md, where the sideways
+    falls come from)."""
+    angular = ("controller.step_timing_angular_momentum=true", "pybullet.leg_collisions=false", "mpc.step_lower=[-0.1, -0.05]")
     sc = _campaign_trial("push_lateral", 175.0, 17, extra=angular)
     assert abs(np.linalg.norm(sc.push.force) - 175.0) < 0.1 and sc.controller.reanchor
     s = run_pybullet(build_pybullet(sc), None, video=False)

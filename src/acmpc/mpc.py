@@ -109,7 +109,9 @@ class MpcSettings:
     eta_tangent: str = "predicted"
     alpha_bar: float = 0.3
     eta_reference: str = "turn"  # "turn": eta = h_w - (0, 0, I_zz heading_rate) (the commanded turn); "zero": eta = h_w
-    step_lower: tuple[float, float] = (-0.1, -0.05)  # (x, y) [m]: y for the left foot (- = inwards), mirrored for the right
+    # (x, y) [m]: y for the left foot (- = inwards), mirrored for the right; no inward adjustment by default: a foot
+    # moved 5 cm inwards brought Talos' ankles together under heavy boxes (sims/CAMPAIGN.md, the legs)
+    step_lower: tuple[float, float] = (-0.1, 0.0)
     step_upper: tuple[float, float] = (0.1, 0.3)  # 30 cm outwards: a sideways push needs the wide catching step (sims/CAMPAIGN.md)
     predict_with_theta_hat: bool = True
     sqp_iterations: int = 1
