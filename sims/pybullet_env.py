@@ -402,12 +402,12 @@ class HumanoidEnv:
                 for side, group in self.foot_links.items():
                     links = set(group)
                     top = self._rigid_root(min(group))
-                    for _ in range(LOWER_LEG_LINKS):
-                        top = self._parent.get(top, -1)
-                        if top < 0:
+                    for _ in range(LOWER_LEG_LINKS):  # up one moving link (with what is fixed to it) at a time
+                        parent = self._parent.get(top, -1)
+                        if parent < 0:
                             break
-                        links |= self._rigid_group(self._rigid_root(top))
-                        top = self._rigid_root(top)
+                        top = self._rigid_root(parent)
+                        links |= self._rigid_group(top)
                     self.lower_legs[side] = tuple(sorted(l for l in links if l >= 0 and p.getCollisionShapeData(self.robot, l, physicsClientId=c)))
             if leg_collisions and not self_collision and len(self.lower_legs) == 2:  # point feet: nothing to do
                 cross = {(a, b) for a in self.lower_legs["left"] for b in self.lower_legs["right"]}

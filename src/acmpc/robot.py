@@ -225,9 +225,10 @@ def load_pinocchio_model(spec: RobotSpec) -> pin.Model:
     return pin.buildModelFromUrdf(resolve_robot_path(spec.urdf), pin.JointModelFreeFlyer())
 
 
-def _load_collision_model(spec: RobotSpec, model: pin.Model) -> pin.GeometryModel:
+def _load_collision_model(urdf: str, model: pin.Model) -> pin.GeometryModel:
+    """The collision geometry of ``urdf`` (a `RobotSpec` / `QuadrupedSpec` path) for ``model``."""
     return pin.buildGeomFromUrdf(
-        model, resolve_robot_path(spec.urdf), pin.COLLISION, package_dirs=[str(_share_dir())]
+        model, resolve_robot_path(urdf), pin.COLLISION, package_dirs=[str(_share_dir())]
     )
 
 
@@ -405,7 +406,7 @@ def load_robot(spec: RobotSpec) -> RobotParams:
     for side, f in fid.items():
         if spec.sole_half_extents is None:
             if geom is None:
-                geom = _load_collision_model(spec, model)
+                geom = _load_collision_model(spec.urdf, model)
             half = _footprint_from_collision(spec, model, geom, f, "robot.sole_half_extents")
         else:
             half = tuple(float(h) for h in spec.sole_half_extents)
@@ -573,18 +574,13 @@ def _root_body_frame(model: pin.Model) -> int:
 
 def _foot_sphere_radius(urdf: str, model: pin.Model, feet: tuple[str, ...]) -> float:
     """The radius [m] of the collision spheres centred on the foot frames (the same for all four), from the URDF."""
-    geom = pin.buildGeomFromUrdf(model, resolve_robot_path(urdf), pin.COLLISION, package_dirs=[str(_share_dir())])
+    geom = _load_collision_model(urdf, model)
     radii = []
     for f in feet:
-        fid = model.getFrameId(f)
-        oMf = model.frames[fid].placement
-        found = None
-        for g in geom.geometryObjects:
-            shape = g.geometry
-            if g.parentJoint != model.frames[fid].parentJoint or not hasattr(shape, "radius") or type(shape).__name__ != "Sphere":
-                continue
-            if np.linalg.norm(g.placement.translation - oMf.translation) < 1e-6:
-                found = float(shape.radius)
+        frame = model.frames[model.getFrameId(f)]
+        found = next((float(g.geometry.radius) for g in geom.geometryObjects
+                      if g.parentJoint == frame.parentJoint and type(g.geometry).__name__ == "Sphere"
+                      and np.linalg.norm(g.placement.translation - frame.placement.translation) < 1e-6), None)
         if found is None:
             raise ConfigError("robot.foot_radius", f"no collision sphere centred on {f!r} in the URDF; give the foot radius [m]")
         radii.append(found)
