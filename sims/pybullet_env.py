@@ -73,6 +73,10 @@ __all__ = [
 
 _MOVABLE = (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC)
 LOWER_LEG_LINKS = 2  # moving links above a foot counted as its lower leg (ankle, shank) for `leg_clearance`
+# collision groups of the robot's links with `leg_collisions`: bits Bullet's own filters (dynamic 1, static 2,
+# ...) do not use; every robot link's mask keeps all the other bits (the ground, the box, blocks)
+_GROUP_LEFT_LEG, _GROUP_RIGHT_LEG, _GROUP_ROBOT = 1 << 10, 1 << 11, 1 << 12
+_MASK_WORLD = -1 & ~(_GROUP_LEFT_LEG | _GROUP_RIGHT_LEG | _GROUP_ROBOT)
 
 
 # ---------------------------------------------------------------------------
@@ -410,11 +414,13 @@ class HumanoidEnv:
                         links |= self._rigid_group(top)
                     self.lower_legs[side] = tuple(sorted(l for l in links if l >= 0 and p.getCollisionShapeData(self.robot, l, physicsClientId=c)))
             if leg_collisions and not self_collision and len(self.lower_legs) == 2:  # point feet: nothing to do
-                cross = {(a, b) for a in self.lower_legs["left"] for b in self.lower_legs["right"]}
-                cross |= {(b, a) for a, b in cross}
+                # collision groups instead of one filter per link pair (1800 calls, 0.4 s): a lower leg's mask
+                # also holds the other leg's group; no robot link's mask holds its own groups
+                left, right = set(self.lower_legs["left"]), set(self.lower_legs["right"])
                 for i in range(-1, self.num_links):
-                    for j in range(i + 1, self.num_links):
-                        p.setCollisionFilterPair(self.robot, self.robot, i, j, int((i, j) in cross), physicsClientId=c)
+                    group, mask = (_GROUP_LEFT_LEG, _MASK_WORLD | _GROUP_RIGHT_LEG) if i in left else (
+                        (_GROUP_RIGHT_LEG, _MASK_WORLD | _GROUP_LEFT_LEG) if i in right else (_GROUP_ROBOT, _MASK_WORLD))
+                    p.setCollisionFilterGroupMask(self.robot, i, group, mask, physicsClientId=c)
 
             # state
             self.time = 0.0

@@ -389,14 +389,17 @@ def test_leg_collisions_make_the_lower_legs_collide() -> None:
     q, _ = env.state()
     p.performCollisionDetection(physicsClientId=env.client)
     assert not p.getContactPoints(env.robot, env.robot, physicsClientId=env.client)
+    for _ in range(5):
+        p.stepSimulation(physicsClientId=env.client)
+    assert len(p.getContactPoints(env.robot, env.plane, physicsClientId=env.client)) >= 8  # both soles on the ground
     crossed = q.copy()
     for name, angle in (("leg_left_2_joint", -0.35), ("leg_right_2_joint", 0.35)):
         crossed[env.model.joints[env.model.getJointId(name)].idx_q] = angle
     env.reset_state(crossed)
     p.performCollisionDetection(physicsClientId=env.client)
     pairs = {(c[3], c[4]) for c in p.getContactPoints(env.robot, env.robot, physicsClientId=env.client)}
-    legs = set(env.lower_legs["left"]) | set(env.lower_legs["right"])
-    assert pairs and all(a in legs and b in legs for a, b in pairs)
+    left, right = set(env.lower_legs["left"]), set(env.lower_legs["right"])
+    assert pairs and all((a in left and b in right) or (a in right and b in left) for a, b in pairs), pairs
     quad = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "go2_stand.toml", ["output.video=false", "pybullet.leg_collisions=true"]))
     assert quad.env.lower_legs == {}
     off = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "walk.toml", ["output.video=false", "pybullet.leg_collisions=false"]))
