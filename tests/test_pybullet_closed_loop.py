@@ -179,6 +179,22 @@ def test_one_hand_load_is_estimated() -> None:
     assert s["com_height_err_final_m"] <= 0.005, s["com_height_err_final_m"]
 
 
+@pytest.mark.slow
+def test_low_friction_turning_walk_keeps_its_height() -> None:
+    """Ground friction 0.4, a 10 kg box, turning at 0.2 rad/s: under the old hold rule (any joint at its
+    torque limit held theta_hat) the estimate was held for 416 ticks and the walk ended 21.5 mm low.
+    The deficit filter adapts through it (measured 2026-12-17: theta_rel_err 0.0066, 0.24 mm)."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "walk_payload.toml", [
+        "pybullet.friction=0.4", "walk.yaw_rate=0.2", "output.plots=false",
+    ])
+    s = run_pybullet(build_pybullet(sc), None, video=False)
+    assert not s["fell"], s
+    assert s["qp_failures"] == 0 and s["wbc_failures"] == 0
+    assert s["friction_violation_max_N"] <= 1e-6, s["friction_violation_max_N"]
+    assert s["theta_rel_err"] <= 0.05, s["theta_rel_err"]
+    assert s["com_height_err_final_m"] <= 0.005, s["com_height_err_final_m"]
+
+
 def test_stance_contact_forces_match_the_mpc(box_two_steps) -> None:
     """In double support the ground forces PyBullet reports sum to the MPC's within 3 % of the weight carried."""
     s, out = box_two_steps
