@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
                     wall_s_per_sim_s=s.get("wall_s_per_sim_s", {}),
                     solver_setups=getattr(setup.controller.backend, "n_setups", None),
                     solver_pattern_reuses=getattr(setup.controller.backend, "n_pool_hits", None),
+                    solver_prepared=s.get("solver_prepared"),  # set up before the loop (`solver.prepare`)
                     wall_s=time.perf_counter() - t0,
                 )
             )

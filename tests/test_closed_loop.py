@@ -229,3 +229,27 @@ def test_current_contacts_follow_the_stance_and_the_footholds() -> None:
     cols = ctrl.contacts.slice(first.foot)
     np.testing.assert_allclose(p3[cols] - p2[cols], np.broadcast_to([0.03, -0.02, 0.0], p2[cols].shape), atol=1e-12)
     assert a3.all()
+
+
+def test_prepared_solvers_take_the_setups_out_of_the_ticks(tmp_path: Path) -> None:
+    """``solver.prepare`` (default): the solvers of the plan's contact schedules are set up before the loop.
+    No tick then sets a solver up, and the log is bitwise the one of a run that sets each up on its first
+    use and keeps it (a pool as large as the prepared set; the default pool of 16 would drop some of the
+    walk's 20-odd schedules and set them up again, which moves results at the solver's tolerance)."""
+    runs = {}
+    for prepare in (True, False):
+        sc = load_scenario(ROOT / "configs" / "walk_payload.toml",
+                           ["output.plots=false", "output.progress=false", "walk.n_steps=3", "solver.pattern_pool=64",
+                            f"solver.prepare={str(prepare).lower()}"])
+        setup = build_setup(sc)
+        s = run_centroidal(setup, tmp_path / str(prepare))
+        runs[prepare] = (s, setup.controller.backend, np.load(tmp_path / str(prepare) / "log.npz"))
+    (s_on, be_on, log_on), (s_off, be_off, log_off) = runs[True], runs[False]
+    assert s_on["solver_prepared"] >= 10 and s_off["solver_prepared"] == 0
+    assert be_on.n_setups == 0 and be_off.n_setups == s_on["solver_prepared"]
+    timing = {k for k in log_on.files if k.endswith("_ms") or k.startswith("tick_")}
+    for k in set(log_on.files) - timing:
+        a, b = log_on[k], log_off[k]
+        if a.dtype.kind in "fiub":
+            assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), k
+    assert s_on["theta_rel_err"] == s_off["theta_rel_err"] and not s_on["fell"]

@@ -406,6 +406,42 @@ def test_pattern_pool_keeps_at_most_its_size(name):
 
 
 @pytest.mark.parametrize("name", PERSISTENT)
+def test_prepared_pattern_solves_as_a_setup_would(name):
+    """`QPBackend.prepare`: a solver set up ahead on other values gives at its first solve the x of a solver
+    set up on that problem (to 1e-9: piqp's update of changed variable bounds is not bitwise its set-up; the
+    MPC's bounds stay, and its runs are bitwise equal, `tests/test_closed_loop.py`); the current pattern
+    stays current, and a prepared pattern is kept beyond ``pattern_pool``.  Backends that do not prepare
+    return False."""
+    fam = QPFamily(seed=12)
+    rng = np.random.default_rng(22)
+    alt = moved_entry(fam.mask_A, rng), moved_entry(fam.mask_G, rng)
+    base = [fam.problem(rng) for _ in range(3)]
+    ahead, target, again = (fam.problem(rng, mask_A=alt[0], mask_G=alt[1]) for _ in range(3))
+    be = make_backend(name, QPSettings(eps_abs=1e-7, pattern_pool=1))
+    assert_matches(be.solve(base[0], pattern=b"base"), base[0], reference(base[0]), name)
+    made = be.prepare(ahead, pattern=b"alt")
+    assert made is be.prepares
+    if not made:
+        return
+    assert be.n_prepared == 1 and not be.prepare(ahead, pattern=b"alt")  # there already
+    assert not be.prepare(base[1], pattern=b"base")  # the current one
+    assert_matches(be.solve(base[1], pattern=b"base"), base[1], reference(base[1]), name)
+    assert (be.n_setups, be.n_updates) == (1, 1)  # still current: updated
+    res = be.solve(target, pattern=b"alt")
+    assert (be.n_setups, be.n_pool_hits) == (1, 1)
+    fresh = make_backend(name, QPSettings(eps_abs=1e-7)).solve(target, pattern=b"alt")
+    np.testing.assert_allclose(res.x, fresh.x, rtol=0.0, atol=1e-9)
+    assert_matches(res, target, reference(target), name)
+    # pool of 1: the unprepared pattern is dropped when it is left, the prepared one is kept
+    assert_matches(be.solve(base[2], pattern=b"base"), base[2], reference(base[2]), name)
+    assert_matches(be.solve(again, pattern=b"alt"), again, reference(again), name)
+    assert (be.n_setups, be.n_pool_hits) == (2, 2)
+    # a problem that is not valid is not prepared (the solve reports it)
+    bad = qpsolvers.Problem(base[0].P, np.full(fam.n, np.nan), base[0].G, base[0].h, base[0].A, base[0].b)
+    assert not be.prepare(bad, pattern=b"bad")
+
+
+@pytest.mark.parametrize("name", PERSISTENT)
 def test_persistent_bound_finiteness_change_resets(name):
     fam = QPFamily(seed=7)
     rng = np.random.default_rng(17)

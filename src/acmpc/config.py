@@ -185,9 +185,14 @@ class SolverConfig:
     kkt_solver: str = "sparse_multistage"
     # solver objects kept, one per sparsity pattern (the contact schedules of a walk recur every step)
     pattern_pool: int = 16
+    # before the loop starts, set up a solver for every contact schedule the plan visits (piqp; the
+    # ticks where a schedule first appears then skip the set-up): `AdaptiveMpcController.prepare_patterns`
+    prepare: bool = True
 
     def __post_init__(self) -> None:
         _positive("eps_abs", self.eps_abs)
+        if not isinstance(self.prepare, bool):
+            raise ConfigError("solver.prepare", f"must be true or false, got {self.prepare!r}")
         if isinstance(self.pattern_pool, bool) or not isinstance(self.pattern_pool, int) or self.pattern_pool < 1:
             raise ConfigError("solver.pattern_pool", f"must be an integer >= 1, got {self.pattern_pool!r}")
         if self.kkt_solver not in KKT_SOLVERS:

@@ -801,6 +801,59 @@ class AdaptiveMpcController:
         )
         return TickOutput(forces=forces, active=active0.copy(), points=contacts.points[0].copy(), info=info, yaw=contacts.yaw[0].copy())
 
+    def prepare_patterns(self, t0: float = 0.0, t1: float | None = None) -> int:
+        """Set the backend's solvers up ahead, for every contact schedule the plan visits on the MPC ticks in
+        [t0, t1] [s] (default: to the plan's end), so that the ticks where a schedule first appears (a walk's
+        first steps, its final stop) do not pay the solver's set-up and the QP builder's first reduction.
+
+        One QP per new schedule is built around the reference (its values do not matter, only which rows and
+        columns it keeps); with joint-torque rows (`use_limb_torque`) each limb in the plan's stance has its
+        rows, as the plant's `LimbTorque` gives them.  Changes nothing the ticks compute: the first solve of a
+        prepared schedule writes all of its values (`acmpc.qp.QPBackend.prepare`).  A replan, a step retime
+        or a measured early / late touchdown makes schedules the plan did not have; they are set up on their
+        first use, as without this.  Returns the number of solvers set up (0 for a backend that does not
+        prepare)."""
+        if not getattr(self.backend, "prepares", False):
+            return 0
+        s = self.settings
+        N, dt = s.horizon, s.dt
+        t1 = self.plan.duration if t1 is None else float(t1)
+        n_ticks = int(math.floor((t1 - t0) * s.rate_hz + 1e-9)) + 1
+        theta = self.estimator.theta_hat.copy()
+        prev, prev_t = self._prev, self._prev_t
+        self._prev, self._prev_t = None, None  # build around the reference, not a previous solution
+        seen: set[bytes] = set()
+        made = 0
+        last = None
+        try:
+            for i in range(n_ticks):
+                t = t0 + i * self.period
+                contacts = self.horizon_contacts(t)
+                if contacts is last:  # the same schedule as the tick before (`horizon_contacts` caches it)
+                    continue
+                last = contacts
+                lt = None
+                if self.qp.limb_rows:
+                    n_g, R = len(self.contacts.groups), self.qp.limb_rows
+                    valid = np.array([contacts.active[0, g[0]] for g in self.contacts.groups], bool)
+                    lt = LimbTorque(jac=np.zeros((n_g, R, self.qp.group_size, 3)), lo=np.full((n_g, R), -1.0),
+                                    hi=np.full((n_g, R), 1.0), valid=valid)
+                pattern = self.qp.pattern(contacts, lt)
+                if pattern in seen:
+                    continue
+                seen.add(pattern)
+                times = t + dt * np.arange(N + 1)
+                com_ref, vel_ref, acc_ref = self.reference.sample(times)
+                x0 = np.concatenate([com_ref[0], self.mass * vel_ref[0], np.zeros(3)])
+                tick = TickInput(x0=x0, com_ref=com_ref, vel_ref=vel_ref, acc_ref=acc_ref, theta_hat=theta,
+                                 payload_arm=np.zeros((N, 3)), contacts=contacts, f_prev=self._f_applied,
+                                 limb_torque=lt)
+                reduced = self.qp.build(tick, self._shifted_linearization(t, tick))
+                made += int(self.backend.prepare(reduced.problem, pattern=reduced.pattern))
+        finally:
+            self._prev, self._prev_t = prev, prev_t
+        return made
+
     def _wants_initvals(self) -> bool:
         """Whether the backend is handed the shifted previous solution: ``warm_start`` and a backend that uses an
         initial guess (``QPBackend.uses_initvals``; an interior point such as piqp does not)."""

@@ -688,15 +688,21 @@ class MpcQP:
         )
         return ReducedQP(problem=problem, cols=cols, n_full=self.layout.n, pattern=self._pattern_prefix + key)
 
+    def pattern(self, contacts: HorizonContacts, limb_torque: "LimbTorque | None" = None) -> bytes:
+        """The token `build` gives the problem of a tick with these contacts and joint-torque bounds
+        (`ReducedQP.pattern`), without building it."""
+        return self._pattern_prefix + self._reduction(contacts, self._limb_keep_of(contacts, limb_torque))[0]
+
     def _limb_keep(self, tick: TickInput) -> np.ndarray | None:
+        return self._limb_keep_of(tick.contacts, tick.limb_torque)
+
+    def _limb_keep_of(self, con: HorizonContacts, lt: "LimbTorque | None") -> np.ndarray | None:
         """(K, G) bool: the joint-torque rows this tick keeps (a surface with rows, in contact on the footstep
         it stands on now); None without rows."""
         if not self.layout.n_limb_rows:
             return None
         keep = np.zeros((self.limb_knots, len(self.groups)), bool)
-        lt = tick.limb_torque
         if lt is not None:
-            con = tick.contacts
             first = np.array([g[0] for g in self.groups])
             K = self.limb_knots
             keep[:] = np.asarray(lt.valid, bool)[None, :] & con.active[:K, first] & (con.slot[:K, first] < 0)

@@ -88,8 +88,13 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
     error: str | None = None
     pending = list(sc.schedule)  # command changes still to come (build_setup checked that the robot replans)
     mpc_s = 0.0  # [s] wall time in the controller's MPC ticks
+    prepare_s, prepared = 0.0, 0
     wall0 = time.perf_counter()
     try:
+        if sc.solver.prepare:  # the solvers of the plan's contact schedules, set up before the loop (not in a tick)
+            prepared = ctrl.prepare_patterns()
+            prepare_s = time.perf_counter() - wall0
+            wall0 = time.perf_counter()  # the run's wall time starts after it
         for i in range(plant.n_steps):
             t = plant.sense(i)
             if i % plant.mpc_every == 0:
@@ -126,6 +131,8 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
         wall = time.perf_counter() - wall0
         summary = log.summary(fell=fell, wall_time_s=wall, duration_s=plant.elapsed(), partial=partial, error=error)
         summary["wall_s_per_sim_s"] = wall_split(wall, plant.elapsed(), mpc_s, plant.wall_parts())
+        summary["solver_prepared"] = prepared  # solvers set up before the loop (`solver.prepare`), and the time [s]
+        summary["solver_prepare_s"] = prepare_s
         if ctrl.replans:
             summary["replans"] = ctrl.replans  # every replan: time, reason, command, the next footsteps
         if ctrl.step_timing.enabled:

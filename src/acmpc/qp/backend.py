@@ -23,6 +23,7 @@ class QPBackend(abc.ABC):
 
     name: str = "?"
     persistent: bool = False
+    prepares: bool = False  # does `prepare` set solvers up ahead (piqp)
     uses_initvals: bool = True  # does ``solve`` use its initial guess (a caller may skip building one if not)
 
     def __init__(self, settings: QPSettings = QPSettings()):
@@ -71,6 +72,12 @@ class QPBackend(abc.ABC):
 
     def reset(self) -> None:
         """Drop persistent state (solver objects, warm-start values)."""
+
+    def prepare(self, problem: qpsolvers.Problem, pattern: bytes | None = None) -> bool:
+        """Set up the solver of ``problem``'s sparsity pattern ahead of its first solve (a backend that keeps
+        solvers per pattern; see `_PersistentBackend.prepare`).  True if a solver was set up now; this base
+        class keeps nothing and returns False."""
+        return False
 
     @abc.abstractmethod
     def _solve(
@@ -144,18 +151,22 @@ class _PersistentBackend(QPBackend):
 
     persistent = True
     uses_dense = False  # does this backend honour settings.dense
+    # `prepare` is offered only where the first update of a prepared solver leaves it as a setup on that
+    # tick's values would (the subclass's `_update` handles ``self._fresh``): piqp
     _pattern_attrs: tuple[str, ...] = ()  # the subclass's per-pattern attributes (made by `_setup`)
-    _BASE_ATTRS = ("_solver", "_key", "_last", "_x", "_warm")
+    _BASE_ATTRS = ("_solver", "_key", "_last", "_x", "_warm", "_fresh")
 
     def __init__(self, settings: QPSettings = QPSettings()):
         super().__init__(settings)
         self.n_setups = 0  # number of (re-)creations of the solver object
         self.n_updates = 0  # number of in-place updates
         self.n_pool_hits = 0  # updates of a pattern kept from before the last pattern change
+        self.n_prepared = 0  # solvers set up ahead of their first solve (`prepare`)
         self.reset()
 
     def reset(self) -> None:
         self._pool: dict[bytes, dict[str, Any]] = {}  # pattern digest -> saved attributes (insertion = age)
+        self._pinned: set[bytes] = set()  # prepared patterns: kept in the pool beyond pattern_pool
         self._digest: bytes | None = None
         self._forget_current()
 
@@ -165,6 +176,41 @@ class _PersistentBackend(QPBackend):
         self._last: dict[str, np.ndarray] = {}
         self._x: np.ndarray | None = None  # last good primal
         self._warm: Any = None  # last good duals, solver layout
+        self._fresh = False  # set up by `prepare` on other values: its first update writes every value
+
+    def prepare(self, problem: qpsolvers.Problem, pattern: bytes | None = None) -> bool:
+        """Set up the solver of ``problem``'s pattern now and keep it in the pool (pinned: it does not count
+        against ``pattern_pool``), without touching the current one.  The values of ``problem`` only have to
+        have the pattern (and the finite bounds and rows) of the problems to come; the first solve of the
+        pattern then writes every value (and a scaling computed from them), as a setup on that tick's values
+        would.  A real-time loop calls this before it starts, for every pattern it knows it will meet (the
+        MPC: `AdaptiveMpcController.prepare_patterns`).  True if a solver was set up now; False if the
+        pattern was there already, the backend does not prepare, or the problem is not valid."""
+        if not self.prepares:
+            return False
+        try:
+            canon = _Canon(problem)
+            canon.pattern = pattern
+            if canon.data_error() is not None:
+                return False
+            key = canon.key(with_pattern=not self._dense)
+            digest = _key_digest(key)
+            if digest == self._digest or digest in self._pool:
+                return False
+            attrs = self._BASE_ATTRS + self._pattern_attrs
+            current = {a: getattr(self, a, None) for a in attrs}
+            self._forget_current()
+            self._setup(canon)
+            self._key = _copy_key(key)
+            self._fresh = True
+            self._pool[digest] = {a: getattr(self, a, None) for a in attrs}
+            self._pinned.add(digest)
+            for a, v in current.items():
+                setattr(self, a, v)
+            self.n_prepared += 1
+            return True
+        except Exception:  # noqa: BLE001 - preparing is an optimisation: the solve sets up what is missing
+            return False
 
     def _switch_pattern(self, digest: bytes) -> bool:
         """Park the current pattern's solver in the pool and bring back ``digest``'s; True if it was there."""
@@ -172,8 +218,12 @@ class _PersistentBackend(QPBackend):
         saved = self._pool.pop(digest, None)
         if self._solver is not None and self._digest is not None and self._digest != digest:
             self._pool[self._digest] = {a: getattr(self, a, None) for a in attrs}
-            while len(self._pool) > max(self.settings.pattern_pool - 1, 0):
-                self._pool.pop(next(iter(self._pool)))  # the least recently used
+            pinned = len(self._pinned.intersection(self._pool))
+            while len(self._pool) > max(self.settings.pattern_pool - 1, 0) + pinned:
+                victim = next((d for d in self._pool if d not in self._pinned), None)
+                if victim is None:
+                    break
+                self._pool.pop(victim)  # the least recently used that was not prepared
         self._digest = digest
         if saved is None:
             self._forget_current()

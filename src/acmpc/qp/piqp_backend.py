@@ -18,6 +18,7 @@ class _PIQPBackend(_PersistentBackend):
 
     name = "piqp"
     uses_dense = True
+    prepares = True
     uses_initvals = False  # an interior point: it starts from its own point
     _pattern_attrs = ("_keep", "_gsub")
 
@@ -89,12 +90,21 @@ class _PIQPBackend(_PersistentBackend):
             kw["x_l"] = canon.lb
         if canon.has_ub:
             kw["x_u"] = canon.ub
-        if self._changed("P", canon.P.data):
+        fresh = self._fresh  # set up by `prepare` on other values: write them all and scale on these
+        if self._changed("P", canon.P.data) or fresh:
             kw["P"] = self._mat(canon.P)
-        if canon.A is not None and self._changed("A", canon.A.data):
+        if canon.A is not None and (self._changed("A", canon.A.data) or fresh):
             kw["A"] = self._mat(canon.A)
-        if canon.G is not None and self._keep.size and self._changed("G", canon.G.data):
+        if canon.G is not None and self._keep.size and (self._changed("G", canon.G.data) or fresh):
             kw["G"] = self._G(canon)
+        if fresh:
+            self._solver.settings.preconditioner_reuse_on_update = False
+            try:
+                self._solver.update(**kw)
+            finally:
+                self._solver.settings.preconditioner_reuse_on_update = True
+            self._fresh = False
+            return
         self._solver.update(**kw)
 
     def _run(self, canon, initvals):
