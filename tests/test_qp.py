@@ -441,6 +441,28 @@ def test_prepared_pattern_solves_as_a_setup_would(name):
     assert not be.prepare(bad, pattern=b"bad")
 
 
+def test_a_failing_prepare_leaves_the_current_solver(monkeypatch):
+    """A set-up that raises inside `prepare` returns False and keeps the current pattern's solver: the next
+    solve of that pattern is an update."""
+    if "piqp" not in BACKENDS:
+        pytest.skip("piqp not installed")
+    fam = QPFamily(seed=13)
+    rng = np.random.default_rng(23)
+    alt = moved_entry(fam.mask_A, rng), moved_entry(fam.mask_G, rng)
+    be = make_backend("piqp", QPSettings(eps_abs=1e-7))
+    be.solve(fam.problem(rng), pattern=b"base")
+
+    def boom(canon):
+        raise RuntimeError("set-up failed")
+
+    monkeypatch.setattr(be, "_setup", boom)
+    assert not be.prepare(fam.problem(rng, mask_A=alt[0], mask_G=alt[1]), pattern=b"alt")
+    monkeypatch.undo()
+    prob = fam.problem(rng)
+    assert_matches(be.solve(prob, pattern=b"base"), prob, reference(prob), "piqp")
+    assert (be.n_setups, be.n_updates, be.n_prepared) == (1, 1, 0)
+
+
 @pytest.mark.parametrize("name", PERSISTENT)
 def test_persistent_bound_finiteness_change_resets(name):
     fam = QPFamily(seed=7)

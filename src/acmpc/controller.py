@@ -848,7 +848,10 @@ class AdaptiveMpcController:
                 tick = TickInput(x0=x0, com_ref=com_ref, vel_ref=vel_ref, acc_ref=acc_ref, theta_hat=theta,
                                  payload_arm=np.zeros((N, 3)), contacts=contacts, f_prev=self._f_applied,
                                  limb_torque=lt)
-                reduced = self.qp.build(tick, self._shifted_linearization(t, tick))
+                try:
+                    reduced = self.qp.build(tick, self._shifted_linearization(t, tick))
+                except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+                    continue  # preparing is an optimisation: this schedule is set up at its first tick
                 made += int(self.backend.prepare(reduced.problem, pattern=reduced.pattern))
         finally:
             self._prev, self._prev_t = prev, prev_t

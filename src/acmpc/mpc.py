@@ -694,6 +694,7 @@ class MpcQP:
         return self._pattern_prefix + self._reduction(contacts, self._limb_keep_of(contacts, limb_torque))[0]
 
     def _limb_keep(self, tick: TickInput) -> np.ndarray | None:
+        """`_limb_keep_of` for this tick's contacts and joint-torque bounds."""
         return self._limb_keep_of(tick.contacts, tick.limb_torque)
 
     def _limb_keep_of(self, con: HorizonContacts, lt: "LimbTorque | None") -> np.ndarray | None:

@@ -197,20 +197,24 @@ class _PersistentBackend(QPBackend):
             digest = _key_digest(key)
             if digest == self._digest or digest in self._pool:
                 return False
-            attrs = self._BASE_ATTRS + self._pattern_attrs
-            current = {a: getattr(self, a, None) for a in attrs}
+        except Exception:  # noqa: BLE001 - preparing is an optimisation: the solve sets up what is missing
+            return False
+        attrs = self._BASE_ATTRS + self._pattern_attrs
+        current = {a: getattr(self, a, None) for a in attrs}
+        try:
             self._forget_current()
             self._setup(canon)
             self._key = _copy_key(key)
             self._fresh = True
             self._pool[digest] = {a: getattr(self, a, None) for a in attrs}
             self._pinned.add(digest)
-            for a, v in current.items():
-                setattr(self, a, v)
             self.n_prepared += 1
             return True
-        except Exception:  # noqa: BLE001 - preparing is an optimisation: the solve sets up what is missing
+        except Exception:  # noqa: BLE001 - as above
             return False
+        finally:  # the current pattern's solver stays current, whatever happened
+            for a, v in current.items():
+                setattr(self, a, v)
 
     def _switch_pattern(self, digest: bytes) -> bool:
         """Park the current pattern's solver in the pool and bring back ``digest``'s; True if it was there."""
