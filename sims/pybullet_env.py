@@ -223,6 +223,18 @@ class Terrain:
         return body
 
 
+MASSLESS_LINK_KG = 1e-6  # PyBullet mass [kg] of a URDF link without <inertial> (massless by the URDF spec)
+MASSLESS_LINK_INERTIA = 1e-10  # its principal inertia [kg m^2]
+
+
+def links_without_inertial(urdf_path: str | Path) -> tuple[str, ...]:
+    """Names of the links of a URDF file that have no ``<inertial>`` element (massless by the URDF spec)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(str(urdf_path)).getroot()
+    return tuple(str(link.get("name")) for link in root.findall("link") if link.find("inertial") is None)
+
+
 def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """Rotation matrix -> quaternion (x, y, z, w)."""
     q = pin.Quaternion(np.asarray(R, dtype=float))
@@ -248,8 +260,9 @@ class HumanoidEnv:
     joint_damping: None keeps the URDF ``<dynamics damping>`` (Talos 0.5-1
       N m s/rad), a number overrides every joint's damping.
     check_mass: raise `ConfigError` if PyBullet's total mass differs from
-      Pinocchio's by more than ``mass_tol`` [kg] (links without
-      ``<inertial>`` get 1 kg in PyBullet: G1, Romeo).
+      Pinocchio's by more than ``mass_tol`` [kg].  Links without
+      ``<inertial>`` (massless in the URDF spec and in Pinocchio; PyBullet
+      would give them 1 kg: G1, Romeo, A1) get `MASSLESS_LINK_KG` first.
     min_base_height: `fallen` threshold on the base height [m]; None = 0.6 q0[2].
     max_tilt: `fallen` threshold on the base tilt [rad].
     """
@@ -343,7 +356,19 @@ class HumanoidEnv:
                 raise ConfigError("robot.urdf", "PyBullet and Pinocchio read different effort limits")
             self.effort_limit = np.where(lim > 0.0, lim, np.inf)
 
-            # masses
+            # masses: a link without <inertial> is massless by the URDF spec (Pinocchio reads it so);
+            # PyBullet gives it 1 kg and a unit inertia.  Such links are set to a negligible mass and
+            # inertia (a Featherstone body needs a positive mass) when they are the root or hang on a
+            # fixed joint (G1's sensor frames, Romeo's, A1's base); one on a moving joint keeps PyBullet's
+            # 1 kg and the mass check below refuses the model.
+            self.massless_links = tuple(
+                name for name in links_without_inertial(self.urdf_path)
+                if name in self._link_index
+                and (self._link_index[name] == -1 or self._joint_type[self._link_index[name]] == p.JOINT_FIXED)
+            )
+            for name in self.massless_links:
+                p.changeDynamics(self.robot, self._link_index[name], mass=MASSLESS_LINK_KG,
+                                 localInertiaDiagonal=[MASSLESS_LINK_INERTIA] * 3, physicsClientId=c)
             self.link_masses = np.array(
                 [p.getDynamicsInfo(self.robot, j, physicsClientId=c)[0] for j in range(-1, self.num_links)]
             )
@@ -353,8 +378,8 @@ class HumanoidEnv:
                 raise ConfigError(
                     "robot.urdf",
                     f"PyBullet mass {self.mass:.4f} kg != Pinocchio mass {self.pinocchio_mass:.4f} kg "
-                    f"(PyBullet gives links without <inertial> 1 kg); the PyBullet sim needs a URDF "
-                    "where every link has an <inertial>",
+                    f"({len(self.massless_links)} fixed links without <inertial> were made massless; "
+                    "PyBullet gives one on a moving joint 1 kg): give every moving link an <inertial>",
                 )
 
             # dynamics: no artificial body damping (PyBullet's default is 0.04), friction 1 on the
@@ -529,6 +554,17 @@ class HumanoidEnv:
         for j, a, w in zip(self._joint_indices_list, s.joint_pos, s.joint_vel):
             p.resetJointState(self.robot, j, float(a), float(w), physicsClientId=c)
         self._contact_cache = None
+
+    def shift_start(self, dxy: Sequence[float]) -> None:
+        """Move the start configuration ``q0`` by ``dxy`` [m] (world x, y) and reset the robot to it at rest.
+
+        For a controller whose plan puts the robot's feet elsewhere than the URDF's reference pose does
+        (e.g. the soles' midpoint at the world origin); call it before adding payloads."""
+        d = np.asarray(dxy, dtype=float)
+        if d.shape != (2,) or not np.all(np.isfinite(d)):
+            raise ValueError(f"dxy must be 2 finite numbers [m], got {dxy!r}")
+        self.q0[:2] += d
+        self.reset_state(self.q0)
 
     def com(self) -> np.ndarray:
         """Robot CoM [m], world (Pinocchio, from the current state; payloads excluded)."""

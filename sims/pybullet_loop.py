@@ -65,6 +65,16 @@ class PybulletRun:
         if not self.feet:
             self.feet = [FootSwitch() for _ in range(self.wbc.contacts.n_surfaces)]
 
+    def sole_offset_xy(self, yaw: float) -> np.ndarray:
+        """[m] (x, y), world: a flat foot's frame -> the centre of its sole (the plan's footstep position) at
+        heading ``yaw``; `acmpc.robot.RobotSpec.sole_offset` (G1 35 mm forward, Talos 0; point feet 0)."""
+        robot = self.setup.robot
+        if isinstance(robot, QuadrupedParams):
+            return np.zeros(2)
+        o = np.asarray(robot.spec.sole_offset[:2], float)
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([c * o[0] - s * o[1], s * o[0] + c * o[1]])
+
 
 def _yaw(R: np.ndarray) -> float:
     return float(math.atan2(R[1, 0], R[0, 0]))
@@ -99,6 +109,8 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         sc.wbc,
         arm_frames=() if isinstance(robot, QuadrupedParams) else tuple(robot.spec.hand_frames),
     )
+    if pb.start_on_plan:  # the plan's initial footholds are where the robot's feet stand
+        env.shift_start(plan_start_offset(env, setup.controller.plan, wbc, point_feet=isinstance(robot, QuadrupedParams)))
     loaded = sc.payload.mass > 0 or np.any(np.asarray(sc.payload.force) != 0)
     if loaded and sc.payload.kind == "point" and not model.existFrame(sc.payload.link):
         env.close()
@@ -113,6 +125,29 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         setup.controller.use_limb_torque(max(len(c) for c in limb_cols))
     # the plan starts where the robot stands
     return PybulletRun(setup=setup, env=env, wbc=wbc, limb_cols=limb_cols)
+
+
+def plan_start_offset(env: HumanoidEnv, plan, wbc: WholeBodyController, point_feet: bool) -> np.ndarray:
+    """[m] (x, y), world: how far the robot must move so that its feet stand on the plan's first footholds.
+
+    The plan puts the soles' midpoint (a humanoid) or the CoM (point feet) at the world origin; the URDF's
+    reference pose puts the floating base there, which leaves the feet off the plan by the sole frames'
+    position relative to the base (Talos 8.8 mm, G1 36 mm in x, Laikago 4.9 mm).  A foothold is a sole's
+    centre (the mean of its contact points) or a point foot's frame, in the ground plane."""
+    q, _ = env.state()
+    pin.framesForwardKinematics(env.model, env.data, q)
+    first = {}
+    for step in plan.footsteps:
+        if step.t_start == 0.0 and step.foot not in first:
+            first[step.foot] = np.asarray(step.position[:2], float)
+    if sorted(first) != list(range(len(wbc.sole_ids))):
+        raise ValueError(f"the plan's initial stance names feet {sorted(first)}, the robot has {len(wbc.sole_ids)}")
+    d = []
+    for i, fid in enumerate(wbc.sole_ids):
+        M = env.data.oMf[fid]
+        real = M.translation if point_feet else M.act(np.asarray(wbc.contacts.surfaces[i].points, float).mean(axis=0))
+        d.append(first[i] - real[:2])
+    return np.mean(d, axis=0)
 
 
 def limb_joint_columns(model: pin.Model, frame_ids) -> list[np.ndarray]:
@@ -199,6 +234,7 @@ def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | Non
         pos = np.asarray(step.position, float) + rot_z(step.yaw)[:, :2] @ delta
         dt = t - (late_since if late_since is not None else t)
         pos = pos.copy()
+        pos[:2] -= run.sole_offset_xy(float(step.yaw))  # the whole-body QP moves the foot's frame
         pos[2] = sole_z - LATE_DESCENT_SPEED * dt
         return SwingTarget(pos, np.array([0.0, 0.0, -LATE_DESCENT_SPEED]), np.zeros(3), float(step.yaw))
     pos, vel, acc, yaw = traj
@@ -214,15 +250,18 @@ def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | Non
         shift = rot_z(nxt.yaw)[:, :2] @ delta
         pos += b * shift
         vel += bd / T * shift
+    pos[:2] -= run.sole_offset_xy(float(yaw))  # the plan moves the sole's centre, the whole-body QP its frame
     return SwingTarget(pos, vel, np.asarray(acc, float), float(yaw))
 
 
 def _land(run: PybulletRun, foot: int, step) -> None:
     """Tell the controller where ``step`` actually landed (the measured sole pose)."""
     oMf = run.env.data.oMf[run.wbc.sole_ids[foot]]
+    yaw = _yaw(oMf.rotation)
     centre = oMf.translation.copy()
+    centre[:2] += run.sole_offset_xy(yaw)
     centre[2] = 0.0
-    run.setup.controller.land(step, centre, _yaw(oMf.rotation))
+    run.setup.controller.land(step, centre, yaw)
 
 
 def _switch_contact(run: PybulletRun, foot: int, t: float, planned: bool, touching: bool, dt: float, down: bool = False) -> None:
@@ -308,7 +347,7 @@ class PybulletPlant:
         q, v = env.state()
         pin.framesForwardKinematics(model, data, q)
         self.sole_z = float(np.mean([data.oMf[fid].translation[2] for fid in wbc.sole_ids]))  # foot frames above the ground
-        self.c0 = np.asarray(pin.centerOfMass(model, data, q), float)  # logged: the plan assumes the soles' midpoint at the origin
+        self.c0 = np.asarray(pin.centerOfMass(model, data, q), float)  # logged (the start, on the plan's footholds with pybullet.start_on_plan)
         self.recorder = None
         if video and sc.output.video:
             w, h = (int(x) for x in sc.output.video_size)

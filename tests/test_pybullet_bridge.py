@@ -29,7 +29,7 @@ pb = pytest.importorskip("pybullet")
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
-from acmpc_sims.pybullet_env import HumanoidEnv, VideoRecorder  # noqa: E402
+from acmpc_sims.pybullet_env import HumanoidEnv, VideoRecorder, links_without_inertial  # noqa: E402
 
 G = 9.81
 
@@ -168,9 +168,27 @@ def test_joint_map_permutation():
 def test_mass_matches_pinocchio(env):
     assert abs(env.mass - env.pinocchio_mass) < 1e-3
     assert env.pinocchio_mass == pytest.approx(90.27, abs=0.01)
-    # PyBullet gives links without <inertial> 1 kg: G1 reads 4 kg too much
-    with pytest.raises(ConfigError, match="mass"):
-        HumanoidEnv(robot_preset("g1"))
+
+
+
+def test_links_without_inertial_are_massless_as_in_the_urdf_spec(tmp_path: Path) -> None:
+    """PyBullet would give a link without <inertial> 1 kg (G1 read 37.34 kg, Pinocchio 33.34): the world
+    makes such fixed links (and a root) massless, as the URDF spec and Pinocchio read them."""
+    urdf = tmp_path / "r.urdf"
+    urdf.write_text(
+        '<robot name="r"><link name="base"/><link name="body"><inertial><mass value="2"/>'
+        '<inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial></link>'
+        '<link name="imu"/><joint name="a" type="fixed"><parent link="base"/><child link="body"/></joint>'
+        '<joint name="b" type="fixed"><parent link="body"/><child link="imu"/></joint></robot>'
+    )
+    assert links_without_inertial(urdf) == ("base", "imu")
+    g1 = HumanoidEnv(robot_preset("g1"))
+    try:
+        assert set(g1.massless_links) == {"imu_in_torso", "imu_in_pelvis", "d435_link", "mid360_link"}
+        assert g1.pinocchio_mass == pytest.approx(33.341, abs=1e-3)
+        assert abs(g1.mass - g1.pinocchio_mass) < 1e-4
+    finally:
+        g1.close()
 
 
 def test_initial_state_and_lift(env, talos_params):

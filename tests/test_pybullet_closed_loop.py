@@ -219,6 +219,47 @@ def test_cli_pybullet_writes_video(tmp_path: Path) -> None:
     assert (tmp_path / "summary.json").exists()
 
 
+@pytest.mark.parametrize("robot", ["talos", "g1", "laikago"])
+def test_the_robot_starts_on_the_plans_footholds(robot: str) -> None:
+    """The plan puts the soles' midpoint (point feet: the CoM) at the origin; the URDF's reference pose puts
+    the floating base there.  The world moves the robot onto the plan: every foot's sole centre (point foot:
+    its frame) on its first footstep (`pybullet.start_on_plan`; off, Talos stands 8.8 mm behind its plan)."""
+    from acmpc_sims.pybullet_loop import plan_start_offset
+
+    cfg = ROOT / "configs" / "pybullet" / ("laikago_trot.toml" if robot == "laikago" else "walk.toml")
+    sets = [] if robot == "laikago" else [f"robot.name={robot}"]
+    for on in (True, False):
+        run = build_pybullet(load_scenario(cfg, [*sets, f"pybullet.start_on_plan={str(on).lower()}"]))
+        try:
+            off = plan_start_offset(run.env, run.setup.controller.plan, run.wbc, point_feet=robot == "laikago")
+            if on:
+                assert np.abs(off).max() < 1e-9, off
+            elif robot == "talos":
+                assert off == pytest.approx([0.0088, 0.0], abs=2e-4)
+            elif robot == "g1":
+                assert off == pytest.approx([-0.0364, 0.0], abs=2e-4)
+        finally:
+            run.env.close()
+
+
+def test_g1_stands_and_walks_on_its_sole_centres(tmp_path: Path) -> None:
+    """G1's sole centres are 35 mm ahead of its sole frames (`robot.sole_offset`): the swing targets move
+    the frames, the landed footholds are the centres.  Measured before both were handled: the CoM stood
+    34 mm off its reference (RMS) and walked 38 mm off; now 0.05 mm and 5 mm (10 steps)."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "walk.toml",
+                       ["robot.name=g1", "walk.n_steps=4", "walk.final_stand_s=1.0", "output.plots=false"])
+    run = build_pybullet(sc)
+    s = run_pybullet(run, tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0, s
+    assert s["touchdowns"] == [2, 2]
+    assert s["com_err_rms_m"] < 0.012, s["com_err_rms_m"]
+    ctrl = run.setup.controller
+    for step in ctrl.plan.footsteps:  # each landed sole centre near its planned footstep
+        if step.index in ctrl.footholds.landed:
+            centre, _ = ctrl.footholds.landed[step.index]
+            assert np.linalg.norm(centre[:2] - np.asarray(step.position[:2]) - ctrl.step_adjustments.get(step.index, 0.0)) < 0.015
+
+
 @pytest.mark.parametrize("config", ["laikago_trot.toml", "laikago_trot_uneven.toml", "go2_trot_payload.toml", "go1_trot_payload.toml"])
 def test_quadruped_trots_in_pybullet(config: str, tmp_path: Path) -> None:
     """Point feet, four trot steps in PyBullet through the same loop, whole-body QP and log: Laikago
@@ -352,7 +393,10 @@ def test_laikago_on_blocks_keeps_its_load_within_what_its_legs_can_push(tmp_path
     -0.11 rad/s, friction 0.65).  Without the force cap the MPC put 450-630 N on one foot of the
     diagonal, its knee sat at its 55 N m limit, the realised forces fell short, the CoM ran 33 cm
     sideways and it fell at 5.2 s.  With each foot's normal force capped at 90 % of what its leg's
-    torque limits allow (`pybullet.force_cap_ratio`) it trots the 10 s."""
+    torque limits allow (`pybullet.force_cap_ratio`) it trots the 10 s.  That fall came with the robot
+    started 4.9 mm off its plan (as before `pybullet.start_on_plan`, 2026-12-23); started on the plan the
+    uncapped MPC asks at most 379 N and this trial stands without the cap too, so the counterfactual is
+    pinned in the old start."""
     base = ['payload.kind="box"', 'pybullet.terrain="blocks"', "pybullet.swing_height_m=0.08", "payload.mass=18.06",
             "walk.forward_speed=0.21720635771473845", "walk.yaw_rate=-0.11062524860883238",
             "payload.offset=[0.016317, 0.027458, 0.100000]", "pybullet.terrain_seed=1020",
@@ -365,7 +409,8 @@ def test_laikago_on_blocks_keeps_its_load_within_what_its_legs_can_push(tmp_path
     log = np.load(tmp_path / "log.npz")
     mpc_fz = np.stack([log[f"mpc_force_{k}"][:, 2] for k in ("fl", "fr", "rl", "rr")], axis=1)
     assert mpc_fz.max() < 400.0  # measured: 332 N at most (633 N without the cap)
-    off = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml", [*base, "pybullet.force_cap_ratio=0"])
+    off = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
+                        [*base, "pybullet.force_cap_ratio=0", "pybullet.start_on_plan=false"])
     assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
 
 

@@ -222,6 +222,10 @@ class PybulletConfig:
     terrain_seed: int = 0
     swing_height_m: float = 0.05  # [m] swing-foot clearance at mid-swing
     leg_collisions: bool = True  # humanoids: the two lower legs collide with each other (false: they pass through, as before 2026-12-17)
+    # the robot starts with its feet on the plan's first footholds (the soles' midpoint, or a point-foot
+    # robot's CoM, at the origin); false: its floating base at the origin as the URDF's reference pose puts
+    # it, which leaves the feet off the plan (Talos by 8.8 mm, G1 36 mm), as in every PyBullet figure before 2026-12-23
+    start_on_plan: bool = True
     touchdown_force_N: float = 30.0  # [N] a foot's measured normal force that counts as a touchdown
     # [m] a foot past its planned touchdown whose frame is this close to its standing height is down
     # (0: force only); light point feet can stand on the ground below touchdown_force_N

@@ -141,7 +141,8 @@ def robot_spec(cfg) -> RobotSpec:
             raise ConfigError(
                 "robot.name",
                 f"{cfg.name!r} is not a preset ({', '.join(_PRESETS)}; quadrupeds: {', '.join(_QUADRUPEDS)}); "
-                f"a robot of your own also needs robot.{', robot.'.join(missing)}",
+                f"a legged robot of your own also needs robot.{', robot.'.join(missing)} "
+                "(or, for point feet, robot.urdf and robot.foot_frames)",
             )
         base = RobotSpec(name=cfg.name, urdf=cfg.urdf, srdf=None, reference_configuration=None, joint_overrides=(),
                          left_sole_frame=cfg.left_sole_frame, right_sole_frame=cfg.right_sole_frame, sole_offset=(0.0, 0.0, 0.0),
