@@ -260,11 +260,27 @@ def test_g1_stands_and_walks_on_its_sole_centres(tmp_path: Path) -> None:
             assert np.linalg.norm(centre[:2] - np.asarray(step.position[:2]) - ctrl.step_adjustments.get(step.index, 0.0)) < 0.015
 
 
-@pytest.mark.parametrize("config", ["laikago_trot.toml", "laikago_trot_uneven.toml", "go2_trot_payload.toml", "go1_trot_payload.toml"])
+@pytest.mark.slow
+@pytest.mark.parametrize("config", ["g1_walk_payload.toml", "romeo_walk_payload.toml"])
+def test_other_humanoids_carry_an_unknown_load_in_pybullet(config: str, tmp_path: Path) -> None:
+    """G1 (the preset, 33 kg) with a 5 kg box in its hands and Romeo (a robot of the user's own, 40.5 kg)
+    with 4 kg on its root link, four steps: both URDFs have links without an inertial tag (made massless in
+    the world, as in Pinocchio) and sole frames off their soles' centres.  Measured over 10 steps: G1
+    theta_rel_err 0.028, final height error 0.2 mm; Romeo 0.0009, 0.07 mm."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / config, ["walk.n_steps=4", "output.plots=false"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0, s
+    assert s["theta_rel_err"] < 0.05, s["theta_rel_err"]
+    assert s["com_height_err_final_m"] < 0.005
+
+
+@pytest.mark.parametrize("config", ["laikago_trot.toml", "laikago_trot_uneven.toml", "go2_trot_payload.toml", "go1_trot_payload.toml",
+                                    "a1_trot_payload.toml"])
 def test_quadruped_trots_in_pybullet(config: str, tmp_path: Path) -> None:
     """Point feet, four trot steps in PyBullet through the same loop, whole-body QP and log: Laikago
     on flat ground and, with its unknown 18 kg box, over random blocks up to 4 cm the controller does
-    not know; Go2 with an unknown 7.7 kg box; Go1, a robot of the user's own (not a preset), with 6 kg."""
+    not know; Go2 with an unknown 7.7 kg box; Go1 and A1, robots of the user's own (not presets), with 6 kg
+    (A1's root link has no inertial tag)."""
     sc = load_scenario(ROOT / "configs" / "pybullet" / config, ["walk.n_steps=4", "output.plots=false", "output.video=false"])
     run = build_pybullet(sc)
     assert run.env.foot_names == ("FL", "FR", "RL", "RR") and run.wbc.contacts.n_points == 4
