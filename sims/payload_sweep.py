@@ -79,10 +79,13 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.out)
     rows = run_ladders(lines, masses, one_run, out_dir / "sweep.jsonl", args.workers, describe=lambda r: (
         f"{r['kind']:5s} {r['controller']:8s} {r['mass_kg']:5.1f} kg fell={r['fell']} t={r['duration_s']:.2f}s "
-        f"h_err={r['com_height_err_final_m']:.4f} theta_err={r['theta_rel_err']} sat={r['saturated']}"))
+        f"h_err={r['com_height_err_final_m']:.4f} theta_err={r['theta_rel_err']} sat={r['saturated']}"),
+        error_row=lambda line, mass: dict(kind=line[0], controller=line[1], mass_kg=mass, duration_s=None, distance_m=None,
+                                          com_height_err_final_m=None, theta_rel_err=None, qp_failures=None, saturated={},
+                                          at_position_limit={}, real_time_factor=None))
     (out_dir / "sweep.json").write_text(json.dumps(rows, indent=2) + "\n")
     with open(out_dir / "sweep.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         w.writeheader()
         for r in rows:
             w.writerow({**r, "saturated": json.dumps(r["saturated"]), "at_position_limit": json.dumps(r["at_position_limit"])})

@@ -63,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     levels = [float(x) for x in args.levels.split(",")]
     lines = [(c, d) for c in args.controllers.split(",") for d in args.directions.split(",")]
     rows = run_ladders(lines, levels, one_run, Path(args.out) / "push_limits.jsonl", args.workers,
-                       describe=lambda r: f"{r['controller']:8s} {r['direction']:8s} {r['push_N']:5.0f} N fell={r['fell']}")
+                       describe=lambda r: f"{r['controller']:8s} {r['direction']:8s} {r['push_N']:5.0f} N fell={r['fell']}",
+                       error_row=lambda line, level: dict(controller=line[0], direction=line[1], push_N=level,
+                                                          duration_s=None, com_height_err_final_m=None))
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "push_limits.json").write_text(json.dumps(rows, indent=1) + "\n")
@@ -76,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
             ok = [r["push_N"] for r in line if not r["fell"]]
             fall = [r["push_N"] for r in line if r["fell"]]
             best = f"{max(ok):g}" if ok else "none"
-            cells.append(best + (f" ({fall[0]:g})" if fall else f" (no fall up to {levels[-1]:g})"))
+            crashed = any(r.get("error") for r in line)
+            cells.append(best + (f" ({fall[0]:g}{': the run failed' if crashed else ''})" if fall else f" (no fall up to {levels[-1]:g})"))
         table.append(f"| {d} | " + " | ".join(cells) + " |")
     (out_dir / "push_limits.md").write_text("\n".join(table) + "\n")
     print("\n".join(table))

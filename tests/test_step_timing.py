@@ -149,6 +149,22 @@ def test_retime_moves_the_events_and_keeps_the_swing_and_the_reference_continuou
     assert np.all(np.diff(new_ref.zmp_knot_times) >= 0)
 
 
+def test_retime_just_before_a_lift_off() -> None:
+    """A retime at a time t whose lift-off follows within the planner's 1e-9 s tolerance: the foot counts as
+    swinging, its touchdown moves, and the swing starts from phase 0 (this raised a TypeError in a PyBullet
+    run with a 200 N sideways push, `sims/push_limits.py`)."""
+    plan, ref = _walk()
+    lift = sorted(f.t_end for f in plan.footsteps if math.isfinite(f.t_end))[0]
+    t = lift - 5e-10
+    foot = next(f for f in range(2) if plan.contact(f, t + 1e-9) is None)
+    assert plan.contact(foot, t) is not None  # in contact at t itself
+    land = plan.next_footstep(foot, t + 1e-9)
+    new_plan, _ = retime_walk(plan, ref, t, [(land.t_start, land.t_start - 0.1)])
+    assert new_plan.anchors[land.index][0] == t and new_plan.anchors[land.index][1] == pytest.approx(0.0, abs=1e-8)
+    by_index = {f.index: f for f in new_plan.footsteps}
+    assert by_index[land.index].t_start == pytest.approx(land.t_start - 0.1)
+
+
 def test_retime_rejects_bad_moves() -> None:
     plan, ref = _walk()
     with pytest.raises(ConfigError, match="moves"):

@@ -942,7 +942,9 @@ def retime_walk(
         if plan.contact(foot, t + eps) is None:  # a swing in progress
             land = plan.next_footstep(foot, t + eps)
             if land is not None and warp(land.t_start) != land.t_start:
-                anchors[land.index] = (float(t), float(plan.swing_phase(foot, t)[0]))
+                # the phase where the swing was tested: a lift-off within eps after t is in contact at t itself
+                phase = plan.swing_phase(foot, t + eps)
+                anchors[land.index] = (float(t), 0.0 if phase is None else float(phase[0]))
     footsteps = tuple(
         f if f.t_start <= t + eps and not (math.isfinite(f.t_end) and f.t_end > t + eps) else
         Footstep(foot=f.foot, position=f.position, yaw=f.yaw, t_start=warp(f.t_start), t_end=warp(f.t_end), index=f.index)
