@@ -29,6 +29,7 @@ from acmpc.contacts import ContactSet, ContactSurface
 from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY, cross, rot_z
 from acmpc.mpc import LimbTorque, skew
+from acmpc.planning import ContactPlan
 from acmpc.robot import QuadrupedParams, centroidal_state
 from acmpc.runlog import RunLog
 from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
@@ -127,7 +128,7 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     return PybulletRun(setup=setup, env=env, wbc=wbc, limb_cols=limb_cols)
 
 
-def plan_start_offset(env: HumanoidEnv, plan, wbc: WholeBodyController, point_feet: bool) -> np.ndarray:
+def plan_start_offset(env: HumanoidEnv, plan: ContactPlan, wbc: WholeBodyController, point_feet: bool) -> np.ndarray:
     """[m] (x, y), world: how far the robot must move so that its feet stand on the plan's first footholds.
 
     The plan puts the soles' midpoint (a humanoid) or the CoM (point feet) at the world origin; the URDF's
