@@ -30,7 +30,7 @@ from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY, cross, rot_z
 from acmpc.mpc import LimbTorque, skew
 from acmpc.planning import ContactPlan
-from acmpc.robot import QuadrupedParams, centroidal_state
+from acmpc.robot import QuadrupedParams, RobotParams, centroidal_state
 from acmpc.runlog import RunLog
 from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
 
@@ -66,15 +66,13 @@ class PybulletRun:
         if not self.feet:
             self.feet = [FootSwitch() for _ in range(self.wbc.contacts.n_surfaces)]
 
-    def sole_offset_xy(self, yaw: float) -> np.ndarray:
-        """[m] (x, y), world: a flat foot's frame -> the centre of its sole (the plan's footstep position) at
-        heading ``yaw``; `acmpc.robot.RobotSpec.sole_offset` (G1 35 mm forward, Talos 0; point feet 0)."""
-        robot = self.setup.robot
-        if isinstance(robot, QuadrupedParams):
-            return np.zeros(2)
-        o = np.asarray(robot.spec.sole_offset[:2], float)
-        c, s = math.cos(yaw), math.sin(yaw)
-        return np.array([c * o[0] - s * o[1], s * o[0] + c * o[1]])
+
+def sole_offset_xy(robot: RobotParams | QuadrupedParams, yaw: float) -> np.ndarray:
+    """[m] (x, y), world: a flat foot's frame -> the centre of its sole (the plan's footstep position) at
+    heading ``yaw``; `acmpc.robot.RobotSpec.sole_offset` (G1 35 mm forward, Talos 0; point feet 0)."""
+    if isinstance(robot, QuadrupedParams):
+        return np.zeros(2)
+    return rot_z(yaw)[:2, :2] @ np.asarray(robot.spec.sole_offset[:2], float)
 
 
 def _yaw(R: np.ndarray) -> float:
@@ -111,7 +109,7 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         arm_frames=() if isinstance(robot, QuadrupedParams) else tuple(robot.spec.hand_frames),
     )
     if pb.start_on_plan:  # the plan's initial footholds are where the robot's feet stand
-        env.shift_start(plan_start_offset(env, setup.controller.plan, wbc, point_feet=isinstance(robot, QuadrupedParams)))
+        env.shift_start(plan_start_offset(env, setup.controller.plan, wbc, robot))
     loaded = sc.payload.mass > 0 or np.any(np.asarray(sc.payload.force) != 0)
     if loaded and sc.payload.kind == "point" and not model.existFrame(sc.payload.link):
         env.close()
@@ -128,13 +126,14 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     return PybulletRun(setup=setup, env=env, wbc=wbc, limb_cols=limb_cols)
 
 
-def plan_start_offset(env: HumanoidEnv, plan: ContactPlan, wbc: WholeBodyController, point_feet: bool) -> np.ndarray:
+def plan_start_offset(env: HumanoidEnv, plan: ContactPlan, wbc: WholeBodyController,
+                      robot: RobotParams | QuadrupedParams) -> np.ndarray:
     """[m] (x, y), world: how far the robot must move so that its feet stand on the plan's first footholds.
 
     The plan puts the soles' midpoint (a humanoid) or the CoM (point feet) at the world origin; the URDF's
     reference pose puts the floating base there, which leaves the feet off the plan by the sole frames'
     position relative to the base (Talos 8.8 mm, G1 36 mm in x, Laikago 4.9 mm).  A foothold is a sole's
-    centre (the mean of its contact points) or a point foot's frame, in the ground plane."""
+    centre (its frame moved by `sole_offset_xy`) or a point foot's frame, in the ground plane."""
     q, _ = env.state()
     pin.framesForwardKinematics(env.model, env.data, q)
     first = {}
@@ -146,8 +145,7 @@ def plan_start_offset(env: HumanoidEnv, plan: ContactPlan, wbc: WholeBodyControl
     d = []
     for i, fid in enumerate(wbc.sole_ids):
         M = env.data.oMf[fid]
-        real = M.translation if point_feet else M.act(np.asarray(wbc.contacts.surfaces[i].points, float).mean(axis=0))
-        d.append(first[i] - real[:2])
+        d.append(first[i] - M.translation[:2] - sole_offset_xy(robot, _yaw(M.rotation)))
     return np.mean(d, axis=0)
 
 
@@ -235,7 +233,7 @@ def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | Non
         pos = np.asarray(step.position, float) + rot_z(step.yaw)[:, :2] @ delta
         dt = t - (late_since if late_since is not None else t)
         pos = pos.copy()
-        pos[:2] -= run.sole_offset_xy(float(step.yaw))  # the whole-body QP moves the foot's frame
+        pos[:2] -= sole_offset_xy(run.setup.robot, float(step.yaw))  # the whole-body QP moves the foot's frame
         pos[2] = sole_z - LATE_DESCENT_SPEED * dt
         return SwingTarget(pos, np.array([0.0, 0.0, -LATE_DESCENT_SPEED]), np.zeros(3), float(step.yaw))
     pos, vel, acc, yaw = traj
@@ -251,7 +249,7 @@ def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | Non
         shift = rot_z(nxt.yaw)[:, :2] @ delta
         pos += b * shift
         vel += bd / T * shift
-    pos[:2] -= run.sole_offset_xy(float(yaw))  # the plan moves the sole's centre, the whole-body QP its frame
+    pos[:2] -= sole_offset_xy(run.setup.robot, float(yaw))  # the plan moves the sole's centre, the whole-body QP its frame
     return SwingTarget(pos, vel, np.asarray(acc, float), float(yaw))
 
 
@@ -260,7 +258,7 @@ def _land(run: PybulletRun, foot: int, step) -> None:
     oMf = run.env.data.oMf[run.wbc.sole_ids[foot]]
     yaw = _yaw(oMf.rotation)
     centre = oMf.translation.copy()
-    centre[:2] += run.sole_offset_xy(yaw)
+    centre[:2] += sole_offset_xy(run.setup.robot, yaw)
     centre[2] = 0.0
     run.setup.controller.land(step, centre, yaw)
 

@@ -170,7 +170,6 @@ def test_mass_matches_pinocchio(env):
     assert env.pinocchio_mass == pytest.approx(90.27, abs=0.01)
 
 
-
 def test_links_without_inertial_are_massless_as_in_the_urdf_spec(tmp_path: Path) -> None:
     """PyBullet would give a link without <inertial> 1 kg (G1 read 37.34 kg, Pinocchio 33.34): the world
     makes such fixed links (and a root) massless, as the URDF spec and Pinocchio read them."""

@@ -231,7 +231,7 @@ def test_the_robot_starts_on_the_plans_footholds(robot: str) -> None:
     for on in (True, False):
         run = build_pybullet(load_scenario(cfg, [*sets, f"pybullet.start_on_plan={str(on).lower()}"]))
         try:
-            off = plan_start_offset(run.env, run.setup.controller.plan, run.wbc, point_feet=robot == "laikago")
+            off = plan_start_offset(run.env, run.setup.controller.plan, run.wbc, run.setup.robot)
             if on:
                 assert np.abs(off).max() < 1e-9, off
             elif robot == "talos":
