@@ -25,7 +25,7 @@ import pinocchio as pin
 from acmpc.runner import MpcInputs, run_closed_loop
 from acmpc.setup import Setup, build_setup
 from acmpc.config import Scenario
-from acmpc.contacts import ContactSet, ContactSurface
+from acmpc.contacts import ContactSet, ContactSurface, sphere_foot
 from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY, cross, rot_z
 from acmpc.mpc import LimbTorque, skew
@@ -67,11 +67,13 @@ class PybulletRun:
             self.feet = [FootSwitch() for _ in range(self.wbc.contacts.n_surfaces)]
 
 
-def sole_offset_xy(robot: RobotParams | QuadrupedParams, yaw: float) -> np.ndarray:
-    """[m] (x, y), world: a flat foot's frame -> the centre of its sole (the plan's footstep position) at
-    heading ``yaw``; `acmpc.robot.RobotSpec.sole_offset` (G1 35 mm forward, Talos 0; point feet 0)."""
+def foothold_offset_xy(robot: RobotParams | QuadrupedParams, foot: int, yaw: float, rotation: np.ndarray) -> np.ndarray:
+    """[m] (x, y), world: a foot's frame -> its foothold (the plan's footstep position).  A flat foot's:
+    the centre of its sole at heading ``yaw`` (`acmpc.robot.RobotSpec.sole_offset`: G1 35 mm forward,
+    Talos 0); a point foot's: the bottom of its sphere for the frame's world ``rotation`` (3, 3)
+    (`acmpc.robot.QuadrupedSpec.foot_centres`: 0 for a sphere centred on the frame, ANYmal's 7 mm)."""
     if isinstance(robot, QuadrupedParams):
-        return np.zeros(2)
+        return np.asarray(rotation, float)[:2] @ np.asarray(robot.spec.foot_centres[foot], float)
     return rot_z(yaw)[:2, :2] @ np.asarray(robot.spec.sole_offset[:2], float)
 
 
@@ -93,9 +95,9 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     env = HumanoidEnv(robot.spec, gui=pb.gui, lateral_friction=pb.friction, params=robot, terrain=terrain, leg_collisions=pb.leg_collisions)
     model = env.model
     # the whole-body QP's contacts: the same surfaces as the MPC's, their points in the foot frames (a
-    # sole's corners; a point foot's sphere bottom, below its frame along world z: see acmpc.wbc)
+    # sole's corners; a point foot's sphere, which touches at its bottom: see acmpc.wbc)
     if isinstance(robot, QuadrupedParams):
-        contacts = ContactSet(tuple(ContactSurface(f, np.array([[0.0, 0.0, -robot.spec.foot_radius]])) for f in robot.spec.foot_frames))
+        contacts = ContactSet(tuple(sphere_foot(f, c, robot.spec.foot_radius) for f, c in zip(robot.spec.foot_frames, robot.spec.foot_centres)))
         torso = robot.spec.trunk_frame
     else:
         contacts = ContactSet(tuple(ContactSurface(sole.frame, np.asarray(sole.corners, float)) for sole in (robot.left, robot.right)))
@@ -133,7 +135,7 @@ def plan_start_offset(env: HumanoidEnv, plan: ContactPlan, wbc: WholeBodyControl
     The plan puts the soles' midpoint (a humanoid) or the CoM (point feet) at the world origin; the URDF's
     reference pose puts the floating base there, which leaves the feet off the plan by the sole frames'
     position relative to the base (Talos 8.8 mm, G1 36 mm in x, Laikago 4.9 mm).  A foothold is a sole's
-    centre (its frame moved by `sole_offset_xy`) or a point foot's frame, in the ground plane."""
+    centre or a point foot's sphere bottom (its frame moved by `foothold_offset_xy`), in the ground plane."""
     q, _ = env.state()
     pin.framesForwardKinematics(env.model, env.data, q)
     first = {}
@@ -145,7 +147,7 @@ def plan_start_offset(env: HumanoidEnv, plan: ContactPlan, wbc: WholeBodyControl
     d = []
     for i, fid in enumerate(wbc.sole_ids):
         M = env.data.oMf[fid]
-        d.append(first[i] - M.translation[:2] - sole_offset_xy(robot, _yaw(M.rotation)))
+        d.append(first[i] - M.translation[:2] - foothold_offset_xy(robot, i, _yaw(M.rotation), M.rotation))
     return np.mean(d, axis=0)
 
 
@@ -233,7 +235,7 @@ def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | Non
         pos = np.asarray(step.position, float) + rot_z(step.yaw)[:, :2] @ delta
         dt = t - (late_since if late_since is not None else t)
         pos = pos.copy()
-        pos[:2] -= sole_offset_xy(run.setup.robot, float(step.yaw))  # the whole-body QP moves the foot's frame
+        pos[:2] -= foothold_offset_xy(run.setup.robot, foot, float(step.yaw), run.env.data.oMf[run.wbc.sole_ids[foot]].rotation)  # the whole-body QP moves the foot's frame
         pos[2] = sole_z - LATE_DESCENT_SPEED * dt
         return SwingTarget(pos, np.array([0.0, 0.0, -LATE_DESCENT_SPEED]), np.zeros(3), float(step.yaw))
     pos, vel, acc, yaw = traj
@@ -249,7 +251,7 @@ def _swing_target(run: PybulletRun, foot: int, t: float, late_since: float | Non
         shift = rot_z(nxt.yaw)[:, :2] @ delta
         pos += b * shift
         vel += bd / T * shift
-    pos[:2] -= sole_offset_xy(run.setup.robot, float(yaw))  # the plan moves the sole's centre, the whole-body QP its frame
+    pos[:2] -= foothold_offset_xy(run.setup.robot, foot, float(yaw), run.env.data.oMf[run.wbc.sole_ids[foot]].rotation)  # the plan moves the foothold, the whole-body QP the frame
     return SwingTarget(pos, vel, np.asarray(acc, float), float(yaw))
 
 
@@ -258,7 +260,7 @@ def _land(run: PybulletRun, foot: int, step) -> None:
     oMf = run.env.data.oMf[run.wbc.sole_ids[foot]]
     yaw = _yaw(oMf.rotation)
     centre = oMf.translation.copy()
-    centre[:2] += sole_offset_xy(run.setup.robot, yaw)
+    centre[:2] += foothold_offset_xy(run.setup.robot, foot, yaw, oMf.rotation)
     centre[2] = 0.0
     run.setup.controller.land(step, centre, yaw)
 
@@ -445,9 +447,8 @@ class PybulletPlant:
                 continue
             cols = self.run.limb_cols[g]
             J6 = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-            rot = data.oMf[fid].rotation
-            for i, corner in enumerate(wbc.corners[g]):
-                Ji = J6[:3, cols] - skew(rot @ corner) @ J6[3:, cols]  # the point's world position Jacobian
+            for i, r in enumerate(wbc.contact_offsets(g, data.oMf[fid].rotation)):
+                Ji = J6[:3, cols] - skew(r) @ J6[3:, cols]  # the point's world position Jacobian
                 jac[g, : cols.size, i, :] = -Ji.T
             lim = ratio * model.effortLimit[cols]
             lo[g, : cols.size] = -lim - nle[cols]
@@ -458,7 +459,7 @@ class PybulletPlant:
         """(feet,) [N]: the normal force each point foot's leg can push in this configuration.
 
         ``pybullet.force_cap_ratio`` times the largest f_z with |J' f_z e_z| <= the URDF torque limits of
-        the leg's joints (J the foot's world-aligned position Jacobian); None when off or not point feet."""
+        the leg's joints (J the world-aligned position Jacobian of the foot's contact point); None when off or not point feet."""
         ratio = self.sc.pybullet.force_cap_ratio
         env = self.run.env
         if ratio <= 0 or not env.quadruped:
@@ -467,7 +468,10 @@ class PybulletPlant:
         caps = np.empty(len(self.run.wbc.sole_ids))
         limits = model.effortLimit[6:]
         for j, fid in enumerate(self.run.wbc.sole_ids):
-            tau_per_n = np.abs(pin.computeFrameJacobian(model, data, self.q, fid, pin.LOCAL_WORLD_ALIGNED)[2, 6:])
+            J6 = pin.computeFrameJacobian(model, data, self.q, fid, pin.LOCAL_WORLD_ALIGNED)
+            frame = model.frames[fid]
+            r = self.run.wbc.contact_offsets(j, (data.oMi[frame.parentJoint] * frame.placement).rotation)[0]
+            tau_per_n = np.abs(J6[2, 6:] - (skew(r) @ J6[3:, 6:])[2])  # the contact point's vertical Jacobian row
             legs = tau_per_n > 1e-6
             caps[j] = ratio * float(np.min(limits[legs] / tau_per_n[legs])) if legs.any() else np.inf
         return caps

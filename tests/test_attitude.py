@@ -10,7 +10,7 @@ import pytest
 
 from acmpc.adaptation import AdaptiveGains
 from acmpc.attitude import AttitudeGains, MomentEstimator, attitude_error
-from acmpc.contacts import ContactSet, ContactSurface
+from acmpc.contacts import ContactSet, sphere_foot
 from acmpc.exceptions import ConfigError
 from acmpc.mpc import MpcQP, MpcSettings
 from acmpc.robot import load_quadruped, quadruped_preset, resolve_robot_path
@@ -88,7 +88,7 @@ def test_wbc_realises_an_external_moment_through_the_feet() -> None:
     """A pure moment on the trunk, known to the WBC, is balanced by the foot forces (standing Laikago)."""
     robot = load_quadruped(quadruped_preset("laikago"))
     model = pin.buildModelFromUrdf(resolve_robot_path(robot.spec.urdf), pin.JointModelFreeFlyer())
-    contacts = ContactSet(tuple(ContactSurface(f, np.array([[0.0, 0.0, -robot.spec.foot_radius]])) for f in robot.spec.foot_frames))
+    contacts = ContactSet(tuple(sphere_foot(f, c, robot.spec.foot_radius) for f, c in zip(robot.spec.foot_frames, robot.spec.foot_centres)))
     wbc = WholeBodyController(model, contacts, robot.spec.trunk_frame, np.asarray(robot.q_ref), dataclasses.replace(WbcSettings(), w_force=1e-3))
     q, v = np.asarray(robot.q_ref), np.zeros(model.nv)
     data = model.createData()

@@ -293,6 +293,39 @@ def test_quadruped_trots_in_pybullet(config: str, tmp_path: Path) -> None:
     assert log["forces"].shape[1:] == (4, 3) and "foot_force_fl" in log.files
 
 
+def test_anymal_stands_on_its_sphere_bottoms(tmp_path: Path) -> None:
+    """ANYmal C's foot spheres are centred 22.5 mm up the shank from its foot frames: the contact is 7 mm
+    beside the frame.  With the contact put below the frame (the earlier point-foot model) the whole-body
+    QP's torques made the ground push 8 N more than the MPC asked for, and the estimator took those 8 N
+    for an upward payload (theta_hat_z = +8.1 N while standing unloaded); with the sphere's bottom the
+    realised and the commanded forces agree."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "anymal_c_trot_payload.toml",
+                       ["payload.mass=0", "walk.n_steps=0", "walk.initial_stand_s=1.0", "walk.final_stand_s=0.5",
+                        "output.plots=false", "output.video=false"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
+    log = np.load(tmp_path / "log.npz")
+    feet = ("lf", "rf", "lh", "rh")
+    late = log["t"] > 1.0
+    measured = sum(log[f"foot_force_{f}"][late, 2] for f in feet)
+    commanded = sum(log[f"mpc_force_{f}"][late, 2] for f in feet)
+    assert np.abs(measured - commanded).max() < 1.0, np.abs(measured - commanded).max()
+    assert abs(log["theta_hat"][-1, 2]) < 1.0, log["theta_hat"][-1]
+
+
+@pytest.mark.slow
+def test_anymal_carries_an_unknown_load_that_the_nominal_mpc_falls_with(tmp_path: Path) -> None:
+    """ANYmal C, a robot of the user's own (URDF, SRDF standing configuration, foot spheres from the
+    URDF), trots 8 steps with an unknown 20 kg (38 %) box on its trunk; the nominal MPC falls within 1.1 s."""
+    base = ["walk.n_steps=8", "output.plots=false", "output.video=false"]
+    cfg = ROOT / "configs" / "pybullet" / "anymal_c_trot_payload.toml"
+    s = run_pybullet(build_pybullet(load_scenario(cfg, base)), tmp_path / "a", video=False)
+    assert not s["fell"], s
+    assert s["theta_rel_err"] < 0.05 and s["com_height_err_final_m"] < 0.005, s
+    nominal = load_scenario(cfg, [*base, "controller.adaptive=false", "controller.stability_constraints=false"])
+    assert run_pybullet(build_pybullet(nominal), tmp_path / "n", video=False)["fell"]
+
+
 @pytest.mark.slow
 def test_unknown_lateral_offset_of_a_quadruped_payload_is_estimated_as_a_moment(tmp_path: Path) -> None:
     """Laikago, 18 kg box on the trunk 3 cm to the left of where the controller puts theta: the

@@ -296,8 +296,76 @@ def test_a_point_foot_robot_of_your_own():
     assert go1.foot_radius == pytest.approx(float(sphere.get("radius")))
     root = {j.find("child").get("link") for j in urdf.findall("joint")}
     assert go1.trunk_frame in {l.get("name") for l in urdf.findall("link")} - root  # a link that is nobody's child
+    assert go1.foot_centres == ((0.0, 0.0, 0.0),) * 4  # spheres centred on the frames
     params = load_quadruped(go1)
     np.testing.assert_allclose(params.feet[:, 2], -params.com_height, atol=1e-9)  # the feet on the ground
+
+
+ANYMAL = dict(name="anymal_c", urdf="anymal_c_simple_description/urdf/anymal.urdf", srdf="anymal_c_simple_description/srdf/anymal.srdf",
+              reference_configuration="standing", foot_frames=("LF_FOOT", "RF_FOOT", "LH_FOOT", "RH_FOOT"))
+
+
+def test_a_point_foot_robot_stands_in_its_srdf_configuration_on_its_sphere_bottoms():
+    """ANYmal C: the standing configuration is the SRDF's group state (the config's srdf and
+    reference_configuration, which the point-foot loader used to ignore, leaving the legs straight), and
+    its feet are spheres of 3 cm centred 22.5 mm up the shank from the foot frames: the radius and the
+    centres come from the URDF, each sphere's bottom stands on z = 0 at q_ref, and those bottoms (7 mm
+    beside the frames, 8.6 mm below them) are the contact points the controller uses."""
+    from acmpc.config import RobotConfig
+    from acmpc.robot import foot_contact_offsets, load_quadruped, quadruped_spec
+
+    spec = quadruped_spec(RobotConfig(**ANYMAL))
+    assert spec.foot_radius == pytest.approx(0.03)
+    np.testing.assert_allclose(spec.foot_centres, [[0.0, 0.0, 0.0225]] * 4, atol=1e-12)
+    params = load_quadruped(spec)
+    model = load_pinocchio_model(spec)  # type: ignore[arg-type]
+    pin.loadReferenceConfigurations(model, resolve_robot_path(ANYMAL["srdf"]), False)
+    srdf_q = np.array(model.referenceConfigurations["standing"])
+    np.testing.assert_allclose(params.q_ref[7:], srdf_q[7:], atol=1e-12)  # every joint as the SRDF stands it
+    data = model.createData()
+    geom = pin.buildGeomFromUrdf(model, resolve_robot_path(spec.urdf), pin.COLLISION, package_dirs=[str(robots_dir().parent)])
+    gdata = geom.createData()
+    pin.framesForwardKinematics(model, data, params.q_ref)
+    pin.updateGeometryPlacements(model, data, geom, gdata, params.q_ref)
+    com = pin.centerOfMass(model, data, params.q_ref)
+    for k, f in enumerate(spec.foot_frames):
+        fid = model.getFrameId(f)
+        sphere = next(g for i, g in enumerate(geom.geometryObjects) if g.parentJoint == model.frames[fid].parentJoint
+                      and type(g.geometry).__name__ == "Sphere" and g.geometry.radius == pytest.approx(0.03))
+        i = geom.getGeometryId(sphere.name)
+        bottom = gdata.oMg[i].translation - np.array([0.0, 0.0, 0.03])
+        assert bottom[2] == pytest.approx(0.0, abs=1e-9)
+        np.testing.assert_allclose(params.feet[k], bottom - com, atol=1e-9)
+        offset = foot_contact_offsets(spec, [data.oMf[m].rotation for m in (model.getFrameId(x) for x in spec.foot_frames)])[k]
+        assert 0.005 < np.linalg.norm(offset[:2]) < 0.01 and offset[2] == pytest.approx(-0.0086, abs=2e-4)
+    # overrides go on top of the SRDF's configuration
+    bent = load_quadruped(quadruped_spec(RobotConfig(**ANYMAL, joint_overrides={"LF_KFE": -0.7, "RF_KFE": -0.7, "LH_KFE": 0.7, "RH_KFE": 0.7})))
+    j = model.joints[model.getJointId("LF_KFE")].idx_q
+    assert bent.q_ref[j] == -0.7 and bent.q_ref[j - 2] == srdf_q[j - 2]  # LF_HAA still the SRDF's
+
+
+@pytest.mark.parametrize("change,field,says", [
+    (dict(reference_configuration=""), "robot.reference_configuration", "standing"),  # an SRDF without its group state
+    (dict(reference_configuration="crouch"), "robot.reference_configuration", "allowed: standing"),
+    (dict(srdf="", reference_configuration="standing"), "robot.reference_configuration", "robot.srdf"),
+])
+def test_a_point_foot_srdf_configuration_is_checked(change: dict, field: str, says: str):
+    from acmpc.config import RobotConfig
+    from acmpc.robot import load_quadruped, quadruped_spec
+
+    with pytest.raises(ConfigError, match=f"^{field}:.*{says}"):
+        load_quadruped(quadruped_spec(RobotConfig(**{**ANYMAL, **change})))
+
+
+def test_a_foot_sphere_centre_needs_its_radius():
+    from acmpc.config import RobotConfig
+
+    with pytest.raises(ConfigError, match="^robot.foot_sphere_centre:"):
+        RobotConfig(**ANYMAL, foot_sphere_centre=(0.0, 0.0, 0.0225))
+    given = RobotConfig(**ANYMAL, foot_radius=0.03, foot_sphere_centre=(0.0, 0.0, 0.0225))
+    from acmpc.robot import quadruped_spec
+
+    assert quadruped_spec(given).foot_centres == ((0.0, 0.0, 0.0225),) * 4
 
 
 @pytest.mark.parametrize("change,field", [

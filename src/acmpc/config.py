@@ -68,6 +68,7 @@ class RobotConfig:
     # collision sphere in the URDF), the link a trunk payload sits on ("": the preset's, or the URDF's root link)
     foot_frames: tuple[str, ...] = ()
     foot_radius: float | None = None
+    foot_sphere_centre: tuple[float, float, float] | None = None  # [m] in the foot frame (None: the URDF's sphere, or 0 with foot_radius)
     trunk_frame: str = ""
 
     def __post_init__(self) -> None:
@@ -76,7 +77,10 @@ class RobotConfig:
             raise ConfigError("robot.foot_frames", f"expected 4 frame names (front-left, front-right, rear-left, rear-right), got {self.foot_frames!r}")
         if self.foot_radius is not None and (not _is_number(self.foot_radius) or not self.foot_radius >= 0):
             raise ConfigError("robot.foot_radius", f"must be a number >= 0 [m], got {self.foot_radius!r}")
-        for name, n in (("sole_offset", 3), ("sole_half_extents", 2)):
+        if self.foot_sphere_centre is not None and self.foot_radius is None:
+            raise ConfigError("robot.foot_sphere_centre", "given without robot.foot_radius: give both (the sphere's radius [m] and "
+                                                          "its centre in the foot frame [m]), or neither (both from the URDF)")
+        for name, n in (("sole_offset", 3), ("sole_half_extents", 2), ("foot_sphere_centre", 3)):
             v = getattr(self, name)
             if v is not None and (len(v) != n or not all(_is_number(x) for x in v)):
                 raise ConfigError(f"robot.{name}", f"expected a list of {n} numbers, got {v!r}")

@@ -23,15 +23,21 @@ from .exceptions import ConfigError
 
 @dataclass(frozen=True, eq=False)
 class ContactSurface:
-    """One foot: ``name``, and its contact points (k, 3) [m] in the surface frame (x forward, z up)."""
+    """One foot: ``name``, and its contact points (k, 3) [m] in the surface frame (x forward, z up).
+
+    ``radius`` [m]: a foot sphere's radius, for a foot that rolls (a point foot): its point is then the
+    sphere's centre and the contact is ``radius`` below it along world z; 0 for a sole."""
 
     name: str
     points: np.ndarray
+    radius: float = 0.0
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 1 or not np.all(np.isfinite(pts)):
             raise ConfigError(f"contacts.{self.name}", f"points must be a (k >= 1, 3) array of finite numbers, got shape {pts.shape}")
+        if not isinstance(self.radius, (int, float)) or isinstance(self.radius, bool) or not self.radius >= 0:
+            raise ConfigError(f"contacts.{self.name}.radius", f"must be a number >= 0 [m], got {self.radius!r}")
         pts.setflags(write=False)
         object.__setattr__(self, "points", pts)
 
@@ -50,6 +56,12 @@ def sole(name: str, half_x: float, half_y: float) -> ContactSurface:
 def point_foot(name: str) -> ContactSurface:
     """A point foot: one contact point at the surface frame's origin (a 3-D force, no torque)."""
     return ContactSurface(name, np.zeros((1, 3)))
+
+
+def sphere_foot(name: str, centre, radius: float) -> ContactSurface:
+    """A point foot as the whole-body controller sees it: a sphere of ``radius`` [m] centred at ``centre``
+    [m] in the foot frame ``name``; it touches the ground at the sphere's bottom (a 3-D force, no torque)."""
+    return ContactSurface(name, np.asarray(centre, float).reshape(1, 3), float(radius))
 
 
 @dataclass(frozen=True, eq=False)

@@ -295,23 +295,28 @@ def _frame_id(model: pin.Model, name: str, field: str) -> int:
     return model.getFrameId(name)
 
 
+def _srdf_configuration(model: pin.Model, srdf: str | None, name: str | None) -> np.ndarray:
+    """The configuration ``name`` (an SRDF group state) of ``srdf``; the neutral one when both are None."""
+    if name is None:
+        if srdf is not None:
+            pin.loadReferenceConfigurations(model, resolve_robot_path(srdf, "robot.srdf"), False)
+            names = [entry.key() for entry in model.referenceConfigurations]
+            raise ConfigError("robot.reference_configuration",
+                              f"robot.srdf given without the group state to start from; allowed: {', '.join(names) or '(none in the SRDF)'}")
+        return pin.neutral(model)
+    if srdf is None:
+        raise ConfigError("robot.reference_configuration", f"{name!r} given but robot.srdf is None")
+    pin.loadReferenceConfigurations(model, resolve_robot_path(srdf, "robot.srdf"), False)
+    names = [entry.key() for entry in model.referenceConfigurations]
+    if name not in names:
+        raise ConfigError("robot.reference_configuration", f"{name!r} not in the SRDF; allowed: {', '.join(names)}")
+    return np.array(model.referenceConfigurations[name], dtype=float)
+
+
 def _reference_q(spec: RobotSpec, model: pin.Model) -> np.ndarray:
     """Reference configuration (before the base height is fixed)."""
-    q = pin.neutral(model)
-    if spec.reference_configuration is not None:
-        if spec.srdf is None:
-            raise ConfigError(
-                "robot.reference_configuration",
-                f"{spec.reference_configuration!r} given but robot.srdf is None",
-            )
-        pin.loadReferenceConfigurations(model, resolve_robot_path(spec.srdf, "robot.srdf"), False)
-        names = [entry.key() for entry in model.referenceConfigurations]
-        if spec.reference_configuration not in names:
-            raise ConfigError(
-                "robot.reference_configuration",
-                f"{spec.reference_configuration!r} not in the SRDF; allowed: {', '.join(names)}",
-            )
-        q = np.array(model.referenceConfigurations[spec.reference_configuration], dtype=float)
+    q = _srdf_configuration(model, spec.srdf, spec.reference_configuration) if spec.reference_configuration is not None \
+        else pin.neutral(model)
     for joint, angle in spec.joint_overrides:
         if not model.existJointName(joint):
             raise ConfigError("robot.joint_overrides", f"joint {joint!r} not in the model")
@@ -483,9 +488,12 @@ class QuadrupedSpec:
     """A point-foot robot from its URDF (immutable).
 
     foot_frames: the feet in the planner's order (front-left, front-right, rear-left, rear-right);
-    foot_radius [m]: the foot sphere's radius (the contact point is that far below the frame
-    origin when standing); stance: ((joint, angle [rad]), ...) of the standing configuration
-    (the base height is then set so the feet touch z = 0); trunk_frame: the body the payload sits on.
+    foot_radius [m]: the foot sphere's radius; foot_centres: ((x, y, z) [m], ...) each foot sphere's
+    centre in its foot frame (zeros: centred on the frame).  A foot touches the ground at the bottom of
+    its sphere: frame origin + R_frame centre - radius e_z (world); stance: ((joint, angle [rad]), ...) applied to the
+    standing configuration, which is ``reference_configuration`` of ``srdf`` (an SRDF group state) or,
+    when that is None, the URDF's neutral one (the base height is then set so the feet touch z = 0);
+    trunk_frame: the body the payload sits on.
     """
 
     name: str
@@ -494,6 +502,9 @@ class QuadrupedSpec:
     foot_radius: float
     stance: tuple[tuple[str, float], ...]
     trunk_frame: str
+    srdf: str | None = None
+    reference_configuration: str | None = None
+    foot_centres: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0),) * 4
 
 
 def _stance(thigh: float, calf: float) -> tuple[tuple[str, float], ...]:
@@ -546,11 +557,13 @@ def quadruped_spec(cfg) -> QuadrupedSpec:
                 raise ConfigError("robot.joint_overrides", f"{', '.join(map(repr, unknown))} not a stance joint of {cfg.name}; allowed: {', '.join(stance)}")
             stance.update({str(k): float(v) for k, v in cfg.joint_overrides.items()})
             spec = dataclasses.replace(spec, stance=tuple(stance.items()))
-        changes = {k: getattr(cfg, k) for k in ("urdf", "trunk_frame") if getattr(cfg, k)}
+        changes = {k: getattr(cfg, k) for k in ("urdf", "trunk_frame", "srdf", "reference_configuration") if getattr(cfg, k)}
         if cfg.foot_frames:
             changes["foot_frames"] = tuple(cfg.foot_frames)
         if cfg.foot_radius is not None:
             changes["foot_radius"] = float(cfg.foot_radius)
+        if cfg.foot_sphere_centre is not None:
+            changes["foot_centres"] = (tuple(float(x) for x in cfg.foot_sphere_centre),) * 4
         return dataclasses.replace(spec, **changes) if changes else spec
     if not cfg.urdf:
         raise ConfigError("robot.urdf", f"{cfg.name!r} is not a preset (quadrupeds: {', '.join(_QUADRUPEDS)}): "
@@ -558,11 +571,16 @@ def quadruped_spec(cfg) -> QuadrupedSpec:
     model = pin.buildModelFromUrdf(resolve_robot_path(cfg.urdf), pin.JointModelFreeFlyer())
     for f in cfg.foot_frames:
         _frame_id(model, f, "robot.foot_frames")
-    radius = float(cfg.foot_radius) if cfg.foot_radius is not None else _foot_sphere_radius(cfg.urdf, model, tuple(cfg.foot_frames))
     trunk = cfg.trunk_frame or model.frames[_root_body_frame(model)].name
     _frame_id(model, trunk, "robot.trunk_frame")
     stance = tuple((str(k), float(v)) for k, v in cfg.joint_overrides.items())
-    return QuadrupedSpec(cfg.name, cfg.urdf, tuple(cfg.foot_frames), radius, stance, trunk)
+    spec = QuadrupedSpec(cfg.name, cfg.urdf, tuple(cfg.foot_frames), 0.0, stance, trunk,
+                         srdf=cfg.srdf or None, reference_configuration=cfg.reference_configuration or None)
+    if cfg.foot_radius is not None:
+        centre = tuple(float(x) for x in cfg.foot_sphere_centre) if cfg.foot_sphere_centre is not None else (0.0, 0.0, 0.0)
+        return dataclasses.replace(spec, foot_radius=float(cfg.foot_radius), foot_centres=(centre,) * 4)
+    radius, centres = _foot_spheres(cfg.urdf, model, spec.foot_frames)
+    return dataclasses.replace(spec, foot_radius=radius, foot_centres=centres)
 
 
 def _root_body_frame(model: pin.Model) -> int:
@@ -573,21 +591,49 @@ def _root_body_frame(model: pin.Model) -> int:
     raise ConfigError("robot.trunk_frame", "the URDF has no root link body frame; give robot.trunk_frame")
 
 
-def _foot_sphere_radius(urdf: str, model: pin.Model, feet: tuple[str, ...]) -> float:
-    """The radius [m] of the collision spheres centred on the foot frames (the same for all four), from the URDF."""
+def _foot_spheres(urdf: str, model: pin.Model, feet: tuple[str, ...]) -> tuple[float, tuple[tuple[float, float, float], ...]]:
+    """The feet's collision spheres in the URDF: their radius [m] (the same for all four) and each centre
+    in its foot frame [m].  A foot's sphere is the one on the foot's body that contains the frame origin
+    (the nearest if several): centred on the frame for most robots, 22.5 mm up the shank for ANYmal."""
     geom = _load_collision_model(urdf, model)
-    radii = []
+    radii, centres = [], []
     for f in feet:
         frame = model.frames[model.getFrameId(f)]
-        found = next((float(g.geometry.radius) for g in geom.geometryObjects
-                      if g.parentJoint == frame.parentJoint and type(g.geometry).__name__ == "Sphere"
-                      and np.linalg.norm(g.placement.translation - frame.placement.translation) < 1e-6), None)
-        if found is None:
-            raise ConfigError("robot.foot_radius", f"no collision sphere centred on {f!r} in the URDF; give the foot radius [m]")
-        radii.append(found)
+        spheres = [(float(g.geometry.radius), np.array(frame.placement.actInv(g.placement.translation)))
+                   for g in geom.geometryObjects if g.parentJoint == frame.parentJoint and type(g.geometry).__name__ == "Sphere"]
+        inside = [(r, c) for r, c in spheres if np.linalg.norm(c) <= r + 1e-9]
+        if not inside:
+            raise ConfigError("robot.foot_radius", f"no collision sphere around {f!r} in the URDF; give the foot radius [m] "
+                                                   "(and robot.foot_sphere_centre, the sphere's centre in the foot frame, if it is not there)")
+        r, c = min(inside, key=lambda rc: float(np.linalg.norm(rc[1])))
+        radii.append(r)
+        centres.append(tuple(0.0 if abs(x) < 1e-12 else float(x) for x in c))
     if max(radii) - min(radii) > 1e-9:
         raise ConfigError("robot.foot_radius", f"the feet's collision spheres differ ({radii} m); give one radius [m]")
-    return radii[0]
+    return radii[0], tuple(centres)  # type: ignore[return-value]
+
+
+def foot_contact_offsets(spec: QuadrupedSpec, rotations) -> np.ndarray:
+    """(4, 3) [m] world: each foot frame's origin -> its contact point (the bottom of its sphere), for the
+    foot frames' world rotations ``rotations`` (4 of (3, 3)): R centre - radius e_z."""
+    out = np.array([np.asarray(R, float) @ np.asarray(c, float) for R, c in zip(rotations, spec.foot_centres)])
+    out[:, 2] -= spec.foot_radius
+    return out
+
+
+def _stance_q(model: pin.Model, spec: QuadrupedSpec) -> np.ndarray:
+    """The standing configuration of ``spec`` before its base height is set: the SRDF group state (or the
+    neutral configuration) with ``spec.stance`` applied."""
+    q = _srdf_configuration(model, spec.srdf, spec.reference_configuration)
+    for joint, angle in spec.stance:
+        if not model.existJointName(joint):
+            raise ConfigError("robot.stance", f"joint {joint!r} not in the model")
+        i = model.joints[model.getJointId(joint)].idx_q
+        lo, hi = model.lowerPositionLimit[i], model.upperPositionLimit[i]
+        if not lo <= angle <= hi:
+            raise ConfigError("robot.joint_overrides", f"{joint} = {angle} rad outside its limits [{lo}, {hi}]")
+        q[i] = float(angle)
+    return q
 
 
 @dataclass(frozen=True, eq=False)
@@ -613,23 +659,15 @@ def load_quadruped(spec: QuadrupedSpec) -> QuadrupedParams:
     model = pin.buildModelFromUrdf(resolve_robot_path(spec.urdf), pin.JointModelFreeFlyer())
     data = model.createData()
     fids = [_frame_id(model, f, "robot.foot_frames") for f in spec.foot_frames]
-    q = pin.neutral(model)
-    for joint, angle in spec.stance:
-        if not model.existJointName(joint):
-            raise ConfigError("robot.stance", f"joint {joint!r} not in the model")
-        i = model.joints[model.getJointId(joint)].idx_q
-        lo, hi = model.lowerPositionLimit[i], model.upperPositionLimit[i]
-        if not lo <= angle <= hi:
-            raise ConfigError("robot.joint_overrides", f"{joint} = {angle} rad outside its limits [{lo}, {hi}]")
-        q[i] = float(angle)
+    q = _stance_q(model, spec)
     pin.framesForwardKinematics(model, data, q)
-    z = np.array([data.oMf[f].translation[2] for f in fids]) - spec.foot_radius
+    z = np.array([data.oMf[f].translation[2] for f in fids]) + foot_contact_offsets(spec, [data.oMf[f].rotation for f in fids])[:, 2]
     q[2] -= z.mean()
     if np.ptp(z) > _FLAT_TOL:
         raise ConfigError("robot.stance", f"the feet are not level at the standing configuration: heights {z.tolist()} m")
     pin.framesForwardKinematics(model, data, q)
     com = np.array(pin.centerOfMass(model, data, q), dtype=float)
-    feet = np.array([data.oMf[f].translation - np.array([0.0, 0.0, spec.foot_radius]) for f in fids]) - com
+    feet = np.array([data.oMf[f].translation for f in fids]) + foot_contact_offsets(spec, [data.oMf[f].rotation for f in fids]) - com
     pin.ccrba(model, data, q, np.zeros(model.nv))
     return QuadrupedParams(
         name=spec.name, mass=float(pin.computeTotalMass(model)), com_height=float(com[2]),

@@ -185,8 +185,9 @@ class WholeBodyController:
     """Inverse-dynamics QP for a free-flyer legged robot: any set of contact surfaces (soles, point feet).
 
     ``contacts``: one surface per foot, named by its Pinocchio frame, its points given in that
-    frame [m] (a sole's corners); a point foot's single point is a *world* offset from its frame
-    (the bottom of the foot sphere, (0, 0, -radius), whatever the leg's angle).
+    frame [m] (a sole's corners); a point foot's single point is its sphere's centre in that frame
+    and its contact is the sphere's bottom, ``radius`` below the centre along world z whatever the
+    leg's angle (`acmpc.contacts.sphere_foot`).
     """
 
     def __init__(
@@ -211,6 +212,7 @@ class WholeBodyController:
         self.sole_ids = tuple(model.getFrameId(surf.name) for surf in contacts.surfaces)
         self.torso_id = model.getFrameId(torso_frame)
         self.corners = tuple(surf.points for surf in contacts.surfaces)  # (k, 3) frame offsets per surface
+        self.radii = tuple(float(surf.radius) for surf in contacts.surfaces)  # [m] a point foot's sphere, 0 for a sole
         self.q_posture = np.asarray(q_posture, float).copy()
         self.nv = model.nv
         arm = arm_joints(model, arm_frames)
@@ -285,6 +287,13 @@ class WholeBodyController:
         drift[:3] -= da[:3] + cross(da[3:], r) + cross(w, cross(w, r))
         drift[3:] -= da[3:]
         return J_rel, -drift - self.settings.kd_loop * (J_rel @ v)
+
+    def contact_offsets(self, surface: int, rotation: np.ndarray) -> np.ndarray:
+        """(k, 3) [m] world: surface ``surface``'s frame origin -> each of its contact points, for the
+        frame's world ``rotation`` (a sole's corners turned with it; a point foot's sphere bottom)."""
+        r = self.corners[surface] @ np.asarray(rotation, float).T
+        r[:, 2] -= self.radii[surface]
+        return r
 
     def frame_id(self, name: str) -> int:
         """Pinocchio frame id of ``name`` (looked up once)."""
@@ -384,9 +393,9 @@ class WholeBodyController:
         if nf:
             J_st = np.concatenate([frames[f][0] for f in lay.stance_feet])  # (6 S, nv)
             R_st = np.stack([frames[f][3].rotation for f in lay.stance_feet])  # (S, 3, 3)
-            r = np.einsum("pij,pj->pi", R_st[lay.slot_of_point], lay.corners)  # sole corners: turned with the sole
-            if lay.point_foot_point.any():  # a point foot's contact: a world offset (its sphere's bottom)
-                r = np.where(lay.point_foot_point[:, None], lay.corners, r)
+            r = np.einsum("pij,pj->pi", R_st[lay.slot_of_point], lay.corners)  # turned with the foot
+            if lay.point_foot_point.any():  # a point foot's contact: its sphere's bottom, below the centre in world z
+                r[:, 2] -= lay.drop
             # corners' world linear Jacobians J_lin - [r]x J_ang: one product with the (3 P, 6 S) map
             A = lay.A0.copy()
             A[lay.skew_rows, lay.skew_cols] = -skew(r)  # (P, 3, 3) blocks -[r]x
@@ -600,6 +609,7 @@ class _Layout:
     slot_of_point: np.ndarray  # (P,) which stance surface (position in stance_feet) each point is on
     corners: np.ndarray  # (P, 3) [m] the points (sole frame; a point foot's: world offset)
     point_foot_point: np.ndarray  # (P,) bool: on a point foot
+    drop: np.ndarray  # (P,) [m] how far below its point (world z) each point's contact is: a point foot's sphere radius, else 0
     point_foot_slot: np.ndarray  # (S,) bool
     eq_start: tuple[int, ...]  # first no-slip row of each stance surface
     eq_rows: tuple[int, ...]  # 6 (sole) or 3 (point foot)
@@ -636,6 +646,7 @@ class _Layout:
         return _Layout(
             stance_feet=feet, nf=3 * P, n=wbc.nv + 3 * P + n_loop, points=points, slot_of_point=slot, corners=corners,
             point_foot_point=pf_slot[slot] if P else np.zeros(0, bool), point_foot_slot=pf_slot,
+            drop=np.array([wbc.radii[f] for f in feet for _ in groups[f]], float),
             eq_start=starts, eq_rows=rows, n_eq=n_eq, n_fixed=n_eq + 5 * P, A0=A0,
             skew_rows=3 * np.arange(P)[:, None, None] + np.arange(3)[None, :, None] + np.zeros(3, int),
             skew_cols=6 * slot[:, None, None] + 3 + np.arange(3)[None, None, :] + np.zeros((3, 1), int),
