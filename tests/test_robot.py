@@ -357,6 +357,15 @@ def test_a_point_foot_srdf_configuration_is_checked(change: dict, field: str, sa
         load_quadruped(quadruped_spec(RobotConfig(**{**ANYMAL, **change})))
 
 
+@pytest.mark.parametrize("change,field", [(dict(foot_radius=0.02), "robot.foot_radius"), (dict(trunk_frame="torso_2_link"), "robot.trunk_frame")])
+def test_point_foot_fields_are_refused_for_a_robot_with_soles(change: dict, field: str):
+    from acmpc.config import RobotConfig
+    from acmpc.robot import robot_spec
+
+    with pytest.raises(ConfigError, match=f"^{field}: only for point-foot robots"):
+        robot_spec(RobotConfig(name="talos", **change))
+
+
 def test_a_foot_sphere_centre_needs_its_radius():
     from acmpc.config import RobotConfig
 
@@ -374,6 +383,8 @@ def test_a_foot_sphere_centre_needs_its_radius():
     (dict(urdf=""), "robot.urdf"),
     (dict(foot_radius=-0.01), "robot.foot_radius"),
     (dict(trunk_frame="nope"), "robot.trunk_frame"),
+    (dict(left_sole_frame="FL_foot"), "robot.left_sole_frame"),  # a field of robots with soles: it would do nothing
+    (dict(sole_half_extents=(0.1, 0.05)), "robot.sole_half_extents"),
 ])
 def test_a_bad_point_foot_robot_is_refused_by_field(change: dict, field: str):
     from acmpc.config import RobotConfig

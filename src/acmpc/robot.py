@@ -134,6 +134,7 @@ def robot_spec(cfg) -> RobotSpec:
     A name that is not a preset needs ``robot.urdf``, ``robot.left_sole_frame``,
     ``robot.right_sole_frame``, ``robot.left_hand_frame`` and ``robot.right_hand_frame``.
     """
+    _refuse_fields(cfg, ("foot_radius", "foot_sphere_centre", "trunk_frame"), "point-foot robots (robot.foot_frames)", "a robot with soles")
     base = _PRESETS.get(cfg.name)
     if base is None:
         missing = [k for k in ("urdf", "left_sole_frame", "right_sole_frame", "left_hand_frame", "right_hand_frame") if not getattr(cfg, k)]
@@ -534,6 +535,14 @@ def quadruped_preset(name: str) -> QuadrupedSpec:
         raise ConfigError("robot.name", f"unknown quadruped {name!r}; allowed: {', '.join(_QUADRUPEDS)}") from None
 
 
+def _refuse_fields(cfg, fields: tuple[str, ...], used_by: str, robot: str) -> None:
+    """A `ConfigError` naming the first of ``fields`` the config sets: it does nothing for this kind of robot."""
+    for name in fields:
+        v = getattr(cfg, name)
+        if v not in ("", None, (), {}):
+            raise ConfigError(f"robot.{name}", f"only for {used_by}; {cfg.name!r} is {robot}: remove it")
+
+
 def is_quadruped(cfg) -> bool:
     """Whether a `acmpc.config.RobotConfig` describes a point-foot robot: a quadruped preset, or ``foot_frames`` given."""
     return cfg.name in _QUADRUPEDS or bool(cfg.foot_frames)
@@ -548,6 +557,8 @@ def quadruped_spec(cfg) -> QuadrupedSpec:
     your own (a name that is not a preset) needs ``urdf`` and ``foot_frames``; its standing configuration is
     the URDF's neutral one with ``joint_overrides`` applied, ``foot_radius`` defaults to the foot frames'
     collision spheres and ``trunk_frame`` to the URDF's root link."""
+    _refuse_fields(cfg, ("left_sole_frame", "right_sole_frame", "sole_offset", "sole_half_extents", "left_hand_frame", "right_hand_frame"),
+                   "robots with soles", "a point-foot robot")
     if cfg.name in _QUADRUPEDS:
         spec = quadruped_preset(cfg.name)
         if cfg.joint_overrides:
