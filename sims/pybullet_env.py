@@ -223,6 +223,7 @@ class Terrain:
         return body
 
 
+BOX_MIN_KG = 1e-3  # [kg] a box payload's mass before it is picked up (PyBullet makes a massless body static)
 MASSLESS_LINK_KG = 1e-6  # PyBullet mass [kg] of a URDF link without <inertial> (massless by the URDF spec)
 MASSLESS_LINK_INERTIA = 1e-10  # its principal inertia [kg m^2]
 
@@ -899,6 +900,28 @@ class HumanoidEnv:
     @property
     def payload_mass(self) -> float:
         return float(sum(pl.mass for pl in self.payloads))
+
+    def set_payload_mass(self, payload: BoxPayload, mass: float) -> None:
+        """Change a box's mass [kg] (its inertia scales with it).  PyBullet makes a body of mass 0 static, so a
+        box is never lighter than `BOX_MIN_KG` (a box not picked up yet: its 1 g hangs in the hands)."""
+        m = max(float(mass), BOX_MIN_KG)
+        a, b, c = payload.size
+        inertia = [m / 12.0 * (b * b + c * c), m / 12.0 * (a * a + c * c), m / 12.0 * (a * a + b * b)]
+        p.changeDynamics(payload.body, -1, mass=m, localInertiaDiagonal=inertia, physicsClientId=self.client)
+        payload.mass = m
+
+    def schedule_payload_mass(self, payload: BoxPayload, mass: float, t_start: float, ramp_s: float) -> None:
+        """Give a box ``mass`` [kg] from ``t_start`` [s] on, growing linearly over ``ramp_s`` [s] (a load picked up),
+        `BOX_MIN_KG` before: its mass is set after every step for the next one."""
+        ramp = _ExternalForce(np.zeros(3), -1, None, None, t_start=t_start, t_end=np.inf, ramp_s=ramp_s)
+
+        def update(env: "HumanoidEnv") -> None:
+            target = mass * ramp.scale(env.time) if env.time >= t_start else 0.0
+            if max(target, BOX_MIN_KG) != payload.mass:
+                env.set_payload_mass(payload, target)
+
+        self.set_payload_mass(payload, mass * ramp.scale(self.time) if self.time >= t_start else 0.0)
+        self.add_step_callback(update)
 
     # ------------------------------------------------------------------ contacts
 

@@ -163,18 +163,24 @@ def limb_joint_columns(model: pin.Model, frame_ids) -> list[np.ndarray]:
 def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> None:
     """The scenario's payload and push in the PyBullet world (unknown to every controller).
 
-    A box is held by the hands; a point load acts at ``payload.offset`` from the CoM in the
-    heading frame (``offset_frame = "heading"``) or at a point fixed in ``payload.link``'s URDF
-    frame (``"link"``).  ``push_start_s`` [s]: when the push starts on this controller's clock.
+    A box is held by the hands (strapped on a quadruped's trunk) from t = 0, its weight from
+    ``payload.start_s`` on, growing over ``payload.ramp_s`` (picked up; `HumanoidEnv.schedule_payload_mass`);
+    a point load acts at ``payload.offset`` from the CoM in the heading frame (``offset_frame =
+    "heading"``) or at a point fixed in ``payload.link``'s URDF frame (``"link"``), on the same schedule.
+    ``payload.force`` acts at the first hand (the trunk).  ``push_start_s`` [s]: when the push starts on
+    this controller's clock.
     """
     pl = sc.payload
     if pl.mass > 0 or np.any(np.asarray(pl.force) != 0):
-        if pl.kind == "box" and env.quadruped:  # strapped on the trunk at payload.offset (trunk frame)
-            env.add_box_on_link(pl.mass, pl.box_size, env.spec.trunk_frame, offset=pl.offset)
-        elif pl.kind == "box":
-            env.add_box_payload(pl.mass, size=pl.box_size)
+        if pl.kind == "box":
+            if env.quadruped:  # strapped on the trunk at payload.offset (trunk frame)
+                box, holder = env.add_box_on_link(pl.mass, pl.box_size, env.spec.trunk_frame, offset=pl.offset), env.spec.trunk_frame
+            else:
+                box, holder = env.add_box_payload(pl.mass, size=pl.box_size), env.spec.hand_frames[0]
+            if pl.start_s > 0 or pl.ramp_s > 0:  # the box is in the hands (on the trunk) from t = 0, its weight comes later
+                env.schedule_payload_mass(box, pl.mass, pl.start_s, pl.ramp_s)
             if np.any(np.asarray(pl.force) != 0):
-                env.add_external_force(pl.force, env.spec.hand_frames[0], t_start=pl.start_s)
+                env.add_external_force(pl.force, holder, t_start=pl.start_s, ramp_s=pl.ramp_s)
         else:
             weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
             offset = np.asarray(pl.offset, float)

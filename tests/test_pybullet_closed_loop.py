@@ -293,6 +293,30 @@ def test_quadruped_trots_in_pybullet(config: str, tmp_path: Path) -> None:
     assert log["forces"].shape[1:] == (4, 3) and "foot_force_fl" in log.files
 
 
+@pytest.mark.parametrize("config", ["walk_payload.toml", "laikago_trot_payload.toml"])
+def test_a_box_picked_up_later_weighs_from_then_on(config: str, tmp_path: Path) -> None:
+    """``payload.start_s`` / ``ramp_s`` with a box: it is in the hands (on the trunk) from t = 0 and its
+    weight grows from start_s over ramp_s (a load picked up), as theta_true says.  The box used to weigh
+    its full mass from t = 0 while the log's theta_true said 0 until start_s."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / config,
+                       ["walk.n_steps=0", "walk.initial_stand_s=2.0", "walk.final_stand_s=2.0", "payload.start_s=1.0",
+                        "payload.ramp_s=0.5", "output.plots=false", "output.video=false"])
+    run = build_pybullet(sc)
+    s = run_pybullet(run, tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
+    log = np.load(tmp_path / "log.npz")
+    feet = [k for k in log.files if k.startswith("foot_force_")]
+    ground = sum(log[k][:, 2] for k in feet)
+    weight = s["mass_kg"] * G
+    before = (log["t"] > 0.6) & (log["t"] < 1.0)
+    after = log["t"] > 3.5
+    assert np.abs(ground[before] / weight - 1.0).max() < 0.02  # the box weighs (almost) nothing yet
+    assert np.abs(log["theta_hat"][before, 2]).max() < 5.0
+    np.testing.assert_allclose(log["theta_true"][before], 0.0)
+    assert np.abs(ground[after] / (weight + sc.payload.mass * G) - 1.0).max() < 0.02
+    assert s["theta_rel_err"] < 0.05
+
+
 def test_anymal_stands_on_its_sphere_bottoms(tmp_path: Path) -> None:
     """ANYmal C's foot spheres are centred 22.5 mm up the shank from its foot frames: the contact is 7 mm
     beside the frame.  With the contact put below the frame (the earlier point-foot model) the whole-body
