@@ -555,8 +555,10 @@ def quadruped_spec(cfg) -> QuadrupedSpec:
     ``trunk_frame``, and ``joint_overrides`` ({joint: angle [rad]}) applied to its standing configuration
     (e.g. a straighter stance for heavy loads; the joints must be the preset's stance joints).  A robot of
     your own (a name that is not a preset) needs ``urdf`` and ``foot_frames``; its standing configuration is
-    the URDF's neutral one with ``joint_overrides`` applied, ``foot_radius`` defaults to the foot frames'
-    collision spheres and ``trunk_frame`` to the URDF's root link."""
+    the SRDF group state ``reference_configuration`` of ``srdf`` (or the URDF's neutral one) with
+    ``joint_overrides`` applied, ``foot_radius`` and the spheres' centres (``foot_sphere_centre``) default
+    to the collision sphere around each foot frame in the URDF, and ``trunk_frame`` to the URDF's root link.
+    Fields only robots with soles use are refused by name."""
     _refuse_fields(cfg, ("left_sole_frame", "right_sole_frame", "sole_offset", "sole_half_extents", "left_hand_frame", "right_hand_frame"),
                    "robots with soles", "a point-foot robot")
     if cfg.name in _QUADRUPEDS:
