@@ -219,7 +219,10 @@ def run_placo(sc, out_dir: Path | None = None) -> dict[str, Any]:
     from acmpc_sims.pybullet_env import HumanoidEnv
     from acmpc_sims.pybullet_loop import add_disturbances
 
+    from acmpc.setup import with_default_links
+
     params = load_robot(robot_spec(sc.robot))
+    sc = with_default_links(sc, params)  # the same payload and push links as the MPC runs'
     env = HumanoidEnv(params.spec, gui=sc.pybullet.gui, lateral_friction=sc.pybullet.friction, params=params,
                       leg_collisions=sc.pybullet.leg_collisions)  # the same world as the MPC runs'
     wall0 = time.perf_counter()

@@ -23,6 +23,7 @@ import pinocchio as pin
 from acmpc.config import Scenario, load_scenario
 from acmpc.push_bound import ankle_push_limit
 from acmpc.robot import load_pinocchio_model, load_robot, robot_spec
+from acmpc.setup import with_default_links
 
 ROOT = Path(__file__).resolve().parents[1]
 _G = 9.81
@@ -32,6 +33,7 @@ def push_height(sc: Scenario) -> float:
     """Height [m] of the push link's centre of mass (where PyBullet applies the push) above the robot's
     CoM, at the reference configuration."""
     robot = load_robot(robot_spec(sc.robot))
+    sc = with_default_links(sc, robot)
     model = load_pinocchio_model(robot.spec)
     data = model.createData()
     if not model.existBodyName(sc.push.link):

@@ -30,7 +30,7 @@ from acmpc.exceptions import ConfigError
 from acmpc.model import GRAVITY, cross, rot_z
 from acmpc.mpc import LimbTorque, skew
 from acmpc.planning import ContactPlan
-from acmpc.robot import QuadrupedParams, RobotParams, centroidal_state
+from acmpc.robot import QuadrupedParams, RobotParams, centroidal_state, torso_link
 from acmpc.runlog import RunLog
 from acmpc.wbc import SwingTarget, WbcCommand, WholeBodyController
 
@@ -89,6 +89,7 @@ def _min_jerk(s: float) -> tuple[float, float]:
 def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     """The controller of `build_setup`, a PyBullet world with the payload, and the whole-body QP."""
     setup = build_setup(sc, solver)
+    sc = setup.scenario  # its payload and push links named
     robot = setup.robot
     pb = sc.pybullet
     terrain = Terrain(kind=pb.terrain, height_m=pb.terrain_height_m, block_m=pb.terrain_block_m, seed=pb.terrain_seed)
@@ -101,7 +102,7 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         torso = robot.spec.trunk_frame
     else:
         contacts = ContactSet(tuple(ContactSurface(sole.frame, np.asarray(sole.corners, float)) for sole in (robot.left, robot.right)))
-        torso = "torso_2_link" if model.existFrame("torso_2_link") else model.frames[2].name
+        torso = torso_link(model, robot)
     wbc = WholeBodyController(
         model,
         contacts,

@@ -38,10 +38,10 @@ def test_seeding_same_seed_same_parameters():
     p = a[0]["params"]
     assert 0.1 <= p["forward_speed"] <= 0.3 and -0.2 <= p["yaw_rate"] <= 0.2 and 0.6 <= p["friction"] <= 1.0
     assert {s["mass_kg"] for s in a} == {0.0, 9.0, 15.3, 22.5}
-    # the overrides a trial gets: front load on the pelvis, picked up during a 2 s stand; the same push in both sims
+    # the overrides a trial gets: front load on the root link (the pelvis), picked up during a 2 s stand; the same push in both sims
     front = next(s for s in a if s["kind"] == "front" and s["controller"] == "nominal")
     ov = camp.trial_overrides(front)
-    assert "payload.link=\"base_link\"" in ov and "walk.initial_stand_s=2.0" in ov and "controller.adaptive=false" in ov
+    assert "payload.link=\"\"" in ov and "walk.initial_stand_s=2.0" in ov and "controller.adaptive=false" in ov
     assert not any(o.startswith("pybullet.") for o in ov)
     ov_pb = camp.trial_overrides({**front, "sim": "pybullet"})
     assert any(o.startswith("pybullet.friction") for o in ov_pb)
@@ -180,3 +180,23 @@ def test_quadruped_cells_put_the_box_on_the_trunk():
         if s["kind"] == "trunk_uneven":
             seeds.add(sc.pybullet.terrain_seed)
     assert seeds == {2000, 2001, 2002}
+
+
+@pytest.mark.parametrize("config,payload_link,push_link", [
+    ("walk.toml", "base_link", "torso_2_link"),          # Talos: as before
+    ("g1_walk_payload.toml", "pelvis", "pelvis"),       # G1 has neither base_link nor torso_2_link
+    ("laikago_trot.toml", "trunk", "trunk"),
+])
+def test_campaign_cells_name_links_the_robot_has(config: str, payload_link: str, push_link: str):
+    """The front-load cell and the pushes used Talos' links (base_link, torso_2_link), so every G1 trial
+    raised; their links are now the robot's own: the point load on the URDF's root link, the push on
+    the torso the whole-body QP holds upright (a quadruped's trunk)."""
+    from acmpc.config import load_scenario
+    from acmpc.setup import build_setup
+
+    cfg = str(Path(__file__).resolve().parents[1] / "configs" / "pybullet" / config)
+    kinds = ("trunk",) if "laikago" in config else ("front",)
+    c = camp.CampaignSpec(config=cfg, trials=1, sim="pybullet", kinds=kinds, fractions=(0.1,), controllers=("adaptive",), seed=3)
+    for s in camp.trial_specs(c):
+        sc = build_setup(load_scenario(cfg, camp.trial_overrides(s))).scenario
+        assert (sc.payload.link, sc.push.link) == (payload_link, push_link)

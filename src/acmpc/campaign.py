@@ -61,7 +61,7 @@ KINDS: dict[str, list[str]] = {
     "front": [
         "payload.kind=\"point\"",
         "payload.offset=[0.35, 0.0, 0.0]",
-        "payload.link=\"base_link\"",
+        "payload.link=\"\"",  # the URDF's root link (Talos base_link, G1 pelvis)
         "payload.ramp_s=1.0",
         "walk.initial_stand_s=2.0",
     ],

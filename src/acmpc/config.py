@@ -105,7 +105,7 @@ class PayloadConfig:
     start_s: float = 0.0
     ramp_s: float = 0.0  # [s] the disturbance grows linearly from 0 over this time (a load being picked up)
     kind: str = "point"  # PyBullet: "point" (a force at CoM + offset on `link`) or "box" (a rigid box held between the hands)
-    link: str = "base_link"  # PyBullet, kind = "point": the link the force is applied to
+    link: str = ""  # PyBullet, kind = "point": the link the force is applied to ("": the URDF's root link)
     offset_frame: str = "heading"  # "heading": offset from the CoM, heading frame; "link": in link's URDF frame
     box_size: tuple[float, float, float] = (0.2, 0.3, 0.2)  # [m] PyBullet box payload
 
@@ -293,7 +293,7 @@ class PushConfig:
     force: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start_s: float = 0.0
     duration_s: float = 0.0
-    link: str = "torso_2_link"
+    link: str = ""  # "": the torso the whole-body QP holds upright (`acmpc.robot.torso_link`: Talos torso_2_link, a trunk, else the root link)
     walk_phase: float = -1.0  # < 0: use start_s; in [0, 1]: fraction of the stepping part of the walk
 
     def __post_init__(self) -> None:

@@ -596,6 +596,19 @@ def quadruped_spec(cfg) -> QuadrupedSpec:
     return dataclasses.replace(spec, foot_radius=radius, foot_centres=centres)
 
 
+def root_link(model: pin.Model) -> str:
+    """The name of the URDF's root link (the floating base's body: Talos ``base_link``, G1 ``pelvis``)."""
+    return model.frames[_root_body_frame(model)].name
+
+
+def torso_link(model: pin.Model, robot) -> str:
+    """The body the whole-body QP holds upright and a push hits by default: a point-foot robot's trunk
+    (`QuadrupedSpec.trunk_frame`), Talos' ``torso_2_link``, else the root link."""
+    if isinstance(robot, QuadrupedParams):
+        return robot.spec.trunk_frame
+    return "torso_2_link" if model.existFrame("torso_2_link") else root_link(model)
+
+
 def _root_body_frame(model: pin.Model) -> int:
     """Index of the body frame of the root link (the floating base's child)."""
     for i, f in enumerate(model.frames):

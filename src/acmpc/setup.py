@@ -6,6 +6,8 @@ users who drive `Setup.controller` from their own loop.
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass
 from typing import Any
 
@@ -65,6 +67,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
             com_offset=tuple(robot.com_offset),
         )
         plan, reference = plan_walk(sc.walk, feet)
+    sc = with_default_links(sc, robot)
     try:
         backend = make_backend(
             solver or sc.solver.name,
@@ -106,6 +109,21 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
     x0 = np.concatenate([c0, np.zeros(6)])
     return Setup(scenario=sc, robot=robot, controller=controller, duration_s=float(duration), x0=x0,
                  push_start_s=sc.push.start_time(plan.stepping_interval()))
+
+
+def with_default_links(sc: Scenario, robot: RobotParams | QuadrupedParams) -> Scenario:
+    """``sc`` with the links left "" named: ``payload.link`` the URDF's root link, ``push.link`` the torso
+    the whole-body QP holds upright (`acmpc.robot.torso_link`)."""
+    if sc.payload.link and sc.push.link:
+        return sc
+    from .robot import load_pinocchio_model, root_link, torso_link
+
+    model = load_pinocchio_model(robot.spec)  # type: ignore[arg-type]
+    return dataclasses.replace(
+        sc,
+        payload=dataclasses.replace(sc.payload, link=sc.payload.link or root_link(model)),
+        push=dataclasses.replace(sc.push, link=sc.push.link or torso_link(model, robot)),
+    )
 
 
 def payload_offset(sc: Scenario, robot: RobotParams | QuadrupedParams) -> np.ndarray:
