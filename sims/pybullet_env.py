@@ -910,17 +910,16 @@ class HumanoidEnv:
         p.changeDynamics(payload.body, -1, mass=m, localInertiaDiagonal=inertia, physicsClientId=self.client)
         payload.mass = m
 
-    def schedule_payload_mass(self, payload: BoxPayload, mass: float, t_start: float, ramp_s: float) -> None:
-        """Give a box ``mass`` [kg] from ``t_start`` [s] on, growing linearly over ``ramp_s`` [s] (a load picked up),
-        `BOX_MIN_KG` before: its mass is set after every step for the next one."""
-        ramp = _ExternalForce(np.zeros(3), -1, None, None, t_start=t_start, t_end=np.inf, ramp_s=ramp_s)
+    def schedule_payload_mass(self, payload: BoxPayload, mass: float, fraction: Callable[[float], float]) -> None:
+        """Give a box ``mass`` [kg] times ``fraction(t)`` (e.g. `acmpc.config.PayloadConfig.fraction_at`: a load
+        picked up), at least `BOX_MIN_KG`: its mass is set after every step for the next one."""
 
         def update(env: "HumanoidEnv") -> None:
-            target = mass * ramp.scale(env.time) if env.time >= t_start else 0.0
+            target = mass * fraction(env.time)
             if max(target, BOX_MIN_KG) != payload.mass:
                 env.set_payload_mass(payload, target)
 
-        self.set_payload_mass(payload, mass * ramp.scale(self.time) if self.time >= t_start else 0.0)
+        self.set_payload_mass(payload, mass * fraction(self.time))
         self.add_step_callback(update)
 
     # ------------------------------------------------------------------ contacts

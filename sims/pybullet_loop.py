@@ -179,7 +179,7 @@ def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> Non
             else:
                 box, holder = env.add_box_payload(pl.mass, size=pl.box_size), env.spec.hand_frames[0]
             if pl.start_s > 0 or pl.ramp_s > 0:  # the box is in the hands (on the trunk) from t = 0, its weight comes later
-                env.schedule_payload_mass(box, pl.mass, pl.start_s, pl.ramp_s)
+                env.schedule_payload_mass(box, pl.mass, pl.fraction_at)
             if np.any(np.asarray(pl.force) != 0):
                 env.add_external_force(pl.force, holder, t_start=pl.start_s, ramp_s=pl.ramp_s)
         else:

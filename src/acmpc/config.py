@@ -109,6 +109,12 @@ class PayloadConfig:
     offset_frame: str = "heading"  # "heading": offset from the CoM, heading frame; "link": in link's URDF frame
     box_size: tuple[float, float, float] = (0.2, 0.3, 0.2)  # [m] PyBullet box payload
 
+    def fraction_at(self, t: float) -> float:
+        """How much of the payload acts at time t [s]: 0 before ``start_s``, then growing linearly to 1 over ``ramp_s``."""
+        if t < self.start_s:
+            return 0.0
+        return 1.0 if self.ramp_s <= 0 else min((t - self.start_s) / self.ramp_s, 1.0)
+
     def __post_init__(self) -> None:
         if self.kind not in PAYLOAD_KINDS:
             raise ConfigError("kind", f"got {self.kind!r}, allowed: {', '.join(PAYLOAD_KINDS)}")

@@ -298,17 +298,15 @@ def _frame_id(model: pin.Model, name: str, field: str) -> int:
 
 def _srdf_configuration(model: pin.Model, srdf: str | None, name: str | None) -> np.ndarray:
     """The configuration ``name`` (an SRDF group state) of ``srdf``; the neutral one when both are None."""
-    if name is None:
-        if srdf is not None:
-            pin.loadReferenceConfigurations(model, resolve_robot_path(srdf, "robot.srdf"), False)
-            names = [entry.key() for entry in model.referenceConfigurations]
-            raise ConfigError("robot.reference_configuration",
-                              f"robot.srdf given without the group state to start from; allowed: {', '.join(names) or '(none in the SRDF)'}")
-        return pin.neutral(model)
     if srdf is None:
-        raise ConfigError("robot.reference_configuration", f"{name!r} given but robot.srdf is None")
+        if name is not None:
+            raise ConfigError("robot.reference_configuration", f"{name!r} given but robot.srdf is None")
+        return pin.neutral(model)
     pin.loadReferenceConfigurations(model, resolve_robot_path(srdf, "robot.srdf"), False)
     names = [entry.key() for entry in model.referenceConfigurations]
+    if name is None:
+        raise ConfigError("robot.reference_configuration",
+                          f"robot.srdf given without the group state to start from; allowed: {', '.join(names) or '(none in the SRDF)'}")
     if name not in names:
         raise ConfigError("robot.reference_configuration", f"{name!r} not in the SRDF; allowed: {', '.join(names)}")
     return np.array(model.referenceConfigurations[name], dtype=float)
@@ -687,13 +685,14 @@ def load_quadruped(spec: QuadrupedSpec) -> QuadrupedParams:
     fids = [_frame_id(model, f, "robot.foot_frames") for f in spec.foot_frames]
     q = _stance_q(model, spec)
     pin.framesForwardKinematics(model, data, q)
-    z = np.array([data.oMf[f].translation[2] for f in fids]) + foot_contact_offsets(spec, [data.oMf[f].rotation for f in fids])[:, 2]
+    offsets = foot_contact_offsets(spec, [data.oMf[f].rotation for f in fids])  # the base's height shift below keeps them
+    z = np.array([data.oMf[f].translation[2] for f in fids]) + offsets[:, 2]
     q[2] -= z.mean()
     if np.ptp(z) > _FLAT_TOL:
         raise ConfigError("robot.stance", f"the feet are not level at the standing configuration: heights {z.tolist()} m")
     pin.framesForwardKinematics(model, data, q)
     com = np.array(pin.centerOfMass(model, data, q), dtype=float)
-    feet = np.array([data.oMf[f].translation for f in fids]) + foot_contact_offsets(spec, [data.oMf[f].rotation for f in fids]) - com
+    feet = np.array([data.oMf[f].translation for f in fids]) + offsets - com
     pin.ccrba(model, data, q, np.zeros(model.nv))
     return QuadrupedParams(
         name=spec.name, mass=float(pin.computeTotalMass(model)), com_height=float(com[2]),

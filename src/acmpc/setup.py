@@ -152,9 +152,9 @@ def payload_offset(sc: Scenario, robot: RobotParams | QuadrupedParams) -> np.nda
 
 def true_disturbance(sc: Scenario, t: float) -> np.ndarray:
     """theta [N] (world) acting at time t: payload weight plus the explicit force."""
-    if t < sc.payload.start_s:
+    ramp = sc.payload.fraction_at(t)
+    if ramp == 0.0:
         return np.zeros(3)
-    ramp = 1.0 if sc.payload.ramp_s <= 0 else min((t - sc.payload.start_s) / sc.payload.ramp_s, 1.0)
     return ramp * (sc.payload.mass * GRAVITY + np.asarray(sc.payload.force, float))
 
 

@@ -394,8 +394,7 @@ class WholeBodyController:
             J_st = np.concatenate([frames[f][0] for f in lay.stance_feet])  # (6 S, nv)
             R_st = np.stack([frames[f][3].rotation for f in lay.stance_feet])  # (S, 3, 3)
             r = np.einsum("pij,pj->pi", R_st[lay.slot_of_point], lay.corners)  # turned with the foot
-            if lay.point_foot_point.any():  # a point foot's contact: its sphere's bottom, below the centre in world z
-                r[:, 2] -= lay.drop
+            r[:, 2] -= lay.drop  # a point foot's contact: its sphere's bottom, below the centre in world z
             # corners' world linear Jacobians J_lin - [r]x J_ang: one product with the (3 P, 6 S) map
             A = lay.A0.copy()
             A[lay.skew_rows, lay.skew_cols] = -skew(r)  # (P, 3, 3) blocks -[r]x
@@ -607,8 +606,7 @@ class _Layout:
     n: int  # nv + nf + n_loop
     points: np.ndarray  # (P,) indices of the stance points in the robot's point list
     slot_of_point: np.ndarray  # (P,) which stance surface (position in stance_feet) each point is on
-    corners: np.ndarray  # (P, 3) [m] the points (sole frame; a point foot's: world offset)
-    point_foot_point: np.ndarray  # (P,) bool: on a point foot
+    corners: np.ndarray  # (P, 3) [m] the points in their foot frames (a sole's corners, a point foot's sphere centre)
     drop: np.ndarray  # (P,) [m] how far below its point (world z) each point's contact is: a point foot's sphere radius, else 0
     point_foot_slot: np.ndarray  # (S,) bool
     eq_start: tuple[int, ...]  # first no-slip row of each stance surface
@@ -645,7 +643,7 @@ class _Layout:
             A0[3 * pt : 3 * pt + 3, 6 * slot[pt] : 6 * slot[pt] + 3] = np.eye(3)
         return _Layout(
             stance_feet=feet, nf=3 * P, n=wbc.nv + 3 * P + n_loop, points=points, slot_of_point=slot, corners=corners,
-            point_foot_point=pf_slot[slot] if P else np.zeros(0, bool), point_foot_slot=pf_slot,
+            point_foot_slot=pf_slot,
             drop=np.array([wbc.radii[f] for f in feet for _ in groups[f]], float),
             eq_start=starts, eq_rows=rows, n_eq=n_eq, n_fixed=n_eq + 5 * P, A0=A0,
             skew_rows=3 * np.arange(P)[:, None, None] + np.arange(3)[None, :, None] + np.zeros(3, int),
