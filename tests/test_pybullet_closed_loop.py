@@ -351,6 +351,27 @@ def test_anymal_carries_an_unknown_load_that_the_nominal_mpc_falls_with(tmp_path
 
 
 @pytest.mark.slow
+def test_solo12_trots_when_its_small_forces_outweigh_the_trunk_task(tmp_path: Path) -> None:
+    """Solo12 (2.5 kg, mesh feet): with the whole-body QP's default force weight (1 per N^2, sized for
+    forces of hundreds of N) the QP traded the MPC's few-N lateral forces for its trunk-orientation task,
+    the CoM drifted sideways and the unloaded trot fell at 5.1 s (it used to be listed as unsolved).  With
+    the config's weight (5000) it trots the whole run, and it carries an unknown 1 kg (40 %) box that
+    the nominal MPC falls with."""
+    cfg = ROOT / "configs" / "pybullet" / "solo12_trot_payload.toml"
+    quiet = ["output.plots=false", "output.video=false"]
+    default = run_pybullet(build_pybullet(load_scenario(cfg, [*quiet, "payload.mass=0", "wbc.w_force=1.0"])), tmp_path / "d", video=False)
+    assert default["fell"] and default["duration_s"] < 8.0, default
+    s = run_pybullet(build_pybullet(load_scenario(cfg, [*quiet, "payload.mass=0"])), tmp_path / "u", video=False)
+    assert not s["fell"] and s["com_err_rms_m"] < 0.01, s
+    base = [*quiet, "walk.n_steps=8"]
+    s = run_pybullet(build_pybullet(load_scenario(cfg, base)), tmp_path / "a", video=False)
+    assert not s["fell"] and s["qp_failures"] == 0 and s["wbc_failures"] == 0, s
+    assert s["theta_rel_err"] < 0.05 and s["com_height_err_final_m"] < 0.005, s
+    nominal = load_scenario(cfg, [*base, "controller.adaptive=false", "controller.stability_constraints=false"])
+    assert run_pybullet(build_pybullet(nominal), tmp_path / "n", video=False)["fell"]
+
+
+@pytest.mark.slow
 def test_unknown_lateral_offset_of_a_quadruped_payload_is_estimated_as_a_moment(tmp_path: Path) -> None:
     """Laikago, 18 kg box on the trunk 3 cm to the left of where the controller puts theta: the
     unknown moment (-18 * 9.81 * 0.03 = -5.3 N m about x) rolled the trunk past 20 deg and it fell

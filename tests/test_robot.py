@@ -344,6 +344,32 @@ def test_a_point_foot_robot_stands_in_its_srdf_configuration_on_its_sphere_botto
     assert bent.q_ref[j] == -0.7 and bent.q_ref[j - 2] == srdf_q[j - 2]  # LF_HAA still the SRDF's
 
 
+SOLO12 = dict(name="solo12", urdf="solo_description/robots/solo12.urdf", srdf="solo_description/srdf/solo.srdf",
+              reference_configuration="standing", foot_frames=("FL_FOOT", "FR_FOOT", "HL_FOOT", "HR_FOOT"), trunk_frame="base_link")
+
+
+def test_mesh_feet_need_their_radius_given_and_then_stand_on_it():
+    """Solo12's feet are meshes (a 16 mm wheel), so the URDF has no collision sphere to read a radius
+    from: the loader says which field to give instead of guessing.  Given, the feet's sphere bottoms
+    stand on z = 0 straight below the frames (centres on the frames) in the SRDF's standing configuration."""
+    from acmpc.config import RobotConfig
+    from acmpc.robot import load_quadruped, quadruped_spec
+
+    with pytest.raises(ConfigError, match="^robot.foot_radius:.*no collision sphere around 'FL_FOOT'"):
+        quadruped_spec(RobotConfig(**SOLO12))
+    spec = quadruped_spec(RobotConfig(**SOLO12, foot_radius=0.016))
+    params = load_quadruped(spec)
+    assert params.mass == pytest.approx(2.5, abs=0.01)
+    np.testing.assert_allclose(params.feet[:, 2], -params.com_height, atol=1e-9)
+    model = load_pinocchio_model(spec)  # type: ignore[arg-type]
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, params.q_ref)
+    frames = np.array([data.oMf[model.getFrameId(f)].translation for f in spec.foot_frames])
+    np.testing.assert_allclose(frames[:, 2], 0.016, atol=1e-9)  # each frame one radius above the ground
+    pin.loadReferenceConfigurations(model, resolve_robot_path(SOLO12["srdf"]), False)
+    np.testing.assert_allclose(params.q_ref[7:], np.array(model.referenceConfigurations["standing"])[7:], atol=1e-12)
+
+
 @pytest.mark.parametrize("change,field,says", [
     (dict(reference_configuration=""), "robot.reference_configuration", "standing"),  # an SRDF without its group state
     (dict(reference_configuration="crouch"), "robot.reference_configuration", "allowed: standing"),
