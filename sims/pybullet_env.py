@@ -57,6 +57,7 @@ from acmpc.robot import (
     QuadrupedSpec,
     RobotParams,
     RobotSpec,
+    frame_id,
     load_quadruped,
     load_robot,
     resolve_robot_path,
@@ -412,7 +413,7 @@ class HumanoidEnv:
             else:
                 self.sole_frames = {"left": spec.left_sole_frame, "right": spec.right_sole_frame}
             self.foot_names = tuple(self.sole_frames)
-            self._sole_fid = {s: self.model.getFrameId(f) for s, f in self.sole_frames.items()}
+            self._sole_fid = {s: frame_id(self.model, f) for s, f in self.sole_frames.items()}
             self.foot_links: dict[str, tuple[int, ...]] = {}
             self.foot_link_names: dict[str, str] = {}
             for side, frame in self.sole_frames.items():
@@ -505,7 +506,7 @@ class HumanoidEnv:
             return self._link_index[frame]
         if not self.model.existFrame(frame):
             raise ConfigError("robot.left_sole_frame", f"frame {frame!r} (a sole or foot frame) not in the model")
-        jname = self.model.names[self.model.frames[self.model.getFrameId(frame)].parentJoint]
+        jname = self.model.names[self.model.frames[frame_id(self.model, frame)].parentJoint]
         for j in range(self.num_links):
             if p.getJointInfo(self.robot, j, physicsClientId=self.client)[1].decode() == jname:
                 return j

@@ -350,6 +350,29 @@ def test_anymal_carries_an_unknown_load_that_the_nominal_mpc_falls_with(tmp_path
     assert run_pybullet(build_pybullet(nominal), tmp_path / "n", video=False)["fell"]
 
 
+def test_a_damped_light_arm_stands_still_when_the_whole_body_qp_knows_its_damping(tmp_path: Path) -> None:
+    """B1 with a Z1 arm: the URDF damps the arm's joints (1-2 N m s/rad on links of 0.3-1.2 kg) and PyBullet
+    applies it.  With the damping in the whole-body QP's dynamics the unloaded robot stands with the ground
+    giving the commanded forces and no estimated payload; without it (the old QP) the wrist and gripper
+    shook at PyBullet's 100 rad/s cap, the ground force missed the command by ~10 N and the estimator took
+    that for a 25 N payload."""
+    cfg = ROOT / "configs" / "pybullet" / "b1_z1_trot_payload.toml"
+    base = ["payload.mass=0", "walk.n_steps=0", "walk.initial_stand_s=1.5", "walk.final_stand_s=0.5",
+            "output.plots=false", "output.video=false"]
+    feet = ("fl", "fr", "rl", "rr")
+    out = {}
+    for damping in (True, False):
+        d = tmp_path / str(damping)
+        s = run_pybullet(build_pybullet(load_scenario(cfg, [*base, f"wbc.joint_damping={str(damping).lower()}"])), d, video=False)
+        assert not s["fell"], s
+        log = np.load(d / "log.npz")
+        late = log["t"] > 1.0
+        err = np.abs(sum(log[f"foot_force_{f}"][late] - log[f"mpc_force_{f}"][late] for f in feet)).max()
+        out[damping] = (err, np.linalg.norm(log["theta_hat"][-1]))
+    assert out[True][0] < 0.5 and out[True][1] < 0.1, out
+    assert out[False][1] > 5.0, out
+
+
 @pytest.mark.slow
 def test_solo12_trots_when_its_small_forces_outweigh_the_trunk_task(tmp_path: Path) -> None:
     """Solo12 (2.5 kg, mesh feet): with the whole-body QP's default force weight (1 per N^2, sized for

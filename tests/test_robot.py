@@ -420,3 +420,18 @@ def test_a_bad_point_foot_robot_is_refused_by_field(change: dict, field: str):
     base = dict(name="go1", urdf="go1_description/urdf/go1.urdf", foot_frames=tuple(f"{l}_foot" for l in legs))
     with pytest.raises(ConfigError, match=f"^{field}:"):
         quadruped_spec(RobotConfig(**{**base, **change}))
+
+
+def test_a_link_named_like_its_fixed_joint_is_the_link():
+    """B1-Z1's gripper link `gripperStator` hangs on a fixed joint of the same name, so Pinocchio has two
+    frames of that name and its own lookup raised (a ValueError from deep inside a run with the payload
+    there); `frame_id` takes the link's BODY frame, and a name used once is looked up as before."""
+    from acmpc.robot import frame_id
+
+    model = pin.buildModelFromUrdf(resolve_robot_path("b1_description/urdf/b1-z1.urdf"), pin.JointModelFreeFlyer())
+    with pytest.raises(ValueError):
+        model.getFrameId("gripperStator")
+    fid = frame_id(model, "gripperStator")
+    assert model.frames[fid].name == "gripperStator" and model.frames[fid].type == pin.FrameType.BODY
+    assert frame_id(model, "FL_foot") == model.getFrameId("FL_foot")
+    assert frame_id(model, "joint1") == model.getFrameId("joint1")  # a joint's frame, no link of that name

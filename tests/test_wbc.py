@@ -225,3 +225,20 @@ def test_a_closed_loop_holds_a_box_the_arms_alone_cannot(talos) -> None:
     # without the loop the arms can only meet their torque limits by dropping the box (accelerating)
     assert np.abs(a.v_dot[arms]).max() > 5 * max(np.abs(b.v_dot[arms]).max(), 0.1), (
         np.abs(a.v_dot[arms]).max(), np.abs(b.v_dot[arms]).max())
+
+
+def test_joint_damping_is_in_the_dynamics(talos) -> None:
+    """The URDF's viscous joint damping (Talos: 1 N m s/rad on the torso and arms), which PyBullet applies,
+    is in the whole-body QP's dynamics when ``joint_damping`` is on: the same accelerations and forces, each
+    torque larger by its damping times its velocity.  Off (the default), the QP plans as if the joints had none."""
+    spec, model, robot = talos
+    damping = np.asarray(model.damping[6:], float)
+    assert np.count_nonzero(damping) >= 10
+    q, v = perturbed_state(model, robot, 3)
+    cmd = standing_command(robot)
+    cmd.com = np.asarray(pin.centerOfMass(model, model.createData(), q))
+    on, off = make(talos, joint_damping=True).compute(q, v, cmd), make(talos).compute(q, v, cmd)
+    assert on.status == off.status == "solved"
+    np.testing.assert_allclose(on.v_dot, off.v_dot, atol=1e-7)
+    np.testing.assert_allclose(on.forces, off.forces, atol=1e-5)
+    np.testing.assert_allclose(on.tau - off.tau, damping * v[6:], atol=1e-5)

@@ -290,10 +290,18 @@ class RobotParams:
 # ---------------------------------------------------------------------------
 
 
+def frame_id(model: pin.Model, name: str) -> int:
+    """Pinocchio frame id of ``name``: a URDF link's own (BODY) frame when a fixed joint of the same name
+    gives the model a second frame called ``name`` (B1-Z1's ``gripperStator``), else the one frame."""
+    if model.existFrame(name, pin.FrameType.BODY):
+        return model.getFrameId(name, pin.FrameType.BODY)
+    return model.getFrameId(name)
+
+
 def _frame_id(model: pin.Model, name: str, field: str) -> int:
     if not model.existFrame(name):
         raise ConfigError(field, f"frame {name!r} not in the model")
-    return model.getFrameId(name)
+    return frame_id(model, name)
 
 
 def _srdf_configuration(model: pin.Model, srdf: str | None, name: str | None) -> np.ndarray:
@@ -622,7 +630,7 @@ def _foot_spheres(urdf: str, model: pin.Model, feet: tuple[str, ...]) -> tuple[f
     geom = _load_collision_model(urdf, model)
     radii, centres = [], []
     for f in feet:
-        frame = model.frames[model.getFrameId(f)]
+        frame = model.frames[frame_id(model, f)]
         spheres = [(float(g.geometry.radius), np.array(frame.placement.actInv(g.placement.translation)))
                    for g in geom.geometryObjects if g.parentJoint == frame.parentJoint and type(g.geometry).__name__ == "Sphere"]
         inside = [(r, c) for r, c in spheres if np.linalg.norm(c) <= r + 1e-9]

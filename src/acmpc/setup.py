@@ -137,7 +137,7 @@ def payload_offset(sc: Scenario, robot: RobotParams | QuadrupedParams) -> np.nda
     if pl.offset_frame == "link":
         import pinocchio as pin
 
-        from .robot import load_pinocchio_model
+        from .robot import frame_id, load_pinocchio_model
 
         model = load_pinocchio_model(robot.spec)
         if not model.existFrame(pl.link):
@@ -146,7 +146,7 @@ def payload_offset(sc: Scenario, robot: RobotParams | QuadrupedParams) -> np.nda
         q = np.asarray(robot.q_ref, float)
         pin.framesForwardKinematics(model, data, q)
         com = pin.centerOfMass(model, data, q)
-        return np.asarray(data.oMf[model.getFrameId(pl.link)].act(np.asarray(pl.offset, float)) - com, float)
+        return np.asarray(data.oMf[frame_id(model, pl.link)].act(np.asarray(pl.offset, float)) - com, float)
     return np.asarray(pl.offset, float)
 
 

@@ -60,6 +60,7 @@ from .exceptions import ConfigError
 from .model import cross, rot_z
 from .mpc import skew
 from .qp import QPBackend, QPSettings, QPStatus, make_backend
+from .robot import frame_id
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,11 @@ class WbcSettings:
     w_loop: float = 1.0e-4  # [1/N^2] weight on the loop's internal wrench (forces [N], moments [N m])
     w_posture_arms_loop: float = 1.0  # the arm joints' posture weight while a loop is closed (they hold the object)
     kd_loop: float = 20.0  # [1/s] damping of the two links' relative velocity in the loop rows
+    # the joints' viscous damping from the URDF (``<dynamics damping>``, Pinocchio's ``model.damping``) in the
+    # dynamics, ``M v_dot + h + D v = S tau + J' f`` (PyBullet applies it).  Off by default: the torques then
+    # leave the damping in place, which Talos's heavy-box walks rely on (sims/CAMPAIGN.md, "joint damping");
+    # on for light damped links that PyBullet's damping shakes (B1-Z1's wrist and gripper)
+    joint_damping: bool = False
     solver: str = "quadprog"
 
     def __post_init__(self) -> None:
@@ -171,7 +177,7 @@ def arm_joints(model: "pin.Model", hand_frames: tuple[str, ...]) -> np.ndarray:
     count = np.zeros(model.njoints, int)
     for name in hand_frames:
         _require_frame(model, name)
-        for j in model.supports[model.frames[model.getFrameId(name)].parentJoint]:
+        for j in model.supports[model.frames[frame_id(model, name)].parentJoint]:
             count[j] += 1
     arm = np.zeros(model.nv - 6, dtype=bool)
     for j in range(2, model.njoints):  # 0: universe, 1: the free flyer
@@ -209,8 +215,8 @@ class WholeBodyController:
         for surf in contacts.surfaces:
             if not model.existFrame(surf.name):
                 raise ConfigError("robot.contacts", f"no frame {surf.name!r} in the model")
-        self.sole_ids = tuple(model.getFrameId(surf.name) for surf in contacts.surfaces)
-        self.torso_id = model.getFrameId(torso_frame)
+        self.sole_ids = tuple(frame_id(model, surf.name) for surf in contacts.surfaces)
+        self.torso_id = frame_id(model, torso_frame)
         self.corners = tuple(surf.points for surf in contacts.surfaces)  # (k, 3) frame offsets per surface
         self.radii = tuple(float(surf.radius) for surf in contacts.surfaces)  # [m] a point foot's sphere, 0 for a sole
         self.q_posture = np.asarray(q_posture, float).copy()
@@ -219,6 +225,8 @@ class WholeBodyController:
         self._arm = arm
         self.posture_weights = np.where(arm, settings.w_posture_arms, settings.w_posture)
         self.tau_max = settings.torque_margin * np.asarray(model.effortLimit[6:], float)
+        damping = np.asarray(model.damping[6:], float) if settings.joint_damping else np.zeros(model.nv - 6)
+        self.damping = damping if np.any(damping) else None  # [N m s/rad] per actuated velocity
         fallback = "clarabel" if settings.solver == "quadprog" else settings.solver  # bounded IPM (proxqp stalled here)
         # bounded: a whole-body solve that does not converge must not stall the 500 Hz loop (campaign: a hung fallback)
         self.backend = backend or make_backend(fallback, QPSettings(eps_abs=1e-8, dense=True, max_iter=1000, time_limit_s=0.01))
@@ -299,7 +307,7 @@ class WholeBodyController:
         """Pinocchio frame id of ``name`` (looked up once)."""
         fid = self._frame_ids.get(name)
         if fid is None:
-            fid = self._frame_ids[name] = self.model.getFrameId(name)
+            fid = self._frame_ids[name] = frame_id(self.model, name)
         return fid
 
     def _layout(self, stance: tuple[bool, ...]) -> "_Layout":
@@ -365,6 +373,9 @@ class WholeBodyController:
         M = d.M
         M = np.where(self._upper, M, M.T)  # the stored upper triangle, mirrored
         h = d.nle
+        if self.damping is not None:  # the joints' viscous damping torques, as the plant applies them
+            h = h.copy()
+            h[6:] += self.damping * v[6:]
         lay = self._layout(tuple(bool(x) for x in cmd.stance))
         groups = self.contacts.groups
         nf, n, ne = lay.nf, lay.n, lay.n_eq
