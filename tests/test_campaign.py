@@ -200,3 +200,21 @@ def test_campaign_cells_name_links_the_robot_has(config: str, payload_link: str,
     for s in camp.trial_specs(c):
         sc = build_setup(load_scenario(cfg, camp.trial_overrides(s))).scenario
         assert (sc.payload.link, sc.push.link) == (payload_link, push_link)
+
+
+def test_random_pushes_can_scale_with_the_robots_weight():
+    """``--push-max`` is in N (80 N: 9 % of Talos's weight, 3.3x Solo12's); ``--push-max-weight`` gives the
+    same share of every robot's weight.  Each trial's push is its drawn share of that maximum."""
+    from acmpc.config import load_scenario
+
+    base = dict(config=CONFIG, trials=3, kinds=("box",), fractions=(0.1,), controllers=("adaptive",))
+    for mass in (90.0, 2.5):
+        absolute = camp.trial_specs(camp.CampaignSpec(**base, body_mass_kg=mass))
+        relative = camp.trial_specs(camp.CampaignSpec(**base, body_mass_kg=mass, push_max_weight=0.25))
+        assert {s["push_max_N"] for s in absolute} == {80.0}
+        assert [s["push_max_N"] for s in relative] == pytest.approx([0.25 * mass * 9.81] * len(relative))
+        for s in relative:
+            f = np.asarray(load_scenario(CONFIG, camp.trial_overrides(s)).push.force)
+            assert np.linalg.norm(f) == pytest.approx(s["params"]["push_scale"] * 0.25 * mass * 9.81, abs=2e-4)  # written to 0.1 mN
+    with pytest.raises(ValueError, match="--push-max-weight"):
+        camp.trial_specs(camp.CampaignSpec(**base, body_mass_kg=90.0, push_max_weight=-1.0))

@@ -17,7 +17,8 @@ same random parameters for every controller (paired comparison):
 - point jitter: the front load's application point moves by U(-j, j) per axis
   (``--jitter``, default 0.03 m; the box is held by the hands, no jitter);
 - a push: time U(0.2, 0.8) of the walk phase, horizontal direction U(0, 2 pi),
-  magnitude U(0, ``--push-max``) N, 0.2 s (``push.*``: on ``push.link`` in
+  magnitude U(0, ``--push-max``) N (or U(0, ``--push-max-weight`` m g): the same share of
+  every robot's weight), 0.2 s (``push.*``: on ``push.link`` in
   PyBullet, at the CoM in the centroidal simulator);
 - ground friction U(0.6, 1.0) (PyBullet ``pybullet.friction``; the centroidal
   plant has no friction limit and ``mpc.mu`` stays the controller's belief).
@@ -49,6 +50,8 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
+
+from .planning import GRAVITY_ACC
 
 CONTROLLERS: dict[str, list[str]] = {
     "placo": [],
@@ -95,10 +98,21 @@ class CampaignSpec:
     overrides: tuple[str, ...] = ()
     jitter_m: float = 0.03
     push_max_N: float = 80.0
+    push_max_weight: float | None = None  # set: the push maximum is this fraction of the robot's weight (replaces push_max_N)
     push_levels: tuple[float, ...] = (50.0, 100.0, 150.0, 175.0, 200.0)  # [N] cells of the push kinds
     body_mass_kg: float | None = None
     timeout_s: float | None = 180.0  # [s] wall clock per trial (a stalled simulation is a failed trial)
     extra: dict = field(default_factory=dict)
+
+
+def push_max_newtons(c: "CampaignSpec", m_body: float) -> float:
+    """The largest random push [N]: ``push_max_N``, or ``push_max_weight`` times the robot's weight."""
+    if c.push_max_weight is None:
+        return float(c.push_max_N)
+    w = c.push_max_weight
+    if not isinstance(w, (int, float)) or isinstance(w, bool) or not math.isfinite(w) or w < 0:
+        raise ValueError(f"--push-max-weight: must be a fraction of the body weight >= 0, got {w!r}")
+    return float(w) * m_body * GRAVITY_ACC
 
 
 def body_mass(config: str, overrides: Iterable[str] = ()) -> float:
@@ -186,6 +200,7 @@ def trial_specs(c: CampaignSpec) -> list[dict]:
         if ctl not in CONTROLLERS:
             raise ValueError(f"unknown controller {ctl!r}, allowed: {', '.join(CONTROLLERS)}")
     m_body = c.body_mass_kg if c.body_mass_kg is not None else body_mass(c.config, c.overrides)
+    push_max = push_max_newtons(c, m_body)
     specs = []
     for i in range(c.trials):
         params = sample_params(c.seed, i)
@@ -198,7 +213,7 @@ def trial_specs(c: CampaignSpec) -> list[dict]:
                     specs.append(dict(
                         config=str(c.config), sim=c.sim, kind=kind, fraction=frac, mass_kg=mass, push_N=push_n,
                         controller=ctl, trial=i, seed=c.seed,
-                        params=params, overrides=list(c.overrides), jitter_m=c.jitter_m, push_max_N=c.push_max_N, timeout_s=c.timeout_s,
+                        params=params, overrides=list(c.overrides), jitter_m=c.jitter_m, push_max_N=push_max, timeout_s=c.timeout_s,
                     ))
     return specs
 
@@ -406,7 +421,8 @@ def run_campaign(c: CampaignSpec, out_dir: Path, workers: int = 1, backend: str 
         specs = [s for s in specs if _key(s) not in seen]
     (out_dir / "campaign.json").write_text(json.dumps(dict(
         config=str(c.config), sim=c.sim, trials=c.trials, seed=c.seed, kinds=list(c.kinds), fractions=list(c.fractions),
-        controllers=list(c.controllers), overrides=list(c.overrides), jitter_m=c.jitter_m, push_max_N=c.push_max_N,
+        controllers=list(c.controllers), overrides=list(c.overrides), jitter_m=c.jitter_m,
+        push_max_N=next((sp["push_max_N"] for sp in specs), c.push_max_N), push_max_weight=c.push_max_weight,
         push_levels=list(c.push_levels),
         body_mass_kg=next((s["mass_kg"] / s["fraction"] for s in specs if s["fraction"]), c.body_mass_kg),
         workers=workers, backend=backend, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -603,6 +619,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override for every trial, e.g. walk.n_steps=4")
     p.add_argument("--jitter", type=float, default=0.03, help="front-load point jitter U(-j, j) per axis [m]")
     p.add_argument("--push-max", type=float, default=80.0, help="push magnitude U(0, max) [N] (PyBullet)")
+    p.add_argument("--push-max-weight", type=float, default=None, metavar="FRACTION",
+                   help="instead of --push-max: the maximum as a fraction of the robot's weight (0.25: a quarter of m g)")
     p.add_argument("--max-wall-s", type=float, default=None, help="stop starting trials after this wall time; tables from what finished")
     p.add_argument("--max-h-err", type=float, default=None, metavar="M", help="success also needs the final CoM height error <= M [m]")
     p.add_argument("--report", action="store_true", help="only rebuild the tables from OUT/trials.jsonl")
@@ -634,7 +652,7 @@ def main(args: argparse.Namespace) -> int:
     spec = CampaignSpec(
         config=args.config, trials=args.trials, sim=sim, seed=args.seed, kinds=tuple(args.kinds.split(",")),
         fractions=tuple(float(x) for x in args.fractions.split(",")), controllers=tuple(ctls.split(",")),
-        overrides=tuple(args.overrides), jitter_m=args.jitter, push_max_N=args.push_max,
+        overrides=tuple(args.overrides), jitter_m=args.jitter, push_max_N=args.push_max, push_max_weight=args.push_max_weight,
         push_levels=tuple(float(x) for x in args.push_levels.split(",")),
         timeout_s=args.trial_timeout or None,
     )
