@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -122,6 +123,11 @@ def test_resume_runs_only_the_missing_trials(tmp_path, monkeypatch):
     recs = camp.run_campaign(c2, tmp_path, progress=False, resume=True)
     assert len(recs) == 8 and len(camp.load_records(tmp_path / "trials.jsonl")) == 8
     assert sorted(r["trial"] for r in recs) == [0] * 4 + [1] * 4
+    # a resume with nothing left to run still records the campaign's push maximum (here a share of the weight)
+    c3 = dataclasses.replace(c2, push_max_weight=0.25)
+    camp.run_campaign(c3, tmp_path, progress=False, resume=True)
+    meta = json.loads((tmp_path / "campaign.json").read_text())
+    assert meta["push_max_N"] == pytest.approx(0.25 * 90.0 * 9.81) and meta["push_max_weight"] == 0.25
 
 
 def test_push_sweep_cells_push_relative_to_the_heading():

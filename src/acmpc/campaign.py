@@ -413,7 +413,7 @@ def run_campaign(c: CampaignSpec, out_dir: Path, workers: int = 1, backend: str 
     ``resume``: keep the trials already in out_dir/trials.jsonl and run only the others."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    specs = trial_specs(c)
+    specs = every_spec = trial_specs(c)  # every_spec: what campaign.json records, also when resuming
     old: list[dict] = []
     if resume and (out_dir / "trials.jsonl").exists():
         old = load_records(out_dir / "trials.jsonl")
@@ -422,9 +422,9 @@ def run_campaign(c: CampaignSpec, out_dir: Path, workers: int = 1, backend: str 
     (out_dir / "campaign.json").write_text(json.dumps(dict(
         config=str(c.config), sim=c.sim, trials=c.trials, seed=c.seed, kinds=list(c.kinds), fractions=list(c.fractions),
         controllers=list(c.controllers), overrides=list(c.overrides), jitter_m=c.jitter_m,
-        push_max_N=next((sp["push_max_N"] for sp in specs), c.push_max_N), push_max_weight=c.push_max_weight,
+        push_max_N=next((sp["push_max_N"] for sp in every_spec), c.push_max_N), push_max_weight=c.push_max_weight,
         push_levels=list(c.push_levels),
-        body_mass_kg=next((s["mass_kg"] / s["fraction"] for s in specs if s["fraction"]), c.body_mass_kg),
+        body_mass_kg=next((s["mass_kg"] / s["fraction"] for s in every_spec if s["fraction"]), c.body_mass_kg),
         workers=workers, backend=backend, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     ), indent=1) + "\n")
     jsonl = open(out_dir / "trials.jsonl", "a" if resume else "w")
