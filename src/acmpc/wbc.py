@@ -225,8 +225,8 @@ class WholeBodyController:
         self._arm = arm
         self.posture_weights = np.where(arm, settings.w_posture_arms, settings.w_posture)
         self.tau_max = settings.torque_margin * np.asarray(model.effortLimit[6:], float)
-        damping = np.asarray(model.damping[6:], float) if settings.joint_damping else np.zeros(model.nv - 6)
-        self.damping = damping if np.any(damping) else None  # [N m s/rad] per actuated velocity
+        damping = np.asarray(model.damping[6:], float)  # [N m s/rad] per actuated velocity; None: not in the dynamics
+        self.damping = damping if settings.joint_damping and np.any(damping) else None
         fallback = "clarabel" if settings.solver == "quadprog" else settings.solver  # bounded IPM (proxqp stalled here)
         # bounded: a whole-body solve that does not converge must not stall the 500 Hz loop (campaign: a hung fallback)
         self.backend = backend or make_backend(fallback, QPSettings(eps_abs=1e-8, dense=True, max_iter=1000, time_limit_s=0.01))
