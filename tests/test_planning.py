@@ -558,3 +558,104 @@ def test_replan_trot_refuses_a_two_foot_plan() -> None:
         replan_trot(plan, ref, 1.0, WalkCommand(), TrotGeometry(QUAD_FEET, 0.42))
     with pytest.raises(ConfigError, match=r"^robot\.feet"):
         TrotGeometry(QUAD_FEET[:3], 0.42)
+
+
+# ---------------------------------------------------------------- other gaits
+
+GAIT_CMD = WalkCommand(n_steps=12, forward_speed=0.1, yaw_rate=0.1, single_support_s=0.4, double_support_s=0.2,
+                       initial_stand_s=0.5, final_stand_s=1.0)
+
+
+@pytest.mark.parametrize("gait,groups", [("trot", [{0, 3}, {1, 2}]), ("pace", [{0, 2}, {1, 3}]), ("bound", [{0, 1}, {2, 3}]),
+                                         ("crawl", [{2}, {0}, {3}, {1}])])
+def test_each_gait_swings_its_feet_in_order_and_ends_in_the_nominal_stance(gait: str, groups: list) -> None:
+    """Step k swings the gait's group k (mod G) while the others stand; the ZMP reference is the standing
+    feet's centre in every swing; the last G steps bring every foot to its nominal offset about the final body
+    pose, and the CoM reference ends over the feet."""
+    cmd = dataclasses.replace(GAIT_CMD, gait=gait)
+    plan, ref = plan_trot(cmd, QUAD_FEET, 0.42, start_xy=(0.3, -0.1), start_yaw=0.3)
+    n_per_step = len(groups[0])
+    assert len(plan.footsteps) == 4 + n_per_step * cmd.n_steps
+    for k in range(1, cmd.n_steps + 1):
+        mid = 0.5 + (k - 1) * 0.6 + 0.2
+        swinging = {f for f in range(4) if plan.contact(f, mid) is None}
+        assert swinging == groups[(k - 1) % len(groups)], (k, swinging)
+        standing = [plan.contact(f, mid) for f in range(4) if f not in swinging]
+        np.testing.assert_allclose(ref.zmp(mid), np.mean([s.position[:2] for s in standing], axis=0), atol=1e-12)
+        assert all(plan.contact(f, mid + 0.3) is not None for f in range(4))  # the four-foot stance
+    last = [max((f for f in plan.footsteps if f.foot == ft), key=lambda f: f.t_start) for ft in range(4)]
+    yaw = last[0].yaw
+    assert all(f.yaw == yaw for f in last)
+    centre = np.mean([f.position[:2] for f in last], axis=0)
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    np.testing.assert_allclose([R.T @ (f.position[:2] - centre) for f in last], QUAD_FEET - QUAD_FEET.mean(0), atol=1e-12)
+    np.testing.assert_allclose(ref.sample(plan.duration + 1.5)[0][:2], centre, atol=1e-3)
+
+
+def _inside_margin(p: np.ndarray, polygon: list[np.ndarray]) -> float:
+    """Signed distance [m] of p inside a convex polygon (its vertices in any order): > 0 inside."""
+    c = np.mean(polygon, axis=0)
+    pts = sorted(polygon, key=lambda v: math.atan2(v[1] - c[1], v[0] - c[0]))
+    d = math.inf
+    for a, b in zip(pts, pts[1:] + pts[:1]):
+        u, w = b - a, p - a
+        d = min(d, (u[0] * w[1] - u[1] * w[0]) / np.linalg.norm(u))
+    return d
+
+
+def test_a_crawl_keeps_the_reference_zmp_inside_the_support_triangle() -> None:
+    """One foot at a time: the CoM reference's LIPM ZMP stays inside the triangle of the three standing feet
+    through every swing (statically stable, unlike a trot's line contact), with a margin of centimetres."""
+    cmd = dataclasses.replace(GAIT_CMD, gait="crawl", yaw_rate=0.0, n_steps=16)
+    plan, ref = plan_trot(cmd, QUAD_FEET, 0.42)
+    margins = []
+    for t in np.arange(0.5, 0.5 + 16 * 0.6, 0.01):
+        stance = [f for f in plan.stance(t) if f is not None]
+        if len(stance) == 3:
+            margins.append(_inside_margin(ref.lipm_zmp(t), [f.position[:2] for f in stance]))
+    assert len(margins) > 500 and min(margins) > 0.02, min(margins)
+
+
+@pytest.mark.parametrize("t", [0.3, 3.1, 3.4, 4.3])  # standing, a foot in the air, a four-foot stance, in the air
+def test_replanning_a_crawl_with_its_own_command_keeps_it(t: float) -> None:
+    """Once every foot has stepped (or before the first step), an unchanged crawl command replans to the same
+    footholds, timing and CoM reference: the foot that lifts next is the one that landed least recently."""
+    cmd = dataclasses.replace(GAIT_CMD, gait="crawl", n_steps=14, yaw_rate=0.0)  # straight, as the trot's test
+    plan, ref = plan_trot(cmd, QUAD_FEET, 0.42, start_xy=(0.3, -0.1), start_yaw=0.3)
+    p2, r2 = replan_trot(plan, ref, t, dataclasses.replace(cmd, n_steps=_steps_left(plan, t)), TrotGeometry(QUAD_FEET, 0.42))
+    assert len(p2.footsteps) == len(plan.footsteps) and p2.duration == pytest.approx(plan.duration)
+    for a, b in zip(p2.footsteps, plan.footsteps):
+        assert (a.foot, a.index) == (b.foot, b.index)
+        np.testing.assert_allclose(a.position, b.position, atol=1e-12)
+        assert a.t_start == pytest.approx(b.t_start, abs=1e-12)
+        assert a.t_end == pytest.approx(b.t_end, abs=1e-12) or a.t_end == b.t_end == math.inf
+    times = np.arange(t, plan.duration + 1.0, 0.01)
+    np.testing.assert_allclose(r2.sample(times)[0], ref.sample(times)[0], atol=1e-9)
+
+
+def test_a_trot_switches_to_a_crawl_while_walking() -> None:
+    """A new gait in the command: the pair in the air lands as planned, then one foot lifts at a time, the
+    least recently landed first, in the crawl's order; the walk ends in the nominal stance."""
+    plan, ref = plan_trot(TROT_CMD, QUAD_FEET, 0.42)
+    t = 1.7  # FR+RL in the air (lift-off 1.55, touchdown 1.85); FL+RR landed at 1.5
+    cmd = dataclasses.replace(GAIT_CMD, gait="crawl", n_steps=8, yaw_rate=0.0)
+    p2, r2 = replan_trot(plan, ref, t, cmd, TrotGeometry(QUAD_FEET, 0.42))
+    new = [f for f in p2.footsteps if f.t_start > 1.85 + 1e-9]
+    assert len(new) == 8
+    order = [f.foot for f in new]
+    assert order[0] in (0, 3)  # FL or RR: the pair that landed first
+    crawl = [2, 0, 3, 1]
+    i0 = crawl.index(order[0])
+    assert order == [crawl[(i0 + k) % 4] for k in range(8)]
+    assert new[0].t_start == pytest.approx(1.85 + 0.2 + 0.4)  # one double support after the landing, then a swing
+    for k in range(len(new) - 1):
+        assert new[k + 1].t_start - new[k].t_start == pytest.approx(0.6)
+    np.testing.assert_allclose(r2.sample(t + 0.005)[0], ref.sample(t + 0.005)[0], atol=2e-4)
+    last = [max((f for f in p2.footsteps if f.foot == ft), key=lambda f: f.t_start) for ft in range(4)]
+    centre = np.mean([f.position[:2] for f in last], axis=0)
+    np.testing.assert_allclose([f.position[:2] - centre for f in last], QUAD_FEET - QUAD_FEET.mean(0), atol=1e-12)
+
+
+def test_an_unknown_gait_is_refused_with_the_allowed_names() -> None:
+    with pytest.raises(ConfigError, match=r"^walk\.gait: got 'gallop'; allowed: trot, pace, bound, crawl"):
+        WalkCommand(gait="gallop")

@@ -106,3 +106,53 @@ def test_quadruped_schedule_trots_in_pybullet() -> None:
     s = run_pybullet(build_pybullet(load_scenario(QUAD_DEMO, ["output.plots=false", "output.video=false"])), None, video=False)
     assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
     assert len(s["replans"]) == 4 and s["com_height_err_final_m"] < 0.005 and s["theta_rel_err"] < 0.02
+
+
+def test_schedule_gait_and_timing_are_validated_and_kept_when_not_given() -> None:
+    from acmpc.config import CommandChange
+    from acmpc.planning import WalkCommand
+
+    with pytest.raises(ConfigError, match=r"^schedule\[0\]\.gait: got 'gallop'; allowed: trot, pace, bound, crawl"):
+        scenario_from_dict({"duration_s": 5.0, "schedule": [{"t": 1.0, "gait": "gallop"}]})
+    with pytest.raises(ConfigError, match=r"^schedule\[0\]\.single_support_s: must be a duration > 0"):
+        scenario_from_dict({"duration_s": 5.0, "schedule": [{"t": 1.0, "single_support_s": -0.3}]})
+    cmd = WalkCommand(gait="crawl", single_support_s=0.4, double_support_s=0.2)
+    kept = CommandChange(t=1.0, forward_speed=0.1, n_steps=3).applied_to(cmd)
+    assert (kept.gait, kept.single_support_s, kept.double_support_s, kept.forward_speed, kept.n_steps) == ("crawl", 0.4, 0.2, 0.1, 3)
+    new = CommandChange(t=1.0, gait="trot", single_support_s=0.3, double_support_s=0.05).applied_to(cmd)
+    assert (new.gait, new.single_support_s, new.double_support_s) == ("trot", 0.3, 0.05)
+
+
+def test_a_two_foot_robot_refuses_a_quadruped_gait() -> None:
+    from acmpc.centroidal_sim import build_setup
+
+    for extra in (["walk.gait=\"crawl\""], ["duration_s=6.0", "schedule=[{t = 1.0, gait = \"pace\"}]"]):
+        with pytest.raises(ConfigError, match=r"^walk\.gait: a two-foot robot walks"):
+            build_setup(load_scenario(ROOT / "configs" / "walk.toml", ["output.plots=false", *extra]))
+
+
+def test_a_quadruped_switches_from_a_trot_to_a_crawl_while_walking(tmp_path: Path) -> None:
+    """Laikago with the 18 kg (71 %) box on the exact centroidal dynamics: it trots, then a [[schedule]] entry
+    changes the gait and the step timing (a crawl, one foot at a time, 0.4 s swings and 0.2 s four-foot stances),
+    and the last one stops.  After the change every swing lifts one foot and three stand; the box is still
+    estimated."""
+    from acmpc.centroidal_sim import build_setup, run_centroidal
+
+    sc = load_scenario(ROOT / "configs" / "laikago_trot_payload.toml", [
+        "output.plots=false", "output.progress=false", "duration_s=12.0",
+        "schedule=[{t = 2.5, forward_speed = 0.1, n_steps = 12, gait = \"crawl\", single_support_s = 0.4, double_support_s = 0.2},"
+        " {t = 9.5, n_steps = 0}]"])
+    setup = build_setup(sc)
+    s = run_centroidal(setup, tmp_path)
+    assert not s["fell"] and s["qp_failures"] == 0
+    assert [(r["t"], r["n_steps"]) for r in s["replans"]] == [(2.5, 12), (9.5, 0)]
+    plan = setup.controller.plan
+    touchdowns = sorted({f.t_start for f in plan.footsteps if f.t_start > 2.5})
+    after = [sorted(f.foot for f in plan.footsteps if f.t_start == td) for td in touchdowns]
+    assert len(after[0]) == 2  # the trot pair in the air at 2.5 s lands as planned
+    assert all(len(feet) == 1 for feet in after[1:]) and len(after) >= 9  # then one foot at a time
+    assert np.allclose(np.diff(touchdowns[1:]), 0.6)
+    log = np.load(tmp_path / "log.npz")
+    act = log["active"][log["t"] > 3.5]
+    assert act.sum(axis=1).min() >= 3  # point feet: never fewer than three on the ground while crawling
+    assert s["theta_rel_err"] < 0.01 and s["com_height_err_final_m"] < 0.005

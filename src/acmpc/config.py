@@ -20,7 +20,7 @@ from .adaptation import AdaptiveGains
 from .attitude import AttitudeGains
 from .exceptions import ConfigError
 from .mpc import MpcSettings
-from .planning import WalkCommand
+from .planning import QUADRUPED_GAITS, WalkCommand
 from .qp.types import KKT_SOLVERS
 from .validation import vector
 from .wbc import WbcSettings
@@ -343,6 +343,8 @@ class PlacoConfig:
 class CommandChange:
     """One ``[[schedule]]`` entry: from time ``t`` [s] on, walk ``n_steps`` more steps at these
     velocities (heading frame [m/s], [rad/s]); ``n_steps = 0`` stops (the swing in progress lands).
+    ``gait``: a quadruped's new gait (`acmpc.planning.QUADRUPED_GAITS`; "" keeps the current one);
+    ``single_support_s``, ``double_support_s`` [s]: the new steps' timing (0 keeps the current one).
     The walk replans online (`AdaptiveMpcController.replan`): started footsteps stay."""
 
     t: float = 0.0
@@ -350,12 +352,29 @@ class CommandChange:
     lateral_speed: float = 0.0
     yaw_rate: float = 0.0
     n_steps: int = 0
+    gait: str = ""
+    single_support_s: float = 0.0
+    double_support_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not _is_number(self.t) or self.t < 0:
             raise ConfigError("t", f"must be a time >= 0 [s], got {self.t!r}")
         if isinstance(self.n_steps, bool) or not isinstance(self.n_steps, int) or self.n_steps < 0:
             raise ConfigError("n_steps", f"must be an integer >= 0, got {self.n_steps!r}")
+        for name in ("single_support_s", "double_support_s"):
+            v = getattr(self, name)
+            if not _is_number(v) or v < 0:
+                raise ConfigError(name, f"must be a duration > 0 [s] (or 0: keep the current one), got {v!r}")
+        if self.gait and self.gait not in QUADRUPED_GAITS:
+            raise ConfigError("gait", f"got {self.gait!r}; allowed: {', '.join(QUADRUPED_GAITS)} (or \"\" to keep the current gait)")
+
+    def applied_to(self, command: WalkCommand) -> WalkCommand:
+        """``command`` changed by this entry: its velocities and steps; gait and timing where given."""
+        return dataclasses.replace(
+            command, forward_speed=self.forward_speed, lateral_speed=self.lateral_speed, yaw_rate=self.yaw_rate,
+            n_steps=self.n_steps, gait=self.gait or command.gait,
+            single_support_s=self.single_support_s or command.single_support_s,
+            double_support_s=self.double_support_s or command.double_support_s)
 
 
 @dataclass(frozen=True)

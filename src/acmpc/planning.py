@@ -87,6 +87,14 @@ MAX_FORWARD_SPEED = 1.0  # [m/s]
 MAX_LATERAL_SPEED = 0.5  # [m/s]
 MAX_YAW_RATE = 1.0  # [rad/s]
 MAX_DT = 0.05  # [s]
+# a quadruped's gaits: the groups of feet (front-left 0, front-right 1, rear-left 2, rear-right 3) that swing
+# together, in the order they swing; every other foot stands while a group swings
+QUADRUPED_GAITS: dict[str, tuple[tuple[int, ...], ...]] = {
+    "trot": ((0, 3), (1, 2)),  # the diagonals: FL+RR, then FR+RL
+    "pace": ((0, 2), (1, 3)),  # the sides: FL+RL, then FR+RR
+    "bound": ((0, 1), (2, 3)),  # the front pair, then the rear pair
+    "crawl": ((2,), (0,), (3,), (1,)),  # one foot at a time, lateral sequence RL, FL, RR, FR (three feet stand)
+}
 
 # Preview-control defaults (cart-table model, jerk input).
 PREVIEW_S = 1.6  # [s] preview window
@@ -159,7 +167,9 @@ class WalkCommand:
     [m/s] (+ = left, |.| <= 0.5), yaw_rate [rad/s] (|.| <= 1.0), n_steps: number
     of swing steps (0 = stand), single/double support durations [s] (> 0),
     initial/final stand durations [s] (>= 0), first_foot: "left" | "right".
-    The last step brings the feet side by side.
+    The last step brings the feet side by side.  gait: a quadruped's footfall
+    pattern, one of `QUADRUPED_GAITS` (``"trot"``, ``"pace"``, ``"bound"``,
+    ``"crawl"``); a two-foot robot walks and needs the default, ``"trot"``.
     """
 
     forward_speed: float = 0.2
@@ -171,6 +181,7 @@ class WalkCommand:
     initial_stand_s: float = 1.0
     final_stand_s: float = 2.0
     first_foot: str = "right"
+    gait: str = "trot"
 
     def __post_init__(self) -> None:
         self.validate()
@@ -193,6 +204,8 @@ class WalkCommand:
             raise ConfigError(
                 "walk.first_foot", f"got {self.first_foot!r}; expected 'left' or 'right'"
             )
+        if self.gait not in QUADRUPED_GAITS:
+            raise ConfigError("walk.gait", f"got {self.gait!r}; allowed: {', '.join(QUADRUPED_GAITS)}")
 
     @property
     def step_period(self) -> float:
@@ -1104,8 +1117,6 @@ def _frozen3(xy: np.ndarray) -> np.ndarray:
 # trot (point-foot quadrupeds)
 # --------------------------------------------------------------------------
 
-TROT_PAIRS = ((0, 3), (1, 2))  # (front-left, rear-right), (front-right, rear-left): the diagonals
-
 
 @dataclass(frozen=True, eq=False)
 class TrotGeometry:
@@ -1124,17 +1135,25 @@ class TrotGeometry:
         object.__setattr__(self, "com_height", _positive("robot.com_height", self.com_height))
 
 
+def _standing(group: tuple[int, ...]) -> tuple[int, ...]:
+    """The feet of a quadruped that stand while ``group`` swings."""
+    return tuple(f for f in range(4) if f not in group)
+
+
 def _trot_steps(
-    cmd: WalkCommand, off: np.ndarray, body: np.ndarray, body_yaw: float, first_pair: int,
+    cmd: WalkCommand, off: np.ndarray, body: np.ndarray, body_yaw: float, first_group: int,
     placed: list, t_first_lift: Fraction,
 ) -> list[tuple[int, Fraction]]:
-    """Append the footsteps (foot, xy, yaw, t_start) of ``cmd.n_steps`` trot steps to ``placed``; return
-    (foot, lift-off time [s]) of every new footstep.
+    """Append the footsteps (foot, xy, yaw, t_start) of ``cmd.n_steps`` steps of ``cmd.gait`` to ``placed``;
+    return (foot, lift-off time [s]) of every new footstep.
 
     The virtual body pose (``body`` [m] world xy, ``body_yaw`` [rad]) advances by the command per step;
-    pair ``first_pair`` (index into `TROT_PAIRS`) lifts first, at ``t_first_lift``; a pair lands at the
-    body pose plus its nominal offsets ``off`` (4, 2) plus half a step (Raibert), the last two steps
-    at the nominal offsets (`plan_trot`)."""
+    group ``first_group`` (index into the gait's groups, `QUADRUPED_GAITS`) lifts first, at ``t_first_lift``;
+    a group lands at the body pose plus its nominal offsets ``off`` (4, 2) plus half the body's motion
+    while it stands ((G - 1) steps of a G-group gait: Raibert), the last G steps (one per group) at the
+    nominal offsets about one final body pose (`plan_trot`)."""
+    groups = QUADRUPED_GAITS[cmd.gait]
+    n_groups = len(groups)
     ss = Fraction(cmd.single_support_s)
     period = ss + Fraction(cmd.double_support_s)
     Tf = float(period)
@@ -1143,16 +1162,16 @@ def _trot_steps(
     for k in range(1, n + 1):
         t_lift = t_first_lift + (k - 1) * period
         t_touch = t_lift + ss
-        pair = TROT_PAIRS[(first_pair + k - 1) % 2]
+        group = groups[(first_group + k - 1) % n_groups]
         dyaw = cmd.yaw_rate * Tf
         step = np.array([cmd.forward_speed * Tf, cmd.lateral_speed * Tf])
-        if k < n:
+        if k <= n - n_groups + 1:
             body = body + _rot(body_yaw + 0.5 * dyaw) @ step
             body_yaw = body_yaw + dyaw
-        # Raibert: ahead by half the motion during the stance; the last two steps (one per pair)
+        # Raibert: ahead by half the motion during the stance; the last G steps (one per group)
         # land at the nominal offsets, so the walk ends in the nominal stance
-        ahead = 0.5 * (_rot(body_yaw) @ step) if k < n - 1 else np.zeros(2)
-        for f in pair:
+        ahead = 0.5 * (n_groups - 1) * (_rot(body_yaw) @ step) if k <= n - n_groups else np.zeros(2)
+        for f in group:
             placed.append((f, body + _rot(body_yaw) @ off[f] + ahead, body_yaw, t_touch))
             lift_offs.append((f, t_lift))
     return lift_offs
@@ -1167,17 +1186,20 @@ def plan_trot(
     dt: float = 0.005,
     preview_s: float = PREVIEW_S,
 ) -> tuple[ContactPlan, ComReference]:
-    """Footholds and CoM reference of a trot for a point-foot quadruped.
+    """Footholds and CoM reference of a quadruped gait (``cmd.gait``, a trot by default) for point feet.
 
     feet_offsets (4, 2) [m]: the nominal feet (front-left, front-right, rear-left, rear-right)
-    about the CoM, heading frame.  Timing as `plan_walk` with ``n_steps`` trot steps: in each,
-    one diagonal pair (FL+RR first, then FR+RL) swings for ``single_support_s`` while the other
-    stands, then all four stand for ``double_support_s``.  The virtual body pose advances by the
-    command per step; a swinging pair lands at the new body pose plus its nominal offsets plus
-    half a step of the commanded motion (Raibert's heuristic: the feet land ahead of the hips by
-    half the distance the body covers while they stand); the last two steps bring every foot to
-    its nominal offset about the final body pose.  ZMP reference: the midpoint of the standing diagonal, moving linearly during
-    the four-foot stances; CoM by the same preview control as `plan_walk`, at ``com_height``.
+    about the CoM, heading frame.  Timing as `plan_walk` with ``n_steps`` steps: in each, one
+    group of the gait (`QUADRUPED_GAITS`; a trot: one diagonal pair, FL+RR first, then FR+RL;
+    a crawl: one foot) swings for ``single_support_s`` while the other feet stand, then all four
+    stand for ``double_support_s``.  The virtual body pose advances by the command per step; a
+    swinging group lands at the new body pose plus its nominal offsets plus half the commanded
+    motion during its stance (Raibert's heuristic: the feet land ahead of the hips by half the
+    distance the body covers while they stand; a G-group gait stands G - 1 steps); the last G
+    steps bring every foot to its nominal offset about the final body pose.  ZMP reference: the
+    centre of the standing feet (a trot's diagonal midpoint, a crawl's support-triangle
+    centroid), moving linearly during the four-foot stances; CoM by the same preview control as
+    `plan_walk`, at ``com_height``.
     """
     cmd.validate()
     off = np.asarray(feet_offsets, float)
@@ -1219,15 +1241,16 @@ def plan_trot(
     )
     plan = ContactPlan(footsteps, float(duration), n_feet=4)
 
-    # ZMP knots: the standing diagonal's midpoint in each step, linear across the four-foot stances
+    # ZMP knots: the standing feet's centre in each step, linear across the four-foot stances
+    groups = QUADRUPED_GAITS[cmd.gait]
     latest = {f: placed[f][1] for f in range(4)}
     centre = lambda feet: np.mean([latest[f] for f in feet], axis=0)  # noqa: E731
     c0 = start.copy()
     knots: list[tuple[Fraction, np.ndarray]] = [(Fraction(0), c0)]
     j = 4
     for k in range(1, n + 1):
-        pair = TROT_PAIRS[(k - 1) % 2]
-        stance = TROT_PAIRS[k % 2]
+        pair = groups[(k - 1) % len(groups)]
+        stance = _standing(pair)
         t_lift = t_init + (k - 1) * period
         shift = min(ds, t_lift) if k == 1 else ds
         if k == 1 and t_lift - shift > 0:
@@ -1286,8 +1309,9 @@ def replan_trot(
     off = geometry.feet_offsets
     eps = 1e-9
     kept = [f for f in plan.footsteps if f.t_start <= t + eps]
-    pair_of = {f: i for i, pr in enumerate(TROT_PAIRS) for f in pr}
-    next_lift: Fraction | None = None  # with all four feet down: the old plan's next lift-off, and its pair
+    groups = QUADRUPED_GAITS[cmd.gait]
+    pair_of = {f: i for i, pr in enumerate(groups) for f in pr}  # the new gait's group of each foot
+    next_lift: Fraction | None = None  # with all four feet down: the old plan's next lift-off, and its group
     next_pair = 0
     for foot in range(4):
         nxt = plan.next_footstep(foot, t + eps)
@@ -1306,17 +1330,19 @@ def replan_trot(
     ds = Fraction(cmd.double_support_s)
     tq = Fraction(t).limit_denominator(10**6)
     flying = [foot for foot in range(4) if latest[foot].t_start > t + eps]
+    # the group whose feet touched down least recently (for an unchanged gait: the one after the group in the air)
+    least_recent = min(range(len(groups)), key=lambda i: (max(latest[f].t_start for f in groups[i]), i))
     if flying:
-        t_land = Fraction(latest[flying[0]].t_start).limit_denominator(10**6)
+        t_land = Fraction(max(latest[f].t_start for f in flying)).limit_denominator(10**6)
         first_lift = t_land + ds
-        first_pair = 1 - pair_of[flying[0]]
+        first_pair = least_recent
     elif next_lift is not None and next_lift > tq:
         t_land = None
         first_lift, first_pair = next_lift, next_pair
     else:
         t_land = None
         first_lift = tq + Fraction(cmd.initial_stand_s)
-        first_pair = min((0, 1), key=lambda i: (max(latest[f].t_start for f in TROT_PAIRS[i]), i))
+        first_pair = least_recent
     placed = _kept_placements(kept, footholds)
     last = max(latest.values(), key=lambda f: (f.t_start, f.index))
     body_yaw = placed[last.index][2]
@@ -1347,20 +1373,20 @@ def replan_trot(
     duration = t_last_touch + Fraction(cmd.final_stand_s)
     new_plan = ContactPlan(footsteps, float(duration), n_feet=4, anchors={k: a for k, a in plan.anchors.items() if k < n_old})
 
-    # ZMP knots from t: the standing diagonal's midpoint in each step, linear across the four-foot stances
+    # ZMP knots from t: the standing feet's centre in each step, linear across the four-foot stances
     cur = {f: placed[latest[f].index][1] for f in range(4)}
     centre = lambda feet: np.mean([cur[f] for f in feet], axis=0)  # noqa: E731
     knots: list[tuple[Fraction, np.ndarray]] = []
     if flying:
-        stance = TROT_PAIRS[first_pair]
+        stance = _standing(tuple(flying))
         knots += [(tq, centre(stance)), (t_land, centre(stance))]
     else:
         knots.append((tq, np.asarray(reference.zmp(t), float)))
     ss = Fraction(cmd.single_support_s)
     j = n_old
     for k in range(1, int(cmd.n_steps) + 1):
-        pair = TROT_PAIRS[(first_pair + k - 1) % 2]
-        stance = TROT_PAIRS[(first_pair + k) % 2]
+        pair = groups[(first_pair + k - 1) % len(groups)]
+        stance = _standing(pair)
         t_lift = first_lift + (k - 1) * (ss + ds)
         if k == 1 and not flying and t_lift - ds > tq:
             knots.append((t_lift - ds, knots[0][1]))

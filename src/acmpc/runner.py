@@ -18,7 +18,6 @@ and the exception is re-raised.  This module imports no simulator.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,8 +99,7 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
             if i % plant.mpc_every == 0:
                 while pending and pending[0].t <= t + 1e-9:
                     change = pending.pop(0)
-                    ctrl.replan(t, dataclasses.replace(ctrl.command, forward_speed=change.forward_speed, lateral_speed=change.lateral_speed,
-                                                       yaw_rate=change.yaw_rate, n_steps=change.n_steps), reason="schedule")
+                    ctrl.replan(t, change.applied_to(ctrl.command), reason="schedule")
                 inp = plant.mpc_inputs(t)
                 t_mpc = time.perf_counter()
                 out = ctrl.step(t, inp.x, payload_point=inp.payload_point, adapt=inp.adapt,
