@@ -195,11 +195,11 @@ def test_a_push_while_standing_is_caught_by_recovery_steps() -> None:
 @pytest.mark.parametrize("config,mass_frac", [("laikago_trot_payload.toml", 18.0 / 25.43), ("go2_trot_payload.toml", 7.7 / 16.09),
                                              ("go1_trot_payload.toml", 6.0 / 13.10), ("a1_trot_payload.toml", 6.0 / 13.74),
                                              ("hyq_trot_payload.toml", 30.0 / 86.77), ("anymal_c_trot_payload.toml", 20.0 / 52.13),
-                                             ("solo12_trot_payload.toml", 1.0 / 2.50)])
+                                             ("solo12_trot_payload.toml", 1.0 / 2.50), ("laikago_crawl_payload.toml", 30.0 / 25.43)])
 def test_quadruped_trots_with_an_unknown_payload(config: str, mass_frac: float) -> None:
     """Point feet, a trot, the same MPC: Laikago carries 71 % of its mass, Go2 48 %, Go1, A1, HyQ, ANYmal C and Solo12
     (robots of the user's own, not presets; ANYmal's and Solo's standing configurations from their SRDFs) 46, 44, 35, 38
-    and 40 %, on the exact
+    and 40 %, and Laikago crawling (one foot at a time) 118 %, on the exact
     centroidal dynamics; the estimate converges, the final height error is under 5 mm, no friction
     violation and no QP failure.  The nominal MPC sags by about theta / (m k1 k2)."""
     s = run(config)

@@ -584,3 +584,23 @@ def test_leg_collisions_make_the_lower_legs_collide() -> None:
     off.env.reset_state(crossed)
     p.performCollisionDetection(physicsClientId=off.env.client)
     assert not p.getContactPoints(off.env.robot, off.env.robot, physicsClientId=off.env.client)  # they pass through
+
+
+@pytest.mark.slow
+def test_a_crawl_carries_a_box_the_trot_cannot(tmp_path: Path) -> None:
+    """Laikago with an unknown 30 kg (118 %) box on its trunk: crawling (one foot at a time,
+    `configs/pybullet/laikago_crawl_payload.toml`, eight steps: every foot twice) it stands on three feet
+    during every swing, estimates the box and ends level; trotting with the same box (each bent knee of the
+    standing diagonal pushing half the load) it falls in its first steps (measured: at 1.7 s)."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "laikago_crawl_payload.toml",
+                       ["walk.n_steps=8", "output.plots=false", "output.video=false"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0, s
+    assert s["touchdowns"] == [2, 2, 2, 2]
+    assert s["theta_rel_err"] < 0.05 and s["com_height_err_final_m"] < 0.005
+    log = np.load(tmp_path / "log.npz")
+    walking = (log["t"] > 0.6) & (log["t"] < s["duration_s"] - 1.0)
+    assert log["active"][walking].sum(axis=1).min() == 3  # three feet planned down in every swing
+    trot = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
+                         ["payload.mass=30.0", "walk.n_steps=8", "output.plots=false", "output.video=false"])
+    assert run_pybullet(build_pybullet(trot), None, video=False)["fell"]
