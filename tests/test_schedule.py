@@ -156,3 +156,21 @@ def test_a_quadruped_switches_from_a_trot_to_a_crawl_while_walking(tmp_path: Pat
     act = log["active"][log["t"] > 3.5]
     assert act.sum(axis=1).min() >= 3  # point feet: never fewer than three on the ground while crawling
     assert s["theta_rel_err"] < 0.01 and s["com_height_err_final_m"] < 0.005
+
+
+@pytest.mark.slow
+def test_a_quadruped_switches_to_a_crawl_and_picks_up_a_heavy_box_in_pybullet(tmp_path: Path) -> None:
+    """`configs/pybullet/laikago_gait_schedule.toml`: Laikago trots, crawls from t = 2.5 s, and picks up an unknown
+    35 kg (138 %) box over 4-5 s while crawling.  After the switch no more than one foot is planned in the air; the box
+    is estimated and the walk ends level (measured: theta_rel_err 0.0054, final height error 0.47 mm)."""
+    from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
+
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "laikago_gait_schedule.toml", ["output.plots=false", "output.video=false"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0, s
+    assert [(r["t"], r["reason"]) for r in s["replans"]] == [(2.5, "schedule")]
+    log = np.load(tmp_path / "log.npz")
+    t, act = log["t"], log["active"]
+    assert act[(t > 0.5) & (t < 2.5)].sum(axis=1).min() == 2  # trotting: a diagonal pair in the air
+    assert act[t > 3.0].sum(axis=1).min() == 3  # crawling: one foot at a time
+    assert s["theta_rel_err"] < 0.05 and s["com_height_err_final_m"] < 0.005

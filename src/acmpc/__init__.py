@@ -6,7 +6,7 @@ The main pieces, one concept per module:
 - `acmpc.contacts`    contact surfaces as data (a sole's corners, a point foot)
 - `acmpc.model`       exact centroidal dynamics, RK4 and forward Euler
 - `acmpc.robot`       robot parameters from the URDF through Pinocchio (humanoids, quadrupeds)
-- `acmpc.planning`    the gait: footsteps, contact schedule, LIPM CoM reference, trot
+- `acmpc.planning`    the gait: footsteps, contact schedule, LIPM CoM reference; quadruped gaits (trot, crawl, pace, bound)
 - `acmpc.adaptation`  the adaptive tracking law u_t, theta_hat
 - `acmpc.attitude`    attitude feedback and the adaptive estimate of an unknown moment
 - `acmpc.mpc`         the QP builder (one convex QP per tick)
