@@ -129,6 +129,11 @@ def test_a_two_foot_robot_refuses_a_quadruped_gait() -> None:
     for extra in (["walk.gait=\"crawl\""], ["duration_s=6.0", "schedule=[{t = 1.0, gait = \"pace\"}]"]):
         with pytest.raises(ConfigError, match=r"^walk\.gait: a two-foot robot walks"):
             build_setup(load_scenario(ROOT / "configs" / "walk.toml", ["output.plots=false", *extra]))
+    import dataclasses
+
+    ctrl = build_setup(load_scenario(ROOT / "configs" / "walk.toml", ["output.plots=false"])).controller
+    with pytest.raises(ConfigError, match=r"^walk\.gait: a two-foot robot walks"):  # the same from code
+        ctrl.replan(1.0, dataclasses.replace(ctrl.command, gait="crawl"))
 
 
 def test_a_quadruped_switches_from_a_trot_to_a_crawl_while_walking(tmp_path: Path) -> None:

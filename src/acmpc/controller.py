@@ -347,7 +347,8 @@ class AdaptiveMpcController:
         reason: str = "command",
     ) -> int:
         """Continue the walk from time t [s] with ``command`` (`acmpc.planning.replan_walk`; a quadruped's
-        trot: `acmpc.planning.replan_trot`, ``first_foot`` unused); returns the index of the first new footstep.
+        gait: `acmpc.planning.replan_trot`, ``command.gait`` may change, ``first_foot`` unused); returns the
+        index of the first new footstep.
 
         Footsteps that have started (and a swing in progress) stay; their measured footholds
         stay; the adjustments of footsteps that are replaced are dropped.  ``com_state`` =
@@ -356,6 +357,8 @@ class AdaptiveMpcController:
         """
         if (self.plan.n_feet == 4 and self.trot is None) or (self.plan.n_feet != 4 and self.feet is None):
             raise RuntimeError("replanning needs the controller's FeetGeometry (two feet: feet=...) or TrotGeometry (trot=...)")
+        if self.plan.n_feet != 4 and command.gait != WalkCommand.gait:
+            raise ConfigError("walk.gait", f"a two-foot robot walks; got {command.gait!r}, leave it at {WalkCommand.gait!r}")
         if com_state is not None:
             com_state = (np.asarray(com_state[0], float) - self.com_shift, np.asarray(com_state[1], float))
         # what replan_walk keeps: the footsteps started by t and a swing in progress (a prefix of the plan)
@@ -373,7 +376,7 @@ class AdaptiveMpcController:
         self._prev = None  # the previous solution belongs to the old schedule
         self.command = command
         nxt = [f for f in self.plan.footsteps if f.t_start > t + 1e-9]
-        self.replans.append(dict(t=float(t), reason=reason, n_steps=int(command.n_steps),
+        self.replans.append(dict(t=float(t), reason=reason, n_steps=int(command.n_steps), gait=command.gait,
                                  forward_speed=float(command.forward_speed), lateral_speed=float(command.lateral_speed),
                                  yaw_rate=float(command.yaw_rate),
                                  next_footsteps=[(int(f.index), int(f.foot), float(f.t_start), f.position[:2].tolist()) for f in nxt[:4]]))

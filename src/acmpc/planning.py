@@ -1287,21 +1287,23 @@ def replan_trot(
     preview_s: float = PREVIEW_S,
     footholds: Mapping[int, tuple[np.ndarray, float]] | None = None,
 ) -> tuple[ContactPlan, ComReference]:
-    """Continue a trot from time t [s] with a new command (online replanning; the trot's `replan_walk`).
+    """Continue a quadruped gait from time t [s] with a new command (online replanning; the trot's `replan_walk`).
 
-    What has started by t stays: footsteps in contact or landed, and a pair in the air (it lands
-    where and when it was planned); their indices are kept.  Then ``cmd.n_steps`` new trot steps
-    (`plan_trot`'s scheme) from the virtual body pose of the four latest footholds: the mean of
-    each foothold minus its nominal offset turned by the latest footstep's yaw, heading that yaw (for
-    a straight trot, exactly the body pose at that touchdown once both pairs have stepped, so an
-    unchanged command replans to the same footholds; between the first and the second touchdown the
-    standing pair has no Raibert offset yet and the pose is a quarter step behind).  The first new lift-off is ``double_support_s`` after the pair
-    in the air lands (the standing pair lifts); with all four feet down, it is the next lift-off of
-    the old plan (its pair), or, when the old plan has none (the trot had ended),
-    ``cmd.initial_stand_s`` after t with the pair that moved least recently.  ZMP and CoM
-    reference as `replan_walk`: from the old reference's state at t, or from ``com_state`` =
-    (position, velocity) [m, m/s] world; unchanged before t.  ``footholds`` maps a kept footstep's
-    index to where it touched down (centre [m] world, yaw [rad]): the new steps start from there.
+    What has started by t stays: footsteps in contact or landed, and feet in the air (they land
+    where and when they were planned); their indices are kept.  Then ``cmd.n_steps`` new steps of
+    ``cmd.gait`` (`plan_trot`'s scheme; the gait may differ from the old plan's) from the virtual body
+    pose of the four latest footholds: the mean of each foothold minus its nominal offset turned by
+    the latest footstep's yaw, heading that yaw (for a straight walk, exactly the body pose at that
+    touchdown once every foot has stepped, so an unchanged command replans to the same footholds;
+    before that the pose is behind by part of a step).  The first new lift-off is
+    ``double_support_s`` after the feet in the air land, with the gait's group whose feet touched
+    down least recently (for an unchanged gait, the group after the one in the air); with all four
+    feet down, it is the next lift-off of the old plan (with the new gait's group of that foot), or,
+    when the old plan has none (the walk had ended), ``cmd.initial_stand_s`` after t with the group
+    that moved least recently.  ZMP and CoM reference as `replan_walk`: from the old reference's state
+    at t, or from ``com_state`` = (position, velocity) [m, m/s] world; unchanged before t.
+    ``footholds`` maps a kept footstep's index to where it touched down (centre [m] world, yaw [rad]):
+    the new steps start from there.
     """
     cmd.validate()
     if plan.n_feet != 4:
@@ -1310,9 +1312,9 @@ def replan_trot(
     eps = 1e-9
     kept = [f for f in plan.footsteps if f.t_start <= t + eps]
     groups = QUADRUPED_GAITS[cmd.gait]
-    pair_of = {f: i for i, pr in enumerate(groups) for f in pr}  # the new gait's group of each foot
+    group_of = {f: i for i, pr in enumerate(groups) for f in pr}  # the new gait's group of each foot
     next_lift: Fraction | None = None  # with all four feet down: the old plan's next lift-off, and its group
-    next_pair = 0
+    next_group = 0
     for foot in range(4):
         nxt = plan.next_footstep(foot, t + eps)
         standing = plan.contact(foot, t + eps)
@@ -1322,7 +1324,7 @@ def replan_trot(
         elif nxt is not None and math.isfinite(standing.t_end):
             lift = Fraction(standing.t_end).limit_denominator(10**6)
             if next_lift is None or lift < next_lift:
-                next_lift, next_pair = lift, pair_of[foot]
+                next_lift, next_group = lift, group_of[foot]
     kept.sort(key=lambda f: f.index)
     if [f.index for f in kept] != list(range(len(kept))):  # pragma: no cover - footsteps are sorted by start time
         raise RuntimeError("the footsteps started by t are not a prefix of the plan")
@@ -1335,20 +1337,20 @@ def replan_trot(
     if flying:
         t_land = Fraction(max(latest[f].t_start for f in flying)).limit_denominator(10**6)
         first_lift = t_land + ds
-        first_pair = least_recent
+        first_group = least_recent
     elif next_lift is not None and next_lift > tq:
         t_land = None
-        first_lift, first_pair = next_lift, next_pair
+        first_lift, first_group = next_lift, next_group
     else:
         t_land = None
         first_lift = tq + Fraction(cmd.initial_stand_s)
-        first_pair = least_recent
+        first_group = least_recent
     placed = _kept_placements(kept, footholds)
     last = max(latest.values(), key=lambda f: (f.t_start, f.index))
     body_yaw = placed[last.index][2]
     body = np.mean([placed[latest[f].index][1] - _rot(body_yaw) @ off[f] for f in range(4)], axis=0)
     n_old = len(placed)
-    lift_offs = _trot_steps(cmd, off, body, body_yaw, first_pair, placed, first_lift)
+    lift_offs = _trot_steps(cmd, off, body, body_yaw, first_group, placed, first_lift)
 
     # contact ends: a kept footstep keeps its own, except the latest of each foot, which ends at that foot's next lift-off
     ends: list[float] = [f.t_end for f in kept] + [math.inf] * (len(placed) - n_old)
@@ -1385,14 +1387,14 @@ def replan_trot(
     ss = Fraction(cmd.single_support_s)
     j = n_old
     for k in range(1, int(cmd.n_steps) + 1):
-        pair = groups[(first_pair + k - 1) % len(groups)]
-        stance = _standing(pair)
+        group = groups[(first_group + k - 1) % len(groups)]
+        stance = _standing(group)
         t_lift = first_lift + (k - 1) * (ss + ds)
         if k == 1 and not flying and t_lift - ds > tq:
             knots.append((t_lift - ds, knots[0][1]))
         knots.append((t_lift, centre(stance)))
         knots.append((t_lift + ss, centre(stance)))
-        for f in pair:
+        for f in group:
             cur[f] = placed[j][1]
             j += 1
     knots.append((t_last_touch + ds, centre(range(4))))
