@@ -503,25 +503,9 @@ TROT_CMD = WalkCommand(n_steps=12, forward_speed=0.2, single_support_s=0.3, doub
 
 
 def _steps_left(plan: ContactPlan, t: float) -> int:
-    """Trot steps of ``plan`` that start after t [s] (a pair in the air not counted)."""
+    """Steps of a quadruped ``plan`` that start after t [s] (the group in the air not counted)."""
     touchdowns = {f.t_start for f in plan.footsteps if f.t_start > t + 1e-9}
     return len(touchdowns) - (1 if any(plan.contact(f, t + 1e-9) is None for f in range(4)) else 0)
-
-
-@pytest.mark.parametrize("t", [0.3, 1.0, 1.17, 2.0, 3.9])  # standing, pairs in the air, a four-foot stance
-def test_replanning_a_trot_with_its_own_command_keeps_it(t: float) -> None:
-    """Before the first step, and once both pairs have stepped (or are in the air), an unchanged command
-    replans to the same footholds, timing and CoM reference."""
-    plan, ref = plan_trot(TROT_CMD, QUAD_FEET, 0.42, start_xy=(0.3, -0.1), start_yaw=0.3)
-    p2, r2 = replan_trot(plan, ref, t, dataclasses.replace(TROT_CMD, n_steps=_steps_left(plan, t)), TrotGeometry(QUAD_FEET, 0.42))
-    assert len(p2.footsteps) == len(plan.footsteps) and p2.duration == pytest.approx(plan.duration)
-    for a, b in zip(p2.footsteps, plan.footsteps):
-        assert (a.foot, a.index) == (b.foot, b.index)
-        np.testing.assert_allclose(a.position, b.position, atol=1e-12)
-        assert a.t_start == pytest.approx(b.t_start, abs=1e-12)
-        assert a.t_end == pytest.approx(b.t_end, abs=1e-12) or a.t_end == b.t_end == math.inf
-    times = np.arange(t, plan.duration + 1.0, 0.01)
-    np.testing.assert_allclose(r2.sample(times)[0], ref.sample(times)[0], atol=1e-9)
 
 
 def test_a_new_trot_command_keeps_what_started_and_turns_from_there() -> None:
@@ -616,11 +600,13 @@ def test_a_crawl_keeps_the_reference_zmp_inside_the_support_triangle() -> None:
     assert len(margins) > 500 and min(margins) > 0.02, min(margins)
 
 
-@pytest.mark.parametrize("t", [0.3, 3.1, 3.4, 4.3])  # standing, a foot in the air, a four-foot stance, in the air
-def test_replanning_a_crawl_with_its_own_command_keeps_it(t: float) -> None:
-    """Once every foot has stepped (or before the first step), an unchanged crawl command replans to the same
-    footholds, timing and CoM reference: the foot that lifts next is the one that landed least recently."""
-    cmd = dataclasses.replace(GAIT_CMD, gait="crawl", n_steps=14, yaw_rate=0.0)  # straight, as the trot's test
+@pytest.mark.parametrize("gait,t", [("trot", 0.3), ("trot", 1.0), ("trot", 1.17), ("trot", 2.0), ("trot", 3.9),  # standing,
+                                    ("crawl", 0.3), ("crawl", 3.1), ("crawl", 3.4), ("crawl", 4.3)])  # in the air, four feet
+def test_replanning_a_gait_with_its_own_command_keeps_it(gait: str, t: float) -> None:
+    """Before the first step, and once every foot has stepped (or is in the air), an unchanged command replans
+    to the same footholds, timing and CoM reference: for a crawl, the foot that lifts next is the one that landed
+    least recently.  Straight walks (`replan_trot`: exact for them)."""
+    cmd = TROT_CMD if gait == "trot" else dataclasses.replace(GAIT_CMD, gait="crawl", n_steps=14, yaw_rate=0.0)
     plan, ref = plan_trot(cmd, QUAD_FEET, 0.42, start_xy=(0.3, -0.1), start_yaw=0.3)
     p2, r2 = replan_trot(plan, ref, t, dataclasses.replace(cmd, n_steps=_steps_left(plan, t)), TrotGeometry(QUAD_FEET, 0.42))
     assert len(p2.footsteps) == len(plan.footsteps) and p2.duration == pytest.approx(plan.duration)

@@ -357,8 +357,6 @@ class AdaptiveMpcController:
         """
         if (self.plan.n_feet == 4 and self.trot is None) or (self.plan.n_feet != 4 and self.feet is None):
             raise RuntimeError("replanning needs the controller's FeetGeometry (two feet: feet=...) or TrotGeometry (trot=...)")
-        if self.plan.n_feet != 4 and command.gait != WalkCommand.gait:
-            raise ConfigError("walk.gait", f"a two-foot robot walks; got {command.gait!r}, leave it at {WalkCommand.gait!r}")
         if com_state is not None:
             com_state = (np.asarray(com_state[0], float) - self.com_shift, np.asarray(com_state[1], float))
         # what replan_walk keeps: the footsteps started by t and a swing in progress (a prefix of the plan)

@@ -684,6 +684,14 @@ def _preview_control(
 # --------------------------------------------------------------------------
 
 
+def validate_two_foot_command(cmd: WalkCommand) -> None:
+    """`WalkCommand.validate`, and refuse a quadruped gait: the two-foot planners alternate the feet."""
+    cmd.validate()
+    if cmd.gait != WalkCommand.gait:
+        raise ConfigError("walk.gait", f"a two-foot robot walks (its feet alternate); got {cmd.gait!r}: the gaits "
+                          f"{', '.join(QUADRUPED_GAITS)} are for quadrupeds, leave walk.gait at {WalkCommand.gait!r}")
+
+
 def plan_walk(
     cmd: WalkCommand,
     feet: FeetGeometry,
@@ -705,7 +713,7 @@ def plan_walk(
         raise ConfigError("walk", f"got {type(cmd).__name__}; expected a WalkCommand")
     if not isinstance(feet, FeetGeometry):
         raise ConfigError("feet", f"got {type(feet).__name__}; expected a FeetGeometry")
-    cmd.validate()
+    validate_two_foot_command(cmd)
     feet.validate()
     start = _vec2("plan.start_xy", start_xy)
     yaw0 = _real("plan.start_yaw", start_yaw)
@@ -793,7 +801,7 @@ def replan_walk(
     the new steps and the ZMP reference start from there, not from its plan (a footstep the MPC
     moved far to catch a push re-anchors the rest of the walk); the kept footsteps keep their plan.
     """
-    cmd.validate()
+    validate_two_foot_command(cmd)
     feet.validate()
     eps = 1e-9
     kept = [f for f in plan.footsteps if f.t_start <= t + eps]
@@ -1249,15 +1257,15 @@ def plan_trot(
     knots: list[tuple[Fraction, np.ndarray]] = [(Fraction(0), c0)]
     j = 4
     for k in range(1, n + 1):
-        pair = groups[(k - 1) % len(groups)]
-        stance = _standing(pair)
+        group = groups[(k - 1) % len(groups)]
+        stance = _standing(group)
         t_lift = t_init + (k - 1) * period
         shift = min(ds, t_lift) if k == 1 else ds
         if k == 1 and t_lift - shift > 0:
             knots.append((t_lift - shift, c0))
         knots.append((t_lift, centre(stance)))
         knots.append((t_lift + ss, centre(stance)))
-        for f in pair:
+        for f in group:
             latest[f] = placed[j][1]
             j += 1
     if n > 0:

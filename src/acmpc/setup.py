@@ -18,7 +18,7 @@ from .contacts import ContactSet, ContactSurface, point_foot
 from .controller import AdaptiveMpcController, ReanchorSettings, RecoverySettings
 from .exceptions import ConfigError, SolverUnavailableError
 from .model import GRAVITY
-from .planning import QUADRUPED_GAITS, FeetGeometry, TrotGeometry, WalkCommand, plan_trot, plan_walk
+from .planning import FeetGeometry, TrotGeometry, validate_two_foot_command, plan_trot, plan_walk
 from .qp import QPSettings, make_backend
 from .robot import QuadrupedParams, RobotParams, is_quadruped, load_quadruped, load_robot, quadruped_spec, robot_spec
 
@@ -58,9 +58,8 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         plan, reference = plan_trot(sc.walk, trot.feet_offsets, trot.com_height)
         feet = None
     else:
-        if sc.walk.gait != WalkCommand.gait or any(c.gait not in ("", WalkCommand.gait) for c in sc.schedule):
-            raise ConfigError("walk.gait", f"a two-foot robot walks (its feet alternate); the gaits "
-                              f"{', '.join(QUADRUPED_GAITS)} are for quadrupeds: leave walk.gait at {WalkCommand.gait!r}")
+        for change in sc.schedule:  # refused before the run, not at the change (`plan_walk` refuses walk.gait)
+            validate_two_foot_command(change.applied_to(sc.walk))
         robot = load_robot(robot_spec(sc.robot))
         contacts = robot_contacts(robot)
         feet = FeetGeometry(
