@@ -604,3 +604,28 @@ def test_a_crawl_carries_a_box_the_trot_cannot(tmp_path: Path) -> None:
     trot = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
                          ["payload.mass=30.0", "walk.n_steps=8", "output.plots=false", "output.video=false"])
     assert run_pybullet(build_pybullet(trot), None, video=False)["fell"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "name, slower_swing_s, height_err_max_m",
+    [("laikago_pace", 0.3, 0.01), ("laikago_bound", 0.2, 0.03)],
+)
+def test_pace_and_bound_walk_at_their_own_swing_time(tmp_path: Path, name: str, slower_swing_s: float,
+                                                     height_err_max_m: float) -> None:
+    """Laikago paces (the side pairs, 0.25 s swing, an unknown 5 kg box) and bounds (front pair, rear pair,
+    0.15 s swing, 10 kg): two feet stand in every swing, the box is estimated, the walk ends near its height;
+    with a longer swing the pendulum about the standing pair's line outgrows the catch and the same config
+    falls (measured: pace at 0.3 s falls at 3.2 s, bound at 0.2 s at 1.4 s; sims/CAMPAIGN.md)."""
+    cfg = ROOT / "configs" / "pybullet" / f"{name}.toml"
+    sc = load_scenario(cfg, ["walk.n_steps=10", "output.plots=false", "output.video=false"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0, s
+    assert s["touchdowns"] == [5, 5, 5, 5]
+    assert s["theta_rel_err"] < 0.05 and s["com_height_err_final_m"] < height_err_max_m
+    log = np.load(tmp_path / "log.npz")
+    walking = (log["t"] > 0.6) & (log["t"] < s["duration_s"] - 1.0)
+    assert log["active"][walking].sum(axis=1).min() == 2  # two feet planned down in every swing
+    slower = load_scenario(cfg, [f"walk.single_support_s={slower_swing_s}", "walk.n_steps=10",
+                                 "output.plots=false", "output.video=false"])
+    assert run_pybullet(build_pybullet(slower), None, video=False)["fell"]
