@@ -67,6 +67,7 @@ def test_overrides_reach_the_dataclasses() -> None:
         ({"controller": {"payload_mount": [0.0, 0.0, "high"]}}, "controller.payload_mount"),
         ({"wbc": {"w_loop": -1.0}}, "wbc.w_loop"),
         ({"wbc": {"hand_loop": "both"}}, "wbc.hand_loop"),
+        ({"push": {"force": [0.0, 40.0, 0.0], "start_s": 3.0}}, "push.duration_s"),  # would silently not push
     ],
 )
 def test_bad_values_name_the_field(data: dict, field: str) -> None:

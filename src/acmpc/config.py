@@ -307,6 +307,9 @@ class PushConfig:
             raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
         if not _is_number(self.duration_s) or self.duration_s < 0:
             raise ConfigError("duration_s", f"must be a number >= 0 [s], got {self.duration_s!r}")
+        if self.duration_s == 0 and any(_is_number(f) and f != 0 for f in self.force):
+            raise ConfigError("duration_s", f"a push of force {list(self.force)!r} N needs duration_s > 0 [s] "
+                                            "(0 means no push)")
         if not _is_number(self.walk_phase) or self.walk_phase > 1:
             raise ConfigError("walk_phase", f"must be a number in [0, 1] (or < 0: use start_s), got {self.walk_phase!r}")
 
