@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -129,8 +130,6 @@ def test_a_two_foot_robot_refuses_a_quadruped_gait() -> None:
     for extra in (["walk.gait=\"crawl\""], ["duration_s=6.0", "schedule=[{t = 1.0, gait = \"pace\"}]"]):
         with pytest.raises(ConfigError, match=r"^walk\.gait: a two-foot robot walks"):
             build_setup(load_scenario(ROOT / "configs" / "walk.toml", ["output.plots=false", *extra]))
-    import dataclasses
-
     ctrl = build_setup(load_scenario(ROOT / "configs" / "walk.toml", ["output.plots=false"])).controller
     with pytest.raises(ConfigError, match=r"^walk\.gait: a two-foot robot walks"):  # the same from code
         ctrl.replan(1.0, dataclasses.replace(ctrl.command, gait="crawl"))
