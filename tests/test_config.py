@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from acmpc.config import apply_overrides, load_scenario, parse_override, scenario_from_dict
+from acmpc.config import apply_overrides, load_scenario, merge_tables, parse_override, read_scenario_toml, scenario_from_dict
 from acmpc.exceptions import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,3 +105,75 @@ def test_cli_broken_toml_exits_2(tmp_path: Path) -> None:
     bad.write_text("[payload\nmass = 3\n")
     r = _cli("run", str(bad), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "not valid TOML" in r.stderr
+
+
+# --------------------------------------------------------------------------- base = "other.toml"
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def test_a_base_file_is_read_first_and_the_file_replaces_key_by_key(tmp_path: Path) -> None:
+    _write(tmp_path / "parent.toml", 'sim = "centroidal"\n[walk]\nforward_speed = 0.3\nn_steps = 6\n'
+                                     '[payload]\nmass = 7.0\noffset = [0.1, 0.0, 0.0]\n')
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    child = _write(sub / "child.toml", 'base = "../parent.toml"\n[walk]\nn_steps = 2\n[payload]\noffset = [0.0, 0.2, 0.0]\n')
+    sc = load_scenario(child)
+    assert sc.walk.forward_speed == 0.3  # from the base
+    assert sc.walk.n_steps == 2  # the child's
+    assert sc.payload.mass == 7.0
+    assert sc.payload.offset == (0.0, 0.2, 0.0)  # a list is replaced whole
+    assert load_scenario(child, ["walk.n_steps=5", "payload.mass=1"]).walk.n_steps == 5  # --set comes last
+    assert "base" not in read_scenario_toml(child)
+
+
+def test_bases_chain_and_a_schedule_is_replaced_whole(tmp_path: Path) -> None:
+    _write(tmp_path / "a.toml", 'duration_s = 12.0\n[walk]\nn_steps = 4\n[[schedule]]\nt = 2.0\nn_steps = 0\n'
+                                '[[schedule]]\nt = 3.0\nn_steps = 2\nforward_speed = 0.1\n')
+    _write(tmp_path / "b.toml", 'base = "a.toml"\n[payload]\nmass = 3.0\n')
+    c = _write(tmp_path / "c.toml", 'base = "b.toml"\n[[schedule]]\nt = 5.0\nn_steps = 0\n')
+    sc = load_scenario(c)
+    assert (sc.duration_s, sc.walk.n_steps, sc.payload.mass) == (12.0, 4, 3.0)
+    assert [e.t for e in sc.schedule] == [5.0]
+    assert [e.t for e in load_scenario(tmp_path / "b.toml").schedule] == [2.0, 3.0]
+
+
+@pytest.mark.parametrize(
+    "files,start,needle",
+    [
+        ({"x.toml": 'base = "x.toml"\n'}, "x.toml", "name each other"),
+        ({"x.toml": 'base = "y.toml"\n', "y.toml": 'base = "x.toml"\n'}, "x.toml", "name each other"),
+        ({"x.toml": 'base = "missing.toml"\n'}, "x.toml", "cannot read"),
+        ({"x.toml": "base = 3\n"}, "x.toml", "expected a TOML file's path"),
+        ({"x.toml": 'base = ""\n'}, "x.toml", "expected a TOML file's path"),
+        ({"x.toml": 'base = "y.toml"\n', "y.toml": "[walk\n"}, "x.toml", "not valid TOML"),
+    ],
+)
+def test_a_bad_base_names_the_field(tmp_path: Path, files: dict, start: str, needle: str) -> None:
+    for name, text in files.items():
+        _write(tmp_path / name, text)
+    with pytest.raises(ConfigError) as err:
+        load_scenario(tmp_path / start)
+    assert needle in str(err.value)
+    assert err.value.field in ("base", "config")
+
+
+def test_merge_tables_leaves_its_inputs_alone() -> None:
+    base = {"walk": {"n_steps": 4, "forward_speed": 0.2}, "schedule": [{"t": 1.0}]}
+    top = {"walk": {"n_steps": 2}, "schedule": [{"t": 3.0}], "sim": "pybullet"}
+    out = merge_tables(base, top)
+    assert out == {"walk": {"n_steps": 2, "forward_speed": 0.2}, "schedule": [{"t": 3.0}], "sim": "pybullet"}
+    out["walk"]["n_steps"] = 9
+    out["schedule"][0]["t"] = 9.0
+    assert base["walk"]["n_steps"] == 4 and top["walk"]["n_steps"] == 2 and top["schedule"][0]["t"] == 3.0
+
+
+def test_the_shipped_pace_is_the_trot_with_its_gait_swing_and_mass() -> None:
+    trot = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml")
+    pace = load_scenario(ROOT / "configs" / "pybullet" / "laikago_pace.toml")
+    want = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
+                         ['walk.gait="pace"', "walk.single_support_s=0.25", "payload.mass=5.0"])
+    assert pace == want and pace != trot

@@ -1,7 +1,8 @@
 """Scenario configuration: TOML files read into frozen, validated dataclasses.
 
-Every field can be overridden with ``--set section.key=value`` (the value is
-parsed as TOML, bare words as strings).  An unknown key or a bad value raises
+A file may build on another (``base = "other.toml"``: its tables first, this
+file's keys over them).  Every field can be overridden with ``--set
+section.key=value`` (the value is parsed as TOML, bare words as strings).  An unknown key or a bad value raises
 `ConfigError` naming the dotted key and what is allowed.
 """
 
@@ -580,17 +581,54 @@ def scenario_from_dict(data: dict) -> Scenario:
 
 
 def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
-    """Read a TOML scenario file and apply ``--set`` overrides."""
-    p = Path(path)
+    """Read a TOML scenario file (and the files it names as ``base``) and apply ``--set`` overrides."""
+    return scenario_from_dict(apply_overrides(read_scenario_toml(path), overrides or []))
+
+
+def read_scenario_toml(path: str | Path) -> dict:
+    """The raw dict of a scenario file with its ``base`` resolved.
+
+    A file may start with ``base = "other.toml"`` (a path relative to the file): the base file's tables are
+    read first (its own ``base`` too) and this file's keys replace theirs, table by table and key by key
+    (`merge_tables`; a list, ``[[schedule]]`` included, is replaced whole).  ``base`` itself does not reach
+    the scenario."""
+    return _read_with_base(Path(path), ())
+
+
+def _read_with_base(p: Path, chain: tuple[Path, ...]) -> dict:
     try:
         text = p.read_text()
     except OSError as exc:
-        raise ConfigError("config", f"cannot read {p}: {exc.strerror}") from None
+        where = f" (base of {chain[-1]})" if chain else ""
+        raise ConfigError("base" if chain else "config", f"cannot read {p}{where}: {exc.strerror}") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("config", f"{p} is not valid TOML: {exc}") from None
-    return scenario_from_dict(apply_overrides(data, overrides or []))
+    if "base" not in data:
+        return data
+    base = data.pop("base")
+    if not isinstance(base, str) or not base.strip():
+        raise ConfigError("base", f"in {p}: expected a TOML file's path (a string, relative to {p.parent}), got {base!r}")
+    base_path = (p.parent / base).resolve()
+    seen = (*chain, p.resolve())
+    if base_path in seen:
+        loop = " -> ".join(str(q) for q in (*seen, base_path))
+        raise ConfigError("base", f"the files name each other as base: {loop}")
+    return merge_tables(_read_with_base(base_path, seen), data)
+
+
+def merge_tables(base: dict, top: dict) -> dict:
+    """``top`` laid over ``base`` (new dict): tables merge key by key, any other value of ``top`` replaces."""
+    import copy
+
+    out = copy.deepcopy(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge_tables(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
 
 
 def scenario_to_dict(sc: Scenario) -> dict:
