@@ -568,7 +568,10 @@ class PybulletPlant:
             self.deficit_sum += env.total_contact_force() - f_cmd.sum(0)
             self.deficit_n += 1
         elif res.status == "solved":
-            self.deficit_sum += res.forces.sum(0) - f_cmd.sum(0)
+            realised = res.forces.sum(0)
+            if sc.pybullet.adaptation_deficit_source == "measured_vertical":  # the ground's weight, the plan's sideways force
+                realised[2] = env.total_contact_force()[2]
+            self.deficit_sum += realised - f_cmd.sum(0)
             self.deficit_n += 1
         self.wbc_forces = res.forces
         env.set_torques(tau)

@@ -29,6 +29,7 @@ from .wbc import WbcSettings
 SIM_KINDS = ("centroidal", "pybullet")
 PAYLOAD_KINDS = ("point", "box")
 OFFSET_FRAMES = ("heading", "link")
+DEFICIT_SOURCES = ("wbc", "measured", "measured_vertical")
 
 
 @dataclass(frozen=True)
@@ -245,7 +246,8 @@ class PybulletConfig:
     # deficit (its forces - the MPC's, when its limits made it deviate; acmpc.adaptation.DeficitFilter)
     adaptation_deficit: bool = True
     # what the deficit compares with the MPC's net force: "wbc" the whole-body QP's forces, "measured"
-    # the ground's net force on the robot as PyBullet reports it (also torque clipping, contact compliance)
+    # the ground's net force on the robot as PyBullet reports it (also torque clipping, contact compliance),
+    # "measured_vertical" the whole-body QP's horizontal forces and the ground's measured vertical force
     adaptation_deficit_source: str = "wbc"
     # theta_hat is held on an MPC tick when, since the previous one, the whole-body QP failed (the
     # commanded forces were not realised at all), or (optional) some joint torque reached this
@@ -280,8 +282,8 @@ class PybulletConfig:
             raise ConfigError("force_cap_ratio", f"must be a number in [0, 1] (0: off), got {self.force_cap_ratio!r}")
         if not _is_number(self.limb_torque_ratio) or not 0.0 <= self.limb_torque_ratio <= 1.0:
             raise ConfigError("limb_torque_ratio", f"must be a number in [0, 1] (0: off), got {self.limb_torque_ratio!r}")
-        if self.adaptation_deficit_source not in ("wbc", "measured"):
-            raise ConfigError("adaptation_deficit_source", f"got {self.adaptation_deficit_source!r}, allowed: wbc, measured")
+        if self.adaptation_deficit_source not in DEFICIT_SOURCES:
+            raise ConfigError("adaptation_deficit_source", f"got {self.adaptation_deficit_source!r}, allowed: {', '.join(DEFICIT_SOURCES)}")
         if not self.hold_adaptation_axes or set(self.hold_adaptation_axes) - set("xyz"):
             raise ConfigError("hold_adaptation_axes", f"got {self.hold_adaptation_axes!r}, allowed: a non-empty subset of 'xyz', e.g. \"xy\"")
 
