@@ -629,3 +629,25 @@ def test_pace_and_bound_walk_at_their_own_swing_time(tmp_path: Path, name: str, 
     slower = load_scenario(cfg, [f"walk.single_support_s={slower_swing_s}", "walk.n_steps=10",
                                  "output.plots=false", "output.video=false"])
     assert run_pybullet(build_pybullet(slower), None, video=False)["fell"]
+
+
+@pytest.mark.slow
+def test_g1_front_load_runaway_stops_with_the_ground_s_vertical_force() -> None:
+    """G1, an unknown 3.33 kg point load 0.35 m ahead of the pelvis (seed-5 campaign trial 2, front 10 %):
+    with the default deficit (the whole-body QP's planned forces) theta_hat_z runs away from -33 N to below
+    -150 N once the walk has stopped and G1 falls; with the vertical deficit from PyBullet's measured ground
+    force (`pybullet.adaptation_deficit_source = "measured_vertical"`) it stands with the load estimated
+    (sims/results/campaign_other_robots/deficit_measured_vertical/NOTE.md)."""
+    from acmpc import campaign as camp
+
+    config = str(ROOT / "configs" / "pybullet" / "g1_walk_payload.toml")
+    spec = camp.CampaignSpec(config=config, trials=3, sim="pybullet", seed=5, kinds=("front",), fractions=(0.1,),
+                             controllers=("adaptive",), overrides=("walk.n_steps=6",))
+    trial = [s for s in camp.trial_specs(spec) if s["trial"] == 2][0]
+    runs = {}
+    for source in ("wbc", "measured_vertical"):
+        sc = load_scenario(config, [*camp.trial_overrides(trial), f'pybullet.adaptation_deficit_source="{source}"'])
+        runs[source] = run_pybullet(build_pybullet(sc), None, video=False)
+    assert runs["wbc"]["fell"] and runs["wbc"]["theta_rel_err"] > 1.0, runs["wbc"]
+    s = runs["measured_vertical"]
+    assert not s["fell"] and s["theta_rel_err"] < 0.05 and s["com_height_err_final_m"] < 0.005, s
