@@ -161,6 +161,12 @@ def test_a_bad_base_names_the_field(tmp_path: Path, files: dict, start: str, nee
     assert err.value.field in ("base", "config")
 
 
+def test_base_is_not_an_override() -> None:
+    with pytest.raises(ConfigError, match="not from --set") as err:
+        load_scenario(CONFIGS[0], ["base=other.toml"])
+    assert err.value.field == "base"
+
+
 def test_merge_tables_leaves_its_inputs_alone() -> None:
     base = {"walk": {"n_steps": 4, "forward_speed": 0.2}, "schedule": [{"t": 1.0}]}
     top = {"walk": {"n_steps": 2}, "schedule": [{"t": 3.0}], "sim": "pybullet"}

@@ -567,6 +567,8 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     out = copy.deepcopy(data)
     for text in overrides:
         path, value = parse_override(text)
+        if path == ["base"]:
+            raise ConfigError("base", 'is read from the file (base = "other.toml" at its top), not from --set')
         node = out
         for part in path[:-1]:
             nxt = node.setdefault(part, {})
