@@ -8,6 +8,7 @@ section.key=value`` (the value is parsed as TOML, bare words as strings).  An un
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import tomllib
@@ -562,8 +563,6 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 def apply_overrides(data: dict, overrides: list[str]) -> dict:
     """Apply ``--set`` overrides to a raw TOML dict (a new dict is returned)."""
-    import copy
-
     out = copy.deepcopy(data)
     for text in overrides:
         path, value = parse_override(text)
@@ -624,8 +623,6 @@ def _read_with_base(p: Path, chain: tuple[Path, ...]) -> dict:
 
 def merge_tables(base: dict, top: dict) -> dict:
     """``top`` laid over ``base`` (new dict): tables merge key by key, any other value of ``top`` replaces."""
-    import copy
-
     out = copy.deepcopy(base)
     for key, value in top.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
