@@ -165,7 +165,8 @@ def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> Non
     """The scenario's payload and push in the PyBullet world (unknown to every controller).
 
     A box is held by the hands (strapped on a quadruped's trunk) from t = 0, its weight from
-    ``payload.start_s`` on, growing over ``payload.ramp_s`` (picked up; `HumanoidEnv.schedule_payload_mass`);
+    ``payload.start_s`` on, growing over ``payload.ramp_s`` (picked up), or following ``payload.profile``
+    (put down: its mass goes to 1 g and it stays in the hands; `HumanoidEnv.schedule_payload_mass`);
     a point load acts at ``payload.offset`` from the CoM in the heading frame (``offset_frame =
     "heading"``) or at a point fixed in ``payload.link``'s URDF frame (``"link"``), on the same schedule.
     ``payload.force`` acts at the first hand (the trunk).  ``push_start_s`` [s]: when the push starts on
@@ -178,17 +179,18 @@ def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> Non
                 box, holder = env.add_box_on_link(pl.mass, pl.box_size, env.spec.trunk_frame, offset=pl.offset), env.spec.trunk_frame
             else:
                 box, holder = env.add_box_payload(pl.mass, size=pl.box_size), env.spec.hand_frames[0]
-            if pl.start_s > 0 or pl.ramp_s > 0:  # the box is in the hands (on the trunk) from t = 0, its weight comes later
+            if pl.start_s > 0 or pl.ramp_s > 0 or pl.profile:  # in the hands (on the trunk) from t = 0, its weight on schedule
                 env.schedule_payload_mass(box, pl.mass, pl.fraction_at)
             if np.any(np.asarray(pl.force) != 0):
-                env.add_external_force(pl.force, holder, t_start=pl.start_s, ramp_s=pl.ramp_s)
+                env.add_external_force(pl.force, holder, t_start=pl.start_s, fraction=pl.fraction_at)
         else:
             weight = pl.mass * GRAVITY + np.asarray(pl.force, float)
             offset = np.asarray(pl.offset, float)
             if pl.offset_frame == "link":
-                env.add_external_force(weight, pl.link, link_point=offset, t_start=pl.start_s, ramp_s=pl.ramp_s)
+                env.add_external_force(weight, pl.link, link_point=offset, t_start=pl.start_s, fraction=pl.fraction_at)
             else:
-                env.add_external_force(weight, pl.link, com_offset_world=offset, offset_in_heading=True, t_start=pl.start_s, ramp_s=pl.ramp_s)
+                env.add_external_force(weight, pl.link, com_offset_world=offset, offset_in_heading=True, t_start=pl.start_s,
+                                       fraction=pl.fraction_at)
     if sc.push.duration_s > 0:
         env.push(sc.push.force, sc.push.link, t_start=push_start_s, duration=sc.push.duration_s)
 

@@ -45,14 +45,12 @@ def maxrss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
 
-def payload_mass(t: float, mass: float, events: list[tuple[float, float]], ramp_s: float = 1.0) -> float:
-    """Payload [kg] at t: ``events`` = [(t_pickup, t_putdown), ...], linear ramps of ``ramp_s``."""
-    m = 0.0
+def payload_profile(events: list[tuple[float, float]], ramp_s: float = 1.0) -> str:
+    """``payload.profile`` (TOML) of ``events`` = [(t_pickup, t_putdown), ...] in time order, linear ramps of ``ramp_s``."""
+    pts = []
     for t_up, t_down in events:
-        up = np.clip((t - t_up) / ramp_s, 0.0, 1.0)
-        down = np.clip((t - t_down) / ramp_s, 0.0, 1.0)
-        m += mass * (up - down)
-    return float(m)
+        pts += [(t_up, 0.0), (t_up + ramp_s, 1.0), (t_down, 1.0), (t_down + ramp_s, 0.0)]
+    return "[" + ", ".join(f"[{t:.6g}, {f:g}]" for t, f in pts) + "]"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,10 +75,18 @@ def main(argv: list[str] | None = None) -> int:
     total_s = 60.0 * args.minutes
     T_step = 0.8
     n_steps = max(1, int((total_s - 3.0) / T_step))
+    frac = total_s / 600.0
+    events = [(120.0 * frac, 300.0 * frac), (420.0 * frac, 540.0 * frac)]
     sc = load_scenario(ROOT / "configs" / "walk.toml", [
         f"walk.n_steps={n_steps}", f"walk.forward_speed={args.speed}", f"walk.yaw_rate={args.yaw_rate}",
-        "payload.kind=\"box\"", "payload.mass=0.0", f"solver.name=\"{args.solver}\"", "output.plots=false", "output.progress=false",
+        "payload.kind=\"box\"", f"payload.mass={args.mass}", f"payload.profile={payload_profile(events)}",
+        f"solver.name=\"{args.solver}\"", "output.plots=false", "output.progress=false",
     ])
+
+    def payload_mass(t: float) -> float:
+        """[kg] carried at t (the scenario's `payload.profile`)."""
+        return sc.payload.mass * sc.payload.fraction_at(t)
+
     wall_build = time.perf_counter()
     setup = build_setup(sc)
     wall_build = time.perf_counter() - wall_build
@@ -89,8 +95,6 @@ def main(argv: list[str] | None = None) -> int:
     dt = 1.0 / sc.plant.rate_hz
     every = max(1, int(round(sc.plant.rate_hz / ctrl.settings.rate_hz)))
     n = int(round(min(total_s, setup.duration_s) * sc.plant.rate_hz))
-    frac = total_s / 600.0
-    events = [(120.0 * frac, 300.0 * frac), (420.0 * frac, 540.0 * frac)]
     x = setup.x0.copy()
     forces = np.zeros((ctrl.contacts.n_points, 3))
     fell = False
@@ -109,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         t = i * dt
         if t >= next_sample - 1e-9:
             s = dict(t_s=round(t, 3), wall_s=round(time.perf_counter() - wall0, 1), rss_mb=round(rss_mb(), 1), maxrss_mb=round(maxrss_mb(), 1),
-                     payload_kg=payload_mass(t, args.mass, events), qp_failures=qp_fail, ticks=ticks,
+                     payload_kg=payload_mass(t), qp_failures=qp_fail, ticks=ticks,
                      com_h_err_max_mm=round(1e3 * max(h_err), 1) if h_err else None,
                      theta_err_N=round(float(np.median(th_err)), 2) if th_err else None,
                      tick_ms_median=round(float(np.median(tick_ms)), 2) if tick_ms else None,
@@ -127,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         if i == n:
             break
         ctrl.commit_touchdowns(t)
-        mass_t = payload_mass(t, args.mass, events)
+        mass_t = payload_mass(t)
         theta = mass_t * GRAVITY
         heading = float(ctrl.reference.heading(t))
         offset_w = rot_z(heading) @ ctrl.payload_offset
@@ -150,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             break
     wall = time.perf_counter() - wall0
     samples.append(dict(t_s=round(t, 3), wall_s=round(wall, 1), rss_mb=round(rss_mb(), 1), maxrss_mb=round(maxrss_mb(), 1),
-                        payload_kg=payload_mass(t, args.mass, events), qp_failures=qp_fail, ticks=ticks, final=True,
+                        payload_kg=payload_mass(t), qp_failures=qp_fail, ticks=ticks, final=True,
                         **({"py_heap_mb": round(__import__("tracemalloc").get_traced_memory()[0] / 2**20, 2)} if args.tracemalloc else {})))
     print(json.dumps(samples[-1]), flush=True)
     rss = np.array([s["rss_mb"] for s in samples[1:]])  # after the first minute (warm-up: imports, caches)

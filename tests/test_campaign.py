@@ -224,3 +224,31 @@ def test_random_pushes_can_scale_with_the_robots_weight():
             assert np.linalg.norm(f) == pytest.approx(s["params"]["push_scale"] * 0.25 * mass * 9.81, abs=2e-4)  # written to 0.1 mN
     with pytest.raises(ValueError, match="--push-max-weight"):
         camp.trial_specs(camp.CampaignSpec(**base, body_mass_kg=90.0, push_max_weight=-1.0))
+
+
+def test_putdown_cells_carry_the_box_from_the_start_and_put_it_down_while_walking():
+    """putdown: the box carried from t = 0 and put down at U(0.2, 0.8) of the walk phase over U(0, 1) s,
+    the same instant and ramp for every controller of a trial; the trial's other parameters are those the
+    seed gave before this kind existed (its draws come last)."""
+    from acmpc.config import load_scenario
+    from acmpc.planning import stepping_interval
+
+    cfg = str(Path(__file__).resolve().parents[1] / "configs" / "pybullet" / "walk.toml")
+    c = camp.CampaignSpec(config=cfg, trials=4, sim="pybullet", kinds=("putdown",), fractions=(0.17,),
+                          controllers=("placo", "adaptive"), seed=1, overrides=("walk.n_steps=6",))
+    specs = camp.trial_specs(c)
+    profiles = {}
+    for s in specs:
+        sc = load_scenario(cfg, camp.trial_overrides(s))
+        pl = sc.payload
+        assert pl.kind == "box" and pl.mass == s["mass_kg"] and pl.start_s == 0 and pl.ramp_s == 0
+        (t0, f0), (t1, f1), (t2, f2) = pl.profile
+        assert (t0, f0, f1, f2) == (0.0, 1.0, 1.0, 0.0)
+        a, b = stepping_interval(sc.walk)
+        assert a + 0.2 * (b - a) - 1e-3 <= t1 <= a + 0.8 * (b - a) + 1e-3 and 0.0 <= t2 - t1 <= 1.0 + 1e-3
+        assert pl.fraction_at(0.0) == 1.0 and pl.fraction_at(t2 + 0.01) == 0.0
+        profiles.setdefault(s["trial"], set()).add(pl.profile)
+    assert len(profiles) == 4 and all(len(v) == 1 for v in profiles.values())  # paired across controllers
+    assert len({next(iter(v)) for v in profiles.values()}) == 4  # and different between trials
+    p = camp.sample_params(1, 0)
+    assert list(p)[-2:] == ["putdown_phase", "putdown_ramp_s"]

@@ -68,6 +68,13 @@ def test_overrides_reach_the_dataclasses() -> None:
         ({"wbc": {"w_loop": -1.0}}, "wbc.w_loop"),
         ({"wbc": {"hand_loop": "both"}}, "wbc.hand_loop"),
         ({"push": {"force": [0.0, 40.0, 0.0], "start_s": 3.0}}, "push.duration_s"),  # would silently not push
+        ({"payload": {"profile": [1, 2]}}, "payload.profile"),
+        ({"payload": {"profile": [[1, 0, 3]]}}, "payload.profile"),
+        ({"payload": {"profile": [[2, 0], [1, 1]]}}, "payload.profile"),  # time goes back
+        ({"payload": {"profile": [[-1, 0]]}}, "payload.profile"),
+        ({"payload": {"profile": [[0, 0], [1, 1.5]]}}, "payload.profile"),
+        ({"payload": {"profile": [[0, 0], [1, "full"]]}}, "payload.profile"),
+        ({"payload": {"profile": [[0, 0], [1, 1]], "ramp_s": 1.0}}, "payload.profile"),  # two schedules
     ],
 )
 def test_bad_values_name_the_field(data: dict, field: str) -> None:
@@ -183,3 +190,15 @@ def test_the_shipped_pace_is_the_trot_with_its_gait_swing_and_mass() -> None:
     want = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
                          ['walk.gait="pace"', "walk.single_support_s=0.25", "payload.mass=5.0"])
     assert pace == want and pace != trot
+
+
+def test_a_payload_profile_is_piecewise_linear_held_at_its_ends_and_steps_at_a_repeated_time() -> None:
+    sc = load_scenario(ROOT / "configs" / "walk_payload.toml", ["payload.profile=[[2, 0], [3, 1], [7, 1], [8, 0.25], [8, 0.75]]"])
+    f = sc.payload.fraction_at
+    assert [f(t) for t in (0.0, 1.99, 2.0, 2.5, 3.0, 5.0, 7.0, 7.5, 7.999)] == pytest.approx(
+        [0.0, 0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 0.625, 0.25], abs=1e-3)
+    assert f(8.0) == 0.75 and f(100.0) == 0.75  # the later value of a step, then held
+    assert sc.payload.profile[0] == (2.0, 0.0)
+    # without a profile: start_s / ramp_s as before
+    plain = load_scenario(ROOT / "configs" / "walk_payload.toml", ["payload.start_s=1", "payload.ramp_s=2"]).payload
+    assert [plain.fraction_at(t) for t in (0.5, 1.0, 2.0, 3.0, 9.0)] == [0.0, 0.0, 0.5, 1.0, 1.0]

@@ -317,6 +317,35 @@ def test_a_box_picked_up_later_weighs_from_then_on(config: str, tmp_path: Path) 
     assert s["theta_rel_err"] < 0.05
 
 
+@pytest.mark.parametrize("config,kind", [("walk_payload.toml", "box"), ("laikago_trot_payload.toml", "box"),
+                                         ("walk_payload.toml", "point")])
+def test_a_load_put_down_stops_weighing_and_the_estimate_follows(config: str, kind: str, tmp_path: Path) -> None:
+    """``payload.profile`` picks the load up (0 to 0.5 s) and puts it down (2.5 to 3 s).  The ground
+    then carries the robot's weight alone (a box's mass goes to 1 g in the hands; a point load's force to
+    0), theta_true says so, and theta_hat returns to zero; before, both carried the load.  (The estimate
+    rings for about 1.5 s after each change: Talos's box, standing, overshoots by 26 % and is within 3 %
+    1.7 s after the ramp.)"""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / config,
+                       ["walk.n_steps=0", "walk.initial_stand_s=3.0", "walk.final_stand_s=2.0", f"payload.kind=\"{kind}\"",
+                        "payload.ramp_s=0", "payload.profile=[[0, 0], [0.5, 1], [2.5, 1], [3, 0]]", "output.plots=false", "output.video=false"])
+    run = build_pybullet(sc)
+    s = run_pybullet(run, tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
+    log = np.load(tmp_path / "log.npz")
+    feet = [k for k in log.files if k.startswith("foot_force_")]
+    ground = sum(log[k][:, 2] for k in feet)
+    weight = s["mass_kg"] * G
+    load = sc.payload.mass * G
+    carried = (log["t"] > 2.2) & (log["t"] < 2.5)
+    after = log["t"] > 4.7
+    assert np.abs(ground[carried] / (weight + load) - 1.0).max() < 0.02
+    assert np.abs(log["theta_hat"][carried, 2] + load).max() < 0.05 * load
+    assert np.abs(ground[after] / weight - 1.0).max() < 0.02  # the load is gone
+    np.testing.assert_allclose(log["theta_true"][after], 0.0)
+    assert np.abs(log["theta_hat"][after, 2]).max() < 0.05 * load, np.abs(log["theta_hat"][after, 2]).max()
+    assert s["theta_rel_err"] is None and s["theta_err_N"] < 0.02 * load, s["theta_err_N"]
+
+
 def test_anymal_stands_on_its_sphere_bottoms(tmp_path: Path) -> None:
     """ANYmal C's foot spheres are centred 22.5 mm up the shank from its foot frames: the contact is 7 mm
     beside the frame.  With the contact put below the frame (the earlier point-foot model) the whole-body

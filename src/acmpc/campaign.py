@@ -6,7 +6,9 @@
 A *cell* is a payload kind ("box" in the hands, "front": a point load on the
 pelvis 0.35 m ahead of the CoM, picked up over 1 s during a 2 s stand; for a
 quadruped "trunk": a box strapped on the trunk 10 cm above its origin, jittered
-U(-j, j) in x and y, "trunk_uneven": the same on seeded random 4 cm blocks) and
+U(-j, j) in x and y, "trunk_uneven": the same on seeded random 4 cm blocks;
+"putdown": the box carried from t = 0 and put down while walking, at U(0.2, 0.8)
+of the walk phase over U(0, 1) s) and
 a payload mass given as a fraction of the robot's body mass, or a push sweep
 ("push_lateral", "push_forward", "push_backward": a 10 kg box, one cell per
 push magnitude).  Each cell runs
@@ -72,6 +74,9 @@ KINDS: dict[str, list[str]] = {
     # controller puts theta at the config's `controller.payload_mount`), on flat ground or on seeded random blocks
     "trunk": ["payload.kind=\"box\""],
     "trunk_uneven": ["payload.kind=\"box\"", "pybullet.terrain=\"blocks\"", "pybullet.swing_height_m=0.08"],
+    # the box (in the hands, on a quadruped's trunk at its config's offset) carried from t = 0 and put down
+    # while walking: at U(0.2, 0.8) of the walk phase, over U(0, 1) s (`payload.profile`)
+    "putdown": ["payload.kind=\"box\"", "payload.start_s=0", "payload.ramp_s=0"],
 }
 TRUNK_OFFSET = (0.0, 0.0, 0.1)
 # push-sweep kinds: a 10 kg box in the hands, a push of a given magnitude relative to the heading
@@ -80,7 +85,7 @@ PUSH_PAYLOAD_KG = 10.0
 FRONT_OFFSET = (0.35, 0.0, 0.0)
 QUIET = ["output.plots=false", "output.progress=false", "output.video=false"]
 PUSH_DURATION_S = 0.2
-SUMMARY_KEYS = ("fell", "com_height_err_final_m", "distance_m", "theta_rel_err", "qp_failures", "duration_s", "wall_time_s",
+SUMMARY_KEYS = ("fell", "com_height_err_final_m", "distance_m", "theta_rel_err", "theta_err_N", "qp_failures", "duration_s", "wall_time_s",
                 "adaptation_held_ticks", "wbc_failures", "wbc_limits_relaxed", "leg_clearance_min_m", "leg_penetration_ticks")
 
 
@@ -142,6 +147,9 @@ def sample_params(seed: int, trial: int) -> dict[str, float]:
         push_scale=float(rng.uniform(0.0, 1.0)),
         friction=float(rng.uniform(0.6, 1.0)),
         push_side=float(rng.choice([-1.0, 1.0])),  # push kinds: to the left (+1) or right (-1) of the heading
+        # drawn after the others, so every earlier parameter of a trial is what it was before they existed
+        putdown_phase=float(rng.uniform(0.2, 0.8)),  # "putdown": when, as a fraction of the walk phase
+        putdown_ramp_s=float(rng.uniform(0.0, 1.0)),  # "putdown": over how long [s]
     )
 
 
@@ -167,6 +175,9 @@ def trial_overrides(spec: dict) -> list[str]:
             out.append(f"pybullet.terrain_seed={1000 * int(spec['seed']) + int(spec['trial'])}")
     walk_s = walk.n_steps * (walk.single_support_s + walk.double_support_s)
     t_push = walk.initial_stand_s + p["push_phase"] * walk_s
+    if spec["kind"] == "putdown":
+        t_put = walk.initial_stand_s + p["putdown_phase"] * walk_s
+        out.append(f"payload.profile=[[0, 1], [{t_put:.4f}, 1], [{t_put + p['putdown_ramp_s']:.4f}, 0]]")
     # the same gait phase on every controller's clock (placo's walk starts later): push.walk_phase
     t0, t1 = stepping_interval(walk)
     phase = min(max((t_push - t0) / (t1 - t0), 0.0), 1.0) if t1 > t0 else -1.0

@@ -110,7 +110,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"acmpc: run failed ({type(exc).__name__}: {exc}); partial log in {out}", file=sys.stderr)
         return 1
     keys = [
-        "fell", "distance_m", "theta_true", "theta_hat_final", "theta_rel_err", "com_err_rms_m", "com_height_err_final_m",
+        "fell", "distance_m", "theta_true", "theta_hat_final", "theta_rel_err", "theta_err_N", "com_err_rms_m", "com_height_err_final_m",
         "friction_violation_max_N", "qp_failures", "lyapunov_slack_ticks", "eta_slack_ticks",
         "mpc_tick_ms", "real_time_factor", "real_time_factor_without_video", "wbc_failures", "stance_force_err_N",
     ]

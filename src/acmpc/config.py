@@ -100,7 +100,12 @@ class PayloadConfig:
     CoM in the heading frame (x forward, y left, z up; the heading is the yaw of the root link,
     e.g. Talos' pelvis), whatever ``link`` carries it; with ``offset_frame = "link"``, ``offset``
     [m] from the origin of ``link``'s URDF frame, in that frame (the point moves rigidly with the
-    link: a load in a gripper).  Plant and controller use the same definition."""
+    link: a load in a gripper).  Plant and controller use the same definition.
+
+    How much of it acts over time: from ``start_s`` on, growing linearly over ``ramp_s`` (picked up),
+    or ``profile``, a piecewise-linear schedule ``[[t_s, fraction], ...]`` (times [s] non-decreasing,
+    fractions in [0, 1], held before the first and after the last point; two points at one time make a
+    step): e.g. ``[[2, 0], [3, 1], [7, 1], [8, 0]]`` picks the load up at 2 s and puts it down at 7 s."""
 
     mass: float = 0.0
     offset: tuple[float, float, float] = (0.35, 0.0, 0.0)
@@ -111,9 +116,20 @@ class PayloadConfig:
     link: str = ""  # PyBullet, kind = "point": the link the force is applied to ("": the URDF's root link)
     offset_frame: str = "heading"  # "heading": offset from the CoM, heading frame; "link": in link's URDF frame
     box_size: tuple[float, float, float] = (0.2, 0.3, 0.2)  # [m] PyBullet box payload
+    # [[t_s, fraction], ...]: the payload's share over time, in place of start_s / ramp_s (empty: those)
+    profile: tuple[tuple[float, float], ...] = field(default=(), metadata={"kind": "pairs"})
 
     def fraction_at(self, t: float) -> float:
-        """How much of the payload acts at time t [s]: 0 before ``start_s``, then growing linearly to 1 over ``ramp_s``."""
+        """How much of the payload acts at time t [s]: ``profile`` interpolated linearly (at a step, the
+        later value), else 0 before ``start_s``, then growing linearly to 1 over ``ramp_s``."""
+        if self.profile:
+            pts = self.profile
+            if t < pts[0][0]:
+                return pts[0][1]
+            for (t0, f0), (t1, f1) in zip(pts, pts[1:]):
+                if t < t1:
+                    return f0 + (f1 - f0) * (t - t0) / (t1 - t0)  # t0 <= t < t1, so t1 > t0
+            return pts[-1][1]
         if t < self.start_s:
             return 0.0
         return 1.0 if self.ramp_s <= 0 else min((t - self.start_s) / self.ramp_s, 1.0)
@@ -129,6 +145,25 @@ class PayloadConfig:
             raise ConfigError("ramp_s", f"must be a number >= 0 [s], got {self.ramp_s!r}")
         if not _is_number(self.start_s) or self.start_s < 0:
             raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
+        if self.profile:
+            if self.start_s != 0 or self.ramp_s != 0:
+                raise ConfigError("profile", "give either profile or start_s / ramp_s, not both "
+                                  f"(got start_s = {self.start_s}, ramp_s = {self.ramp_s})")
+            times = [t for t, _ in self.profile]
+            if any(t < 0 for t in times) or any(b < a for a, b in zip(times, times[1:])):
+                raise ConfigError("profile", f"times must be >= 0 [s] and non-decreasing, got {times}")
+            fractions = [f for _, f in self.profile]
+            if any(not 0.0 <= f <= 1.0 for f in fractions):
+                raise ConfigError("profile", f"fractions must be in [0, 1] (of payload.mass and payload.force), got {fractions}")
+
+
+def _pairs(key: str, value: Any) -> tuple[tuple[float, float], ...]:
+    """A list of [number, number] pairs (``payload.profile``) as a tuple of float pairs."""
+    ok = isinstance(value, (list, tuple)) and all(
+        isinstance(v, (list, tuple)) and len(v) == 2 and all(_is_number(x) for x in v) for v in value)
+    if not ok:
+        raise ConfigError(key, f"expected a list of [t_s, fraction] pairs, e.g. [[2, 0], [3, 1]], got {value!r}")
+    return tuple((float(a), float(b)) for a, b in value)
 
 
 @dataclass(frozen=True)
@@ -536,6 +571,8 @@ def _build(cls: type, data: dict, prefix: str) -> Any:
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         if dataclasses.is_dataclass(default):
             kwargs[key] = _build(type(default), value, dotted)
+        elif f.metadata.get("kind") == "pairs":
+            kwargs[key] = _pairs(dotted, value)
         else:
             kwargs[key] = _coerce(dotted, value, default)
     try:

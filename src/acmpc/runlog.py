@@ -123,6 +123,7 @@ class RunLog:
             theta_true=theta_true.tolist(),
             theta_hat_final=theta_hat.tolist(),
             theta_rel_err=(float(np.linalg.norm(theta_hat - theta_true)) / norm_true) if norm_true > 0 else None,
+            theta_err_N=float(np.linalg.norm(theta_hat - theta_true)),  # [N] also when nothing is carried at the end
             com_err_rms_m=float(np.sqrt(np.mean(err**2))),
             com_err_max_m=float(np.max(err)),
             com_height_err_final_m=height_err,
