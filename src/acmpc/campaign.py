@@ -623,7 +623,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-address", default=None, help="connect to a running Ray cluster instead of starting a local one")
     p.add_argument("--sim", choices=("centroidal", "pybullet"), default=None, help="simulator (default: the config's)")
     p.add_argument("--out", default=None, help="output directory (default out/campaign_<sim>)")
-    p.add_argument("--kinds", default="box,front", help="payload kinds: box, front; push sweeps (10 kg box): push_lateral, push_forward, push_backward")
+    p.add_argument("--kinds", default="box,front", help="payload kinds: box, front, trunk, trunk_uneven (quadrupeds), putdown (the box put down while walking); push sweeps (10 kg box): push_lateral, push_forward, push_backward")
     p.add_argument("--push-levels", default="50,100,150,175,200", help="push magnitudes of the push kinds' cells [N] (0.2 s)")
     p.add_argument("--fractions", default="0,0.1,0.17,0.25", help="payload masses as fractions of the body mass")
     p.add_argument("--controllers", default=None, help="nominal,adaptive (+ placo with --sim pybullet, the default there)")
