@@ -293,21 +293,25 @@ def test_quadruped_trots_in_pybullet(config: str, tmp_path: Path) -> None:
     assert log["forces"].shape[1:] == (4, 3) and "foot_force_fl" in log.files
 
 
+def _stand_with_a_load(config: str, out: Path, *overrides: str):
+    """(scenario, summary, log, the ground's vertical force [N] per tick, the robot's weight [N]) of a stand
+    (no steps, a 2 s final stand) with a scheduled load; it must not fall or fail a solve."""
+    sc = load_scenario(ROOT / "configs" / "pybullet" / config,
+                       ["walk.n_steps=0", "walk.final_stand_s=2.0", *overrides, "output.plots=false", "output.video=false"])
+    s = run_pybullet(build_pybullet(sc), out, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
+    log = np.load(out / "log.npz")
+    ground = sum(log[k][:, 2] for k in log.files if k.startswith("foot_force_"))
+    return sc, s, log, ground, s["mass_kg"] * G
+
+
 @pytest.mark.parametrize("config", ["walk_payload.toml", "laikago_trot_payload.toml"])
 def test_a_box_picked_up_later_weighs_from_then_on(config: str, tmp_path: Path) -> None:
     """``payload.start_s`` / ``ramp_s`` with a box: it is in the hands (on the trunk) from t = 0 and its
     weight grows from start_s over ramp_s (a load picked up), as theta_true says.  The box used to weigh
     its full mass from t = 0 while the log's theta_true said 0 until start_s."""
-    sc = load_scenario(ROOT / "configs" / "pybullet" / config,
-                       ["walk.n_steps=0", "walk.initial_stand_s=2.0", "walk.final_stand_s=2.0", "payload.start_s=1.0",
-                        "payload.ramp_s=0.5", "output.plots=false", "output.video=false"])
-    run = build_pybullet(sc)
-    s = run_pybullet(run, tmp_path, video=False)
-    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
-    log = np.load(tmp_path / "log.npz")
-    feet = [k for k in log.files if k.startswith("foot_force_")]
-    ground = sum(log[k][:, 2] for k in feet)
-    weight = s["mass_kg"] * G
+    sc, s, log, ground, weight = _stand_with_a_load(config, tmp_path, "walk.initial_stand_s=2.0", "payload.start_s=1.0",
+                                                    "payload.ramp_s=0.5")
     before = (log["t"] > 0.6) & (log["t"] < 1.0)
     after = log["t"] > 3.5
     assert np.abs(ground[before] / weight - 1.0).max() < 0.02  # the box weighs (almost) nothing yet
@@ -325,16 +329,8 @@ def test_a_load_put_down_stops_weighing_and_the_estimate_follows(config: str, ki
     0), theta_true says so, and theta_hat returns to zero; before, both carried the load.  (The estimate
     rings for about 1.5 s after each change: Talos's box, standing, overshoots by 26 % and is within 3 %
     1.7 s after the ramp.)"""
-    sc = load_scenario(ROOT / "configs" / "pybullet" / config,
-                       ["walk.n_steps=0", "walk.initial_stand_s=3.0", "walk.final_stand_s=2.0", f"payload.kind=\"{kind}\"",
-                        "payload.ramp_s=0", "payload.profile=[[0, 0], [0.5, 1], [2.5, 1], [3, 0]]", "output.plots=false", "output.video=false"])
-    run = build_pybullet(sc)
-    s = run_pybullet(run, tmp_path, video=False)
-    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0
-    log = np.load(tmp_path / "log.npz")
-    feet = [k for k in log.files if k.startswith("foot_force_")]
-    ground = sum(log[k][:, 2] for k in feet)
-    weight = s["mass_kg"] * G
+    sc, s, log, ground, weight = _stand_with_a_load(config, tmp_path, "walk.initial_stand_s=3.0", f"payload.kind=\"{kind}\"",
+                                                    "payload.ramp_s=0", "payload.profile=[[0, 0], [0.5, 1], [2.5, 1], [3, 0]]")
     load = sc.payload.mass * G
     carried = (log["t"] > 2.2) & (log["t"] < 2.5)
     after = log["t"] > 4.7
