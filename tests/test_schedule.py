@@ -101,6 +101,28 @@ def test_schedule_demo_walks_in_pybullet() -> None:
 
 
 @pytest.mark.slow
+def test_a_box_carried_from_a_to_b_and_put_down_then_walking_back(tmp_path: Path) -> None:
+    """`configs/pybullet/walk_carry.toml`: a `payload.profile` (picked up at 0.5-1.5 s, put down at 9-10 s)
+    with a `[[schedule]]` (walk back from 11 s).  The box is estimated while carried, the estimate goes
+    back to zero once it is put down, and the robot ends near where it started.  (After the walk stops at
+    7.1 s, the estimate rings by +-17 N for about a second.)"""
+    from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
+
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "walk_carry.toml", ["output.plots=false", "output.video=false"])
+    s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
+    assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0 and len(s["replans"]) == 1
+    log = np.load(tmp_path / "log.npz")
+    t, com, th = log["t"], log["com"], log["theta_hat"]
+    load = sc.payload.mass * 9.81
+    stop = (t > 8.5) & (t < 9.0)  # at B, still carrying
+    assert np.all(com[stop, 0] - com[0, 0] > 0.7), com[stop, 0]
+    assert np.abs(th[stop, 2] + load).max() < 0.05 * load
+    back = (t > 10.6) & (t < 11.0)  # put down, not yet walking back
+    assert np.abs(th[back, 2]).max() < 0.05 * load
+    assert abs(com[-1, 0] - com[0, 0]) < 0.3 and s["theta_err_N"] < 0.05 * load and s["com_height_err_final_m"] < 0.005
+
+
+@pytest.mark.slow
 def test_quadruped_schedule_trots_in_pybullet() -> None:
     from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
 
