@@ -428,6 +428,31 @@ def test_replanning_after_the_walk_adds_steps_in_place() -> None:
     np.testing.assert_allclose(c_end, 0.5 * (last_l.position[:2] + last_r.position[:2]), atol=1e-3)
 
 
+def test_a_replan_after_the_reference_ended_keeps_its_time_grid() -> None:
+    """A walk resumed after its reference ended (a stop, then a wait longer than its preview): the samples
+    stay on one uniform grid, so `ComReference.sample` reads each time where it is.  The kept part used to
+    end at the old reference's last sample and the new part to start at t, and sample, which indexes the
+    grid by (t - t_0) / dt, read the new walk that gap (0.3 s in `configs/pybullet/walk_carry.toml`) early."""
+    cmd = WalkCommand(n_steps=4)
+    plan, ref = plan_walk(cmd, FEET)
+    t = ref.times[-1] + 0.3  # after the old reference's last sample
+    p2, r2 = replan_walk(plan, ref, t, dataclasses.replace(cmd, forward_speed=-0.15, n_steps=4), FEET)
+    np.testing.assert_allclose(np.diff(r2.times), ref.dt, atol=1e-9)
+    tt = np.linspace(0.0, r2.times[-1], 4001)
+    for k in range(3):
+        np.testing.assert_allclose(r2.sample(tt)[0][:, k], np.interp(tt, r2.times, r2.position[:, k]), atol=1e-12)
+    np.testing.assert_allclose(r2.sample(t - 0.2)[0], ref.sample(ref.times[-1])[0], atol=1e-12)  # held while standing
+    # the new walk sways onto its stance foot as a fresh walk does: the same lateral path from the first lift-off
+    first = p2.footsteps[len(plan.footsteps)]
+    lift = first.t_start - cmd.single_support_s
+    fresh_plan, fresh_ref = plan_walk(dataclasses.replace(cmd, forward_speed=-0.15), FEET)
+    fresh_lift = fresh_plan.footsteps[2].t_start - cmd.single_support_s
+    du = np.linspace(-0.3, 1.2, 31)
+    y_new = r2.sample(lift + du)[0][:, 1] - r2.sample(lift - 1.0)[0][1]
+    y_fresh = fresh_ref.sample(fresh_lift + du)[0][:, 1] - fresh_ref.sample(fresh_lift - 1.0)[0][1]
+    np.testing.assert_allclose(y_new, y_fresh, atol=2e-3)
+
+
 def test_replanning_starts_from_where_the_feet_landed() -> None:
     """A footstep that landed 15 cm outwards of its plan (the MPC caught a push with it): the steps a replan adds
     start from the landed foot, the kept footsteps keep their plan, and the walk ends centred on the moved feet."""

@@ -916,11 +916,17 @@ def _continue_reference(
     x0[0] -= origin
     states = _preview_control(ref - origin, x0, n_samples, dt, com_height, preview_s, Q_ZMP, R_JERK)
     states[:, 0, :] += origin
-    keep = min(k0, len(reference.times))
-    times = np.concatenate([reference.times[:keep], t0 + np.arange(n_samples) * dt])
-    pos = np.concatenate([reference.position[:keep], np.column_stack([states[:, 0, :], np.full(n_samples, com_height)])])
-    vel = np.concatenate([reference.velocity[:keep], np.column_stack([states[:, 1, :], np.zeros(n_samples)])])
-    acc = np.concatenate([reference.acceleration[:keep], np.column_stack([states[:, 2, :], np.zeros(n_samples)])])
+    # the samples before t0, on the same uniform grid (`ComReference.sample` indexes it by (t - t_0) / dt): a
+    # replan after the old reference ended (a stop, then a wait longer than its preview) holds its last
+    # position with zero velocity and acceleration up to t0, as `sample` reads it past its end
+    n_old = len(reference.times)
+    keep = min(k0, n_old)
+    hold = k0 - keep
+    times = np.concatenate([reference.times[:keep], reference.times[0] + (keep + np.arange(hold)) * dt, t0 + np.arange(n_samples) * dt])
+    pos = np.concatenate([reference.position[:keep], np.repeat(reference.position[n_old - 1 : n_old], hold, axis=0),
+                          np.column_stack([states[:, 0, :], np.full(n_samples, com_height)])])
+    vel = np.concatenate([reference.velocity[:keep], np.zeros((hold, 3)), np.column_stack([states[:, 1, :], np.zeros(n_samples)])])
+    acc = np.concatenate([reference.acceleration[:keep], np.zeros((hold, 3)), np.column_stack([states[:, 2, :], np.zeros(n_samples)])])
     before = reference.zmp_knot_times < new_t[0] - 1e-12
     zmp_t = np.concatenate([reference.zmp_knot_times[before], new_t])
     zmp_xy = np.concatenate([reference.zmp_knots[before], new_xy])
