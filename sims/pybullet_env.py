@@ -142,17 +142,12 @@ class _ExternalForce:
     com_offset: np.ndarray | None  # offset from the robot CoM (world axes, or the robot's heading axes), or None
     t_start: float
     t_end: float
-    ramp_s: float = 0.0  # [s] the force grows linearly from 0 over this time after t_start (a load picked up)
     offset_in_heading: bool = False  # com_offset turns with the root link's yaw (a load carried ahead of the robot)
-    fraction: Callable[[float], float] | None = None  # fraction of the force at time t [s], in place of ramp_s
+    fraction: Callable[[float], float] | None = None  # fraction of the force at time t [s] (None: all of it)
 
     def scale(self, t: float) -> float:
         """Fraction of the force applied at time t [s]."""
-        if self.fraction is not None:
-            return float(self.fraction(t))
-        if self.ramp_s <= 0.0:
-            return 1.0
-        return min(max((t - self.t_start) / self.ramp_s, 0.0), 1.0)
+        return 1.0 if self.fraction is None else float(self.fraction(t))
 
 
 @dataclass(eq=False)
@@ -658,12 +653,11 @@ class HumanoidEnv:
         link_point: Sequence[float] | None = None,
         t_start: float = 0.0,
         duration: float = np.inf,
-        ramp_s: float = 0.0,
         fraction: Callable[[float], float] | None = None,
     ) -> int:
         """A constant world force on ``link``, applied every step in ``[t_start, t_start + duration)``,
-        scaled by ``fraction(t)`` (t [s]; e.g. `acmpc.config.PayloadConfig.fraction_at`) if given, else
-        growing linearly from 0 over ``ramp_s`` after ``t_start``.
+        scaled by ``fraction(t)`` (t [s]; e.g. `acmpc.config.PayloadConfig.fraction_at`: a load picked up
+        or put down) if given.
 
         Where it acts: ``point_world`` (a world point now, then fixed to the
         link and moving with it), or ``com_offset_world`` (the robot's current
@@ -691,7 +685,6 @@ class HumanoidEnv:
             offset_in_heading=bool(offset_in_heading),
             t_start=float(t_start),
             t_end=float(t_start) + float(duration),
-            ramp_s=float(ramp_s),
             fraction=fraction,
         )
         h = self._next_force_id
