@@ -1,6 +1,6 @@
 # Two commands do all the set-up on a fresh machine:
 #   make demo   creates .venv if missing, installs, runs the PyBullet payload walk (video, plots, summary)
-#   make test   creates .venv if missing, installs with the test extra, runs pytest
+#   make test   creates .venv if missing, installs with the test extra, runs pytest on every core (at most 4)
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -34,8 +34,9 @@ demo-schedule: $(VENV)/.installed
 sweep: $(VENV)/.installed
 	$(PY) sims/payload_sweep.py --out out/sweep
 
+# the tests in parallel, one process per core (at most 4); `pytest -q` alone runs them in one process
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --maxprocesses=4 --dist worksteal
 
 bench: $(VENV)/.installed
 	$(PY) solvers/bench_tick.py
