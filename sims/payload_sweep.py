@@ -22,6 +22,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 
+from acmpc.validation import cli_names, cli_number, cli_numbers  # noqa: E402
 from acmpc_sims.ladder import run_ladders  # noqa: E402
 
 KINDS = {
@@ -61,21 +62,15 @@ def one_run(kind: str, controller: str, mass: float) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--masses", default="0,5,10,15,20,25,30,35,40,45,50")
-    ap.add_argument("--kinds", default="box,front")
-    ap.add_argument("--controllers", default="adaptive,nominal,placo")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--masses", type=cli_numbers(lo=0.0), default="0,5,10,15,20,25,30,35,40,45,50", help="payloads [kg], raised in order")
+    ap.add_argument("--kinds", type=cli_names(tuple(KINDS)), default="box,front")
+    ap.add_argument("--controllers", type=cli_names(tuple(CONTROLLERS)), default="adaptive,nominal,placo")
+    ap.add_argument("--workers", type=cli_number(lo=1, integer=True), default=2)
     ap.add_argument("--out", default=str(ROOT / "out" / "sweep"))
     args = ap.parse_args(argv)
-    masses = [float(m) for m in args.masses.split(",")]
-    for k in args.kinds.split(","):
-        if k not in KINDS:
-            ap.error(f"--kinds: unknown kind {k!r}, allowed: {', '.join(KINDS)}")
-    for c in args.controllers.split(","):
-        if c not in CONTROLLERS:
-            ap.error(f"--controllers: unknown controller {c!r}, allowed: {', '.join(CONTROLLERS)}")
+    masses = list(args.masses)
     # placo's LIPM walk is a biped walker: no quadruped lines for it
-    lines = [(k, c) for k in args.kinds.split(",") for c in args.controllers.split(",") if not (k in QUADRUPED_KINDS and c.startswith("placo"))]
+    lines = [(k, c) for k in args.kinds for c in args.controllers if not (k in QUADRUPED_KINDS and c.startswith("placo"))]
     out_dir = Path(args.out)
     rows = run_ladders(lines, masses, one_run, out_dir / "sweep.jsonl", args.workers, describe=lambda r: (
         f"{r['kind']:5s} {r['controller']:8s} {r['mass_kg']:5.1f} kg fell={r['fell']} t={r['duration_s']:.2f}s "

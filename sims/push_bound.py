@@ -21,6 +21,7 @@ import numpy as np
 import pinocchio as pin
 
 from acmpc.config import Scenario, load_scenario
+from acmpc.exceptions import ConfigError
 from acmpc.push_bound import ankle_push_limit
 from acmpc.robot import load_pinocchio_model, load_robot, robot_spec
 from acmpc.setup import with_default_links
@@ -89,7 +90,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=str(ROOT / "configs" / "pybullet" / "walk_push.toml"))
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args(argv)
-    sc = load_scenario(args.config, args.overrides)
+    missing = [str(r) for r in args.runs if not (r / "log.npz").is_file() or not (r / "summary.json").is_file()]
+    if missing:
+        ap.error(f"runs: no log.npz and summary.json in {', '.join(missing)} (run directories of `acmpc run`)")
+    try:
+        sc = load_scenario(args.config, args.overrides)
+    except ConfigError as exc:
+        ap.error(str(exc))
     robot = load_robot(robot_spec(sc.robot))
     h = push_height(sc)
     half = tuple(robot.right.half_extents)

@@ -19,6 +19,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 
+from acmpc.validation import cli_names, cli_number, cli_numbers  # noqa: E402
 from acmpc_sims.ladder import run_ladders  # noqa: E402
 CONFIG = ROOT / "configs" / "pybullet" / "walk_push.toml"
 DIRECTIONS = {"left": (0.0, 1.0), "right": (0.0, -1.0), "forward": (1.0, 0.0), "backward": (-1.0, 0.0)}
@@ -54,14 +55,14 @@ def one_run(controller: str, direction: str, magnitude: float) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--levels", default="100,125,150,175,200,225,250")
-    ap.add_argument("--controllers", default="adaptive,nominal,placo")
-    ap.add_argument("--directions", default=",".join(DIRECTIONS))
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--levels", type=cli_numbers(lo=0.0), default="100,125,150,175,200,225,250", help="push magnitudes [N], raised in order")
+    ap.add_argument("--controllers", type=cli_names(tuple(CONTROLLERS)), default="adaptive,nominal,placo")
+    ap.add_argument("--directions", type=cli_names(tuple(DIRECTIONS)), default=",".join(DIRECTIONS))
+    ap.add_argument("--workers", type=cli_number(lo=1, integer=True), default=2)
     ap.add_argument("--out", default=str(ROOT / "out" / "push_limits"))
     args = ap.parse_args(argv)
-    levels = [float(x) for x in args.levels.split(",")]
-    lines = [(c, d) for c in args.controllers.split(",") for d in args.directions.split(",")]
+    levels = list(args.levels)
+    lines = [(c, d) for c in args.controllers for d in args.directions]
     rows = run_ladders(lines, levels, one_run, Path(args.out) / "push_limits.jsonl", args.workers,
                        describe=lambda r: f"{r['controller']:8s} {r['direction']:8s} {r['push_N']:5.0f} N fell={r['fell']}",
                        error_row=lambda line, level: dict(controller=line[0], direction=line[1], push_N=level,
@@ -69,9 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "push_limits.json").write_text(json.dumps(rows, indent=1) + "\n")
-    ctls = args.controllers.split(",")
+    ctls = args.controllers
     table = ["| push at t = 5 s, 0.2 s | " + " | ".join(f"{c}: largest survived [N] (first fall)" for c in ctls) + " |", "|" + "---|" * (1 + len(ctls))]
-    for d in args.directions.split(","):
+    for d in args.directions:
         cells = []
         for c in ctls:
             line = [r for r in rows if r["controller"] == c and r["direction"] == d]

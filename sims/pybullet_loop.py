@@ -117,6 +117,9 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     if loaded and sc.payload.kind == "point" and not model.existFrame(sc.payload.link):
         env.close()
         raise ConfigError("payload.link", f"no link {sc.payload.link!r} in the {robot.name} model")
+    if sc.push.duration_s > 0 and not model.existFrame(sc.push.link):
+        env.close()
+        raise ConfigError("push.link", f"no link {sc.push.link!r} in the {robot.name} model (\"\": the torso, {torso})")
     add_disturbances(env, sc, push_start_s=setup.push_start_s)
     held = [pl for pl in env.payloads if isinstance(pl, BoxPayload) and len(pl.links) == 2]
     if sc.wbc.hand_loop and held:  # the box in both hands: a closed loop (its mass stays unknown)

@@ -29,6 +29,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
+from acmpc.validation import cli_number  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -55,10 +57,10 @@ def payload_profile(events: list[tuple[float, float]], ramp_s: float = 1.0) -> s
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--minutes", type=float, default=10.0, help="simulated minutes")
-    ap.add_argument("--mass", type=float, default=10.0, help="payload [kg] picked up and put down")
-    ap.add_argument("--speed", type=float, default=0.2)
-    ap.add_argument("--yaw-rate", type=float, default=0.1)
+    ap.add_argument("--minutes", type=cli_number(lo=0.0, strict=True), default=10.0, help="simulated minutes")
+    ap.add_argument("--mass", type=cli_number(lo=0.0), default=10.0, help="payload [kg] picked up and put down")
+    ap.add_argument("--speed", type=cli_number(), default=0.2, help="[m/s] (walk.forward_speed)")
+    ap.add_argument("--yaw-rate", type=cli_number(), default=0.1, help="[rad/s] (walk.yaw_rate)")
     ap.add_argument("--solver", default="piqp")
     ap.add_argument("--tracemalloc", action="store_true", help="also track the Python heap (slower)")
     ap.add_argument("--out", default=str(ROOT / "out" / "soak"))
@@ -70,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         tracemalloc.start()
     from acmpc.centroidal_sim import build_setup
     from acmpc.config import load_scenario
+    from acmpc.exceptions import ConfigError
     from acmpc.model import GRAVITY, ContactForces, Disturbance, rk4_step, rot_z
 
     total_s = 60.0 * args.minutes
@@ -77,18 +80,24 @@ def main(argv: list[str] | None = None) -> int:
     n_steps = max(1, int((total_s - 3.0) / T_step))
     frac = total_s / 600.0
     events = [(120.0 * frac, 300.0 * frac), (420.0 * frac, 540.0 * frac)]
-    sc = load_scenario(ROOT / "configs" / "walk.toml", [
-        f"walk.n_steps={n_steps}", f"walk.forward_speed={args.speed}", f"walk.yaw_rate={args.yaw_rate}",
-        "payload.kind=\"box\"", f"payload.mass={args.mass}", f"payload.profile={payload_profile(events)}",
-        f"solver.name=\"{args.solver}\"", "output.plots=false", "output.progress=false",
-    ])
+    try:
+        sc = load_scenario(ROOT / "configs" / "walk.toml", [
+            f"walk.n_steps={n_steps}", f"walk.forward_speed={args.speed}", f"walk.yaw_rate={args.yaw_rate}",
+            "payload.kind=\"box\"", f"payload.mass={args.mass}", f"payload.profile={payload_profile(events)}",
+            f"solver.name=\"{args.solver}\"", "output.plots=false", "output.progress=false",
+        ])
+    except ConfigError as exc:
+        ap.error(f"{exc} (from --minutes, --mass, --speed, --yaw-rate or --solver)")
 
     def payload_mass(t: float) -> float:
         """[kg] carried at t (the scenario's `payload.profile`)."""
         return sc.payload.mass * sc.payload.fraction_at(t)
 
     wall_build = time.perf_counter()
-    setup = build_setup(sc)
+    try:
+        setup = build_setup(sc)
+    except ConfigError as exc:  # e.g. --solver
+        ap.error(f"{exc} (from --solver)")
     wall_build = time.perf_counter() - wall_build
     ctrl = setup.controller
     m = setup.robot.mass

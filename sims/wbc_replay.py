@@ -25,6 +25,7 @@ import numpy as np
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from acmpc.config import load_scenario  # noqa: E402
+from acmpc.validation import cli_number, cli_numbers  # noqa: E402
 from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet  # noqa: E402
 
 
@@ -46,12 +47,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("config")
     ap.add_argument("--set", action="append", default=[], dest="sets", help="config override a.b=value")
-    ap.add_argument("--window", default="5.0,5.8", help="t0,t1 [s]: record the calls in this window")
-    ap.add_argument("--every-ms", type=int, default=40, help="record one call every this many ms")
-    ap.add_argument("--axis", type=int, default=1, help="world force axis to print (0 x, 1 y, 2 z)")
+    ap.add_argument("--window", type=cli_numbers(lo=0.0), default="5.0,5.8", help="t0,t1 [s]: record the calls in this window")
+    ap.add_argument("--every-ms", type=cli_number(lo=1, integer=True), default=40, help="record one call every this many ms")
+    ap.add_argument("--axis", type=int, choices=(0, 1, 2), default=1, help="world force axis to print (0 x, 1 y, 2 z)")
     ap.add_argument("--variant", action="append", default=[], type=_variant)
     args = ap.parse_args(argv)
-    t0, t1 = (float(x) for x in args.window.split(","))
+    if len(args.window) != 2 or args.window[0] > args.window[1]:
+        ap.error(f"--window: expected t0,t1 [s] with t0 <= t1, got {','.join(map(str, args.window))}")
+    t0, t1 = args.window
     sc = load_scenario(args.config, [*args.sets, "output.video=false", "output.plots=false", "output.progress=false"])
     run = build_pybullet(sc)
     wbc, env = run.wbc, run.env

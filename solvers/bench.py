@@ -78,6 +78,7 @@ import csv
 import datetime
 import glob
 import json
+import math
 import os
 import platform
 import re
@@ -1214,6 +1215,23 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _flag_errors(args: argparse.Namespace) -> list[str]:
+    """What is wrong with the numeric flags, each naming its flag (empty: nothing)."""
+    out = []
+    if not (math.isfinite(args.eps) and args.eps > 0):
+        out.append(f"--eps: must be a number > 0, got {args.eps}")
+    if not args.horizons or any(n < 1 for n in args.horizons):
+        out.append("--horizons: expected comma-separated integers >= 1 (knots)")
+    for flag, v in (("--time-limit", args.time_limit), ("--run-timeout", args.run_timeout),
+                    ("--scaling-duration", args.scaling_duration), ("--scaling-budget-ms", args.scaling_budget_ms)):
+        if not (math.isfinite(v) and v > 0):
+            out.append(f"{flag}: must be a number > 0, got {v}")
+    for flag, v in (("--limit", args.limit), ("--nlp-stride", args.nlp_stride)):
+        if v is not None and v < 1:
+            out.append(f"{flag}: must be an integer >= 1, got {v}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     sources = [s.strip() for s in args.sources.split(",") if s.strip()]
@@ -1235,7 +1253,14 @@ def main(argv: list[str] | None = None) -> int:
 
         args.recorded = [f"{d}={c}" for d, c in DEFAULT_RECORDED.values()]
     args.slow = [s.strip() for s in args.slow.split(",") if s.strip()]
-    args.horizons = [int(h) for h in args.horizons.split(",") if h.strip()]
+    try:
+        args.horizons = [int(h) for h in args.horizons.split(",") if h.strip()]
+    except ValueError:
+        args.horizons = []
+    problems = _flag_errors(args)
+    if problems:
+        print(f"acmpc bench: error: {problems[0]}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     store_path = out / "summary.json"

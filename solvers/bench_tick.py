@@ -31,6 +31,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 from acmpc.centroidal_sim import build_setup, run_centroidal  # noqa: E402
 from acmpc.config import load_scenario  # noqa: E402
 from acmpc.qp import available_backends  # noqa: E402
+from acmpc.validation import cli_number  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,12 +49,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--solvers", default=None, help="comma-separated backends (default: every installed one)")
     ap.add_argument("--out", default=str(ROOT / "solvers" / "results" / "tick_bench.json"))
-    ap.add_argument("--profile", type=int, default=0, metavar="K",
+    ap.add_argument("--profile", type=cli_number(lo=0, integer=True), default=0, metavar="K",
                     help="after the table: cProfile of the controller tick (first scenario, first backend), its K "
                          "functions with the most time of their own (the Python around the solve, function by function)")
     args = ap.parse_args(argv)
     configs = args.config or [str(ROOT / "configs" / "walk_payload.toml"), str(ROOT / "configs" / "laikago_trot_payload.toml")]
     names = args.solvers.split(",") if args.solvers else available_backends()
+    unknown = [n for n in names if n not in available_backends()]
+    if unknown:
+        ap.error(f"--solvers: {', '.join(map(repr, unknown))} not installed; available: {', '.join(available_backends())}")
     rows = []
     for config in configs:
         for name in names:

@@ -315,3 +315,15 @@ def test_bench_tick_writes_its_table_and_profiles_the_tick(tmp_path, capsys) -> 
     lines = [ln for ln in text[text.index("profile of the tick"):].splitlines() if ln.startswith("| `")]
     assert len(lines) == 5
     assert any("piqp" in ln and "solve" in ln for ln in lines)  # the solver's own call is among them
+
+
+@pytest.mark.parametrize("flags,needle", [
+    (["--eps", "-1"], "--eps"), (["--horizons", "10,x"], "--horizons"), (["--horizons", "0"], "--horizons"),
+    (["--limit", "0"], "--limit"), (["--time-limit", "-1"], "--time-limit"), (["--nlp-stride", "0"], "--nlp-stride"),
+    (["--run-timeout", "0"], "--run-timeout"),
+])
+def test_bad_bench_flags_name_the_flag(flags, needle, tmp_path, capsys):
+    assert bench.main(["--out", str(tmp_path), "--sources", "external", *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"acmpc bench: error: {needle}:"), err
+    assert not (tmp_path / "summary.json").exists()  # nothing ran

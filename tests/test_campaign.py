@@ -252,3 +252,20 @@ def test_putdown_cells_carry_the_box_from_the_start_and_put_it_down_while_walkin
     assert len({next(iter(v)) for v in profiles.values()}) == 4  # and different between trials
     p = camp.sample_params(1, 0)
     assert list(p)[-2:] == ["putdown_phase", "putdown_ramp_s"]
+
+
+@pytest.mark.parametrize("flags,needle", [
+    (["--fractions", "-0.1"], "--fractions"), (["--fractions", "abc"], "--fractions"), (["--push-levels", "50,x"], "--push-levels"),
+    (["--trials", "0"], "--trials"), (["--workers", "0"], "--workers"), (["--push-max", "-5"], "--push-max"),
+    (["--jitter", "nan"], "--jitter"), (["--trial-timeout", "-1"], "--trial-timeout"), (["--max-h-err", "0"], "--max-h-err"),
+])
+def test_bad_campaign_flags_name_the_flag(flags: list[str], needle: str, tmp_path, capsys) -> None:
+    import argparse
+
+    p = argparse.ArgumentParser()
+    camp.add_arguments(p)
+    args = p.parse_args([CONFIG, "--out", str(tmp_path), "--no-progress", *flags])
+    assert camp.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"acmpc: error: {needle}:"), err
+    assert not (tmp_path / "trials.jsonl").exists()  # nothing ran

@@ -75,6 +75,16 @@ def test_overrides_reach_the_dataclasses() -> None:
         ({"payload": {"profile": [[0, 0], [1, 1.5]]}}, "payload.profile"),
         ({"payload": {"profile": [[0, 0], [1, "full"]]}}, "payload.profile"),
         ({"payload": {"profile": [[0, 0], [1, 1]], "ramp_s": 1.0}}, "payload.profile"),  # two schedules
+        ({"walk": {"single_support_s": 1e12}}, "walk.single_support_s"),  # a plan too long to hold in memory
+        ({"walk": {"n_steps": 100000}}, "walk.n_steps"),
+        ({"walk": {"final_stand_s": 4000.0}}, "walk.final_stand_s"),
+        ({"robot": {"sole_offset": 0.0}}, "robot.sole_offset"),  # a number, not a list
+        ({"payload": {"box_size": [0.2, 0.0, 0.2]}}, "payload.box_size"),
+        ({"output": {"video_period_s": 0.0}}, "output.video_period_s"),
+        ({"output": {"video_size": [320, -240]}}, "output.video_size"),
+        ({"wbc": {"mu": -0.5}}, "wbc.mu"),
+        ({"wbc": {"kp_com": -50.0}}, "wbc.kp_com"),
+        ({"wbc": {"torque_margin": 1.5}}, "wbc.torque_margin"),
     ],
 )
 def test_bad_values_name_the_field(data: dict, field: str) -> None:

@@ -88,3 +88,25 @@ def test_the_non_preset_humanoid_walks_with_its_payload() -> None:
     s = run_centroidal(setup)
     assert not s["fell"] and s["qp_failures"] == 0
     assert s["theta_rel_err"] < 0.01 and s["com_height_err_final_m"] < 0.005 and s["friction_violation_max_N"] < 1e-6
+
+
+# values of every kind a user can mistype: a word, negatives and zero, non-finite numbers, a list
+# of the wrong length, a boolean, an empty string, a huge number, an empty list, a table
+BAD_VALUES = ['"abc"', "-1", "0", "nan", "inf", "-inf", "[1,2,3,4,5]", "true", '""', "1e12", "[]", "{a=1}"]
+
+
+@pytest.mark.parametrize("config", ["walk_payload.toml", "pybullet/walk_payload.toml"])
+def test_every_key_takes_any_value_or_names_itself(config: str) -> None:
+    """Every key, given any of BAD_VALUES: the scenario loads, or a ConfigError names that key; never
+    another exception (a TypeError from deep inside, a walk plan too long to allocate)."""
+    others = []
+    for key in config_keys():
+        for value in BAD_VALUES:
+            try:
+                load_scenario(ROOT / "configs" / config, [f"{key}={value}"])
+            except ConfigError as exc:
+                if exc.field.split(".")[0].split("[")[0] != key.split(".")[0]:  # another section's key
+                    others.append(f"{key}={value}: names {exc.field!r}: {exc}")
+            except Exception as exc:  # noqa: BLE001 - what this test looks for
+                others.append(f"{key}={value}: {type(exc).__name__}: {exc}")
+    assert not others, "\n".join(others)

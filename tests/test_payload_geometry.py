@@ -91,6 +91,14 @@ def test_an_unknown_payload_link_names_the_key() -> None:
         build_setup(sc)
 
 
+def test_an_unknown_push_link_names_the_key() -> None:
+    from acmpc.exceptions import ConfigError
+
+    sc = load_scenario(ROOT / "configs/pybullet/walk.toml", ['push.link="no_such_link"', "push.force=[0,50,0]", "push.duration_s=0.1"])
+    with pytest.raises(ConfigError, match=r"^push\.link: no link 'no_such_link'"):
+        build_pybullet(sc)
+
+
 def test_the_push_lands_in_the_same_gait_phase_for_placo_and_the_mpc() -> None:
     """placo's walk starts later (long double supports at both ends): with push.walk_phase each
     controller is pushed at the same fraction of its stepping phase, in the same support state."""

@@ -109,6 +109,31 @@ class CampaignSpec:
     timeout_s: float | None = 180.0  # [s] wall clock per trial (a stalled simulation is a failed trial)
     extra: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        """Raise ValueError naming the command-line flag of a bad value."""
+        if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
+            raise ValueError(f"--trials: must be an integer >= 1, got {self.trials!r}")
+        for flag, values in (("--fractions", self.fractions), ("--push-levels", self.push_levels)):
+            if not values or not all(_finite(v) and v >= 0 for v in values):
+                raise ValueError(f"{flag}: must be numbers >= 0, got {list(values)!r}")
+        for flag, v in (("--push-max", self.push_max_N), ("--jitter", self.jitter_m)):
+            if not _finite(v) or v < 0:
+                raise ValueError(f"{flag}: must be a number >= 0, got {v!r}")
+        if self.timeout_s is not None and (not _finite(self.timeout_s) or self.timeout_s <= 0):
+            raise ValueError(f"--trial-timeout: must be a number > 0 [s] (0 on the command line: none), got {self.timeout_s!r}")
+
+
+def _finite(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _numbers(flag: str, text: str) -> tuple[float, ...]:
+    """A comma-separated list of numbers from the command line (ValueError naming ``flag``)."""
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+
 
 def push_max_newtons(c: "CampaignSpec", m_body: float) -> float:
     """The largest random push [N]: ``push_max_N``, or ``push_max_weight`` times the robot's weight."""
@@ -660,13 +685,24 @@ def main(args: argparse.Namespace) -> int:
         print((out / "table.md").read_text())
         return 0
     ctls = args.controllers or ("placo,nominal,adaptive" if sim == "pybullet" else "nominal,adaptive")
-    spec = CampaignSpec(
-        config=args.config, trials=args.trials, sim=sim, seed=args.seed, kinds=tuple(args.kinds.split(",")),
-        fractions=tuple(float(x) for x in args.fractions.split(",")), controllers=tuple(ctls.split(",")),
-        overrides=tuple(args.overrides), jitter_m=args.jitter, push_max_N=args.push_max, push_max_weight=args.push_max_weight,
-        push_levels=tuple(float(x) for x in args.push_levels.split(",")),
-        timeout_s=args.trial_timeout or None,
-    )
+    try:
+        if args.workers < 1:
+            raise ValueError(f"--workers: must be an integer >= 1, got {args.workers}")
+        for flag, v in (("--max-wall-s", args.max_wall_s), ("--max-h-err", args.max_h_err)):
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{flag}: must be a number > 0, got {v}")
+        if args.trial_timeout < 0:
+            raise ValueError(f"--trial-timeout: must be a number >= 0 [s] (0: none), got {args.trial_timeout}")
+        spec = CampaignSpec(
+            config=args.config, trials=args.trials, sim=sim, seed=args.seed, kinds=tuple(args.kinds.split(",")),
+            fractions=_numbers("--fractions", args.fractions), controllers=tuple(ctls.split(",")),
+            overrides=tuple(args.overrides), jitter_m=args.jitter, push_max_N=args.push_max, push_max_weight=args.push_max_weight,
+            push_levels=_numbers("--push-levels", args.push_levels),
+            timeout_s=args.trial_timeout or None,
+        )
+    except ValueError as exc:
+        print(f"acmpc: error: {exc}", file=sys.stderr)
+        return 2
     try:
         load_scenario(args.config, [*args.overrides, f"sim=\"{sim}\""])
         records = run_campaign(spec, out, workers=args.workers, backend=args.backend, progress=not args.no_progress,

@@ -85,7 +85,7 @@ class RobotConfig:
                                                           "its centre in the foot frame [m]), or neither (both from the URDF)")
         for name, n in (("sole_offset", 3), ("sole_half_extents", 2), ("foot_sphere_centre", 3)):
             v = getattr(self, name)
-            if v is not None and (len(v) != n or not all(_is_number(x) for x in v)):
+            if v is not None and (not isinstance(v, (list, tuple)) or len(v) != n or not all(_is_number(x) for x in v)):
                 raise ConfigError(f"robot.{name}", f"expected a list of {n} numbers, got {v!r}")
         if self.sole_half_extents is not None and min(self.sole_half_extents) <= 0:
             raise ConfigError("robot.sole_half_extents", f"must be > 0 [m], got {self.sole_half_extents!r}")
@@ -145,6 +145,8 @@ class PayloadConfig:
             raise ConfigError("ramp_s", f"must be a number >= 0 [s], got {self.ramp_s!r}")
         if not _is_number(self.start_s) or self.start_s < 0:
             raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
+        if not all(_is_number(v) and v > 0 for v in self.box_size):
+            raise ConfigError("box_size", f"must be 3 numbers > 0 [m] (the box's edges), got {list(self.box_size)!r}")
         if self.profile:
             if self.start_s != 0 or self.ramp_s != 0:
                 raise ConfigError("profile", "give either profile or start_s / ramp_s, not both "
@@ -254,6 +256,11 @@ class OutputConfig:
     video: bool = True  # PyBullet: a GIF rendered headless with the TinyRenderer
     video_period_s: float = 0.05  # [s] simulated time between frames
     video_size: tuple[float, float] = (320.0, 240.0)  # [px]
+
+    def __post_init__(self) -> None:
+        _positive("video_period_s", self.video_period_s)
+        if not all(_is_number(v) and 1 <= v <= 4096 for v in self.video_size):
+            raise ConfigError("video_size", f"must be 2 numbers in [1, 4096] [px] (width, height), got {list(self.video_size)!r}")
 
 
 @dataclass(frozen=True)

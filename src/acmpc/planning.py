@@ -87,6 +87,7 @@ MAX_FORWARD_SPEED = 1.0  # [m/s]
 MAX_LATERAL_SPEED = 0.5  # [m/s]
 MAX_YAW_RATE = 1.0  # [rad/s]
 MAX_DT = 0.05  # [s]
+MAX_PLAN_S = 3600.0  # [s] the longest walk plan (stands + steps): its samples are held in memory
 # a quadruped's gaits: the groups of feet (front-left 0, front-right 1, rear-left 2, rear-right 3) that swing
 # together, in the order they swing; every other foot stands while a group swings
 QUADRUPED_GAITS: dict[str, tuple[tuple[int, ...], ...]] = {
@@ -206,6 +207,18 @@ class WalkCommand:
             )
         if self.gait not in QUADRUPED_GAITS:
             raise ConfigError("walk.gait", f"got {self.gait!r}; allowed: {', '.join(QUADRUPED_GAITS)}")
+        parts = {  # [s] what each field adds to the plan's length
+            "walk.n_steps": n * (float(self.single_support_s) + float(self.double_support_s)),
+            "walk.initial_stand_s": float(self.initial_stand_s),
+            "walk.final_stand_s": float(self.final_stand_s),
+        }
+        if sum(parts.values()) > MAX_PLAN_S:
+            worst = max(parts, key=parts.get)
+            if worst == "walk.n_steps" and self.single_support_s + self.double_support_s > MAX_PLAN_S:  # one step is too long
+                worst = "walk.single_support_s" if self.single_support_s >= self.double_support_s else "walk.double_support_s"
+            raise ConfigError(worst, f"the walk would last {sum(parts.values()):.4g} s (initial stand + n_steps x "
+                                     f"(single + double support) + final stand); at most {MAX_PLAN_S:g} s per plan "
+                                     "(a longer run: a [[schedule]] of commands)")
 
     @property
     def step_period(self) -> float:

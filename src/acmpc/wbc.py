@@ -113,10 +113,19 @@ class WbcSettings:
                 raise ConfigError(f"wbc.{name}", f"must be a number > 0, got {v!r}")
         if not isinstance(self.limit_margin_rad, (int, float)) or self.limit_margin_rad < 0:
             raise ConfigError("wbc.limit_margin_rad", f"must be a number >= 0 [rad], got {self.limit_margin_rad!r}")
-        for name in ("w_force", "w_com", "w_swing", "w_torso", "w_pelvis", "w_posture", "w_posture_arms", "w_reg", "w_loop", "kd_loop", "w_posture_arms_loop"):
+        for name in ("w_force", "w_com", "w_swing", "w_torso", "w_pelvis", "w_posture", "w_posture_arms", "w_reg", "w_loop", "kd_loop",
+                     "w_posture_arms_loop", "kp_com", "kd_com", "kp_swing", "kd_swing", "kp_torso", "kd_torso", "kp_posture",
+                     "kd_posture", "kd_stance", "f_min", "torso_lean_per_Nm", "torso_lean_max"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
                 raise ConfigError(f"wbc.{name}", f"must be a number >= 0, got {v!r}")
+        if not isinstance(self.mu, (int, float)) or isinstance(self.mu, bool) or not np.isfinite(self.mu) or self.mu <= 0:
+            raise ConfigError("wbc.mu", f"must be a number > 0 (the ground's friction coefficient), got {self.mu!r}")
+        for name, lo_open in (("torque_margin", True), ("torque_rows_above", False)):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (0 < v <= 1 if lo_open else 0 <= v <= 1):
+                allowed = "(0, 1]" if lo_open else "[0, 1]"
+                raise ConfigError(f"wbc.{name}", f"must be a number in {allowed} (a fraction of the URDF torque limits), got {v!r}")
 
 
 @dataclass
