@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     configs = args.config or [str(ROOT / "configs" / "walk_payload.toml"), str(ROOT / "configs" / "laikago_trot_payload.toml")]
     names = args.solvers.split(",") if args.solvers else available_backends()
-    unknown = [n for n in names if n not in available_backends()]
+    unknown = [n for n in names if n.strip().lower().split(":", 1)[-1] not in available_backends()]  # as make_backend reads them
     if unknown:
         ap.error(f"--solvers: {', '.join(map(repr, unknown))} not installed; available: {', '.join(available_backends())}")
     rows = []
