@@ -95,6 +95,7 @@ import numpy as np  # noqa: E402
 import qpsolvers  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
+from acmpc.exceptions import interrupt_status, stop_on_sigterm  # noqa: E402
 from acmpc.qp import QPResult, QPSettings, QPStatus, available_backends, make_backend, residual_scale  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -1293,6 +1294,11 @@ def main(argv: list[str] | None = None) -> int:
         log(f"[{source}] load average {loadavg()}")
         try:
             src, rows = runners[source]()
+        except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the finished sources are already in summary.json
+            done = [s for s in ALL_SOURCES if s in sources and s in store["sources"] and s != source]
+            print(f"acmpc bench: stopped in [{source}]; the finished sources ({', '.join(done) or 'none'}) are in {store_path}",
+                  file=sys.stderr)
+            return interrupt_status(exc)
         except Exception:  # noqa: BLE001 - one broken source must not lose the others
             traceback.print_exc()
             status = 1
@@ -1339,4 +1345,5 @@ def _json_default(o):
 if __name__ == "__main__":
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
+    stop_on_sigterm()
     sys.exit(main())

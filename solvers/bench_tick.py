@@ -30,6 +30,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from acmpc.centroidal_sim import build_setup, run_centroidal  # noqa: E402
 from acmpc.config import load_scenario  # noqa: E402
+from acmpc.exceptions import interrupt_status, stop_on_sigterm  # noqa: E402
 from acmpc.qp import available_backends  # noqa: E402
 from acmpc.validation import cli_number  # noqa: E402
 
@@ -42,26 +43,11 @@ def _rel(path: str) -> str:
     return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", action="append", default=None,
-                    help="scenario TOML (repeatable; default: the Talos and the Laikago payload walks)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
-    ap.add_argument("--solvers", default=None, help="comma-separated backends (default: every installed one)")
-    ap.add_argument("--out", default=str(ROOT / "solvers" / "results" / "tick_bench.json"))
-    ap.add_argument("--profile", type=cli_number(lo=0, integer=True), default=0, metavar="K",
-                    help="after the table: cProfile of the controller tick (first scenario, first backend), its K "
-                         "functions with the most time of their own (the Python around the solve, function by function)")
-    args = ap.parse_args(argv)
-    configs = args.config or [str(ROOT / "configs" / "walk_payload.toml"), str(ROOT / "configs" / "laikago_trot_payload.toml")]
-    names = args.solvers.split(",") if args.solvers else available_backends()
-    unknown = [n for n in names if n.strip().lower().split(":", 1)[-1] not in available_backends()]  # as make_backend reads them
-    if unknown:
-        ap.error(f"--solvers: {', '.join(map(repr, unknown))} not installed; available: {', '.join(available_backends())}")
-    rows = []
+def _run_rows(configs: list[str], names: list[str], overrides: list[str], rows: list[dict]) -> None:
+    """One closed loop per scenario and backend; each row appended to ``rows`` as it finishes."""
     for config in configs:
         for name in names:
-            sc = load_scenario(config, ["output.plots=false", "output.progress=false", f"solver.name={name}", *args.overrides])
+            sc = load_scenario(config, ["output.plots=false", "output.progress=false", f"solver.name={name}", *overrides])
             setup = build_setup(sc)
             t0 = time.perf_counter()
             s = run_centroidal(setup)
@@ -88,6 +74,10 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(f"{Path(config).stem:22s} {name:10s} tick median {rows[-1]['tick_median_ms']:7.2f} ms  p99 {rows[-1]['tick_p99_ms']:7.2f} ms  "
                   f"failures {s['qp_failures']}/{s['mpc_ticks']}  fell {s['fell']}", flush=True)
+
+
+def _write(args: argparse.Namespace, configs: list[str], rows: list[dict], partial: bool) -> Path:
+    """The rows with their ratio to the fastest backend of each scenario, written to ``args.out``."""
     for config in configs:  # ratios within one scenario
         mine = [r for r in rows if r["config"] == _rel(config)]
         ok = [r for r in mine if r["qp_failures"] == 0 and not r["fell"]]
@@ -99,10 +89,39 @@ def main(argv: list[str] | None = None) -> int:
         overrides=args.overrides,
         machine=dict(platform=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(), python=sys.version.split()[0]),
         rows=rows,
+        partial=partial,
     )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", action="append", default=None,
+                    help="scenario TOML (repeatable; default: the Talos and the Laikago payload walks)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--solvers", default=None, help="comma-separated backends (default: every installed one)")
+    ap.add_argument("--out", default=str(ROOT / "solvers" / "results" / "tick_bench.json"))
+    ap.add_argument("--profile", type=cli_number(lo=0, integer=True), default=0, metavar="K",
+                    help="after the table: cProfile of the controller tick (first scenario, first backend), its K "
+                         "functions with the most time of their own (the Python around the solve, function by function)")
+    args = ap.parse_args(argv)
+    configs = args.config or [str(ROOT / "configs" / "walk_payload.toml"), str(ROOT / "configs" / "laikago_trot_payload.toml")]
+    names = args.solvers.split(",") if args.solvers else available_backends()
+    unknown = [n for n in names if n.strip().lower().split(":", 1)[-1] not in available_backends()]  # as make_backend reads them
+    if unknown:
+        ap.error(f"--solvers: {', '.join(map(repr, unknown))} not installed; available: {', '.join(available_backends())}")
+    rows = []
+    try:
+        _run_rows(configs, names, args.overrides, rows)
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: keep the rows measured so far
+        _write(args, configs, rows, partial=True)
+        print(f"bench_tick: stopped after {len(rows)} of {len(configs) * len(names)} runs; those are in {args.out} (\"partial\": true)",
+              file=sys.stderr)
+        return interrupt_status(exc)
+    out = _write(args, configs, rows, partial=False)
     print("\n| scenario | backend | tick median [ms] | tick p99 [ms] | solve median [ms] | build median [ms] | failures | x fastest | real time |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
@@ -160,4 +179,5 @@ def profile_tick(config: str, solver: str, overrides: list[str], top: int) -> No
 
 
 if __name__ == "__main__":
+    stop_on_sigterm()
     sys.exit(main())

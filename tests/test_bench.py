@@ -327,3 +327,36 @@ def test_bad_bench_flags_name_the_flag(flags, needle, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith(f"acmpc bench: error: {needle}:"), err
     assert not (tmp_path / "summary.json").exists()  # nothing ran
+
+
+def test_a_stopped_bench_keeps_the_sources_it_finished(tmp_path, monkeypatch, capsys):
+    """Ctrl-C or SIGTERM (both a KeyboardInterrupt) in the second source: the first is in summary.json."""
+    import json
+
+    monkeypatch.setattr(bench, "run_external", lambda args, backends, log: ({"aggregate": [], "rows": 1}, [{"a": 1}]))
+
+    def stopped(args, backends, log):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bench, "run_closed_loop", stopped)
+    assert bench.main(["--out", str(tmp_path), "--sources", "external,closed-loop", "--solvers", "piqp"]) == 130
+    assert "stopped in [closed-loop]; the finished sources (external)" in capsys.readouterr().err
+    store = json.loads((tmp_path / "summary.json").read_text())
+    assert list(store["sources"]) == ["external"]
+
+
+def test_a_stopped_tick_bench_writes_the_rows_it_has(tmp_path, monkeypatch):
+    import json
+
+    from acmpc.exceptions import Terminated
+    from acmpc_solvers import bench_tick
+
+    def one_then_stop(configs, names, overrides, rows):
+        rows.append(dict(config="c", solver="piqp", tick_median_ms=1.0, qp_failures=0, fell=False))
+        raise Terminated
+
+    monkeypatch.setattr(bench_tick, "_run_rows", one_then_stop)
+    out = tmp_path / "tick.json"
+    assert bench_tick.main(["--solvers", "piqp", "--out", str(out)]) == 143
+    data = json.loads(out.read_text())
+    assert data["partial"] is True and [r["solver"] for r in data["rows"]] == ["piqp"]

@@ -12,11 +12,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
 from pathlib import Path
 
-from .exceptions import ConfigError, SolverUnavailableError, Terminated, interrupt_status
+from .exceptions import ConfigError, SolverUnavailableError, Terminated, interrupt_status, stop_on_sigterm
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -40,13 +39,9 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _on_sigterm(signum, frame) -> None:  # noqa: ARG001
-    raise Terminated()
-
-
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small QPs: one BLAS thread is faster and steadier
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    stop_on_sigterm()
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["bench"]:  # its own arguments, passed through
         from acmpc_solvers.bench import main as bench_main

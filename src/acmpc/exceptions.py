@@ -23,6 +23,17 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, handled like Ctrl-C (a KeyboardInterrupt): the run stops and writes what it has."""
 
 
+def stop_on_sigterm() -> None:
+    """From now on SIGTERM (``timeout``, a scheduler, ``kill``) raises `Terminated` in the main thread,
+    so a command-line run stops as on Ctrl-C and writes what it has."""
+    import signal
+
+    def _raise(signum, frame) -> None:  # noqa: ARG001
+        raise Terminated()
+
+    signal.signal(signal.SIGTERM, _raise)
+
+
 def interrupt_status(exc: BaseException) -> int:
     """Exit status of an interrupted run: 128 + the signal, 143 for SIGTERM, 130 for Ctrl-C."""
     return 143 if isinstance(exc, Terminated) else 130
