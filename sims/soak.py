@@ -29,6 +29,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
+from acmpc.exceptions import interrupt_status, stop_on_sigterm  # noqa: E402
 from acmpc.validation import cli_number  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -118,49 +119,54 @@ def main(argv: list[str] | None = None) -> int:
     t = 0.0
     print(f"soak: {total_s:.0f} s simulated, {n_steps} steps, payload {args.mass} kg at the hands picked up at "
           f"{[e[0] for e in events]} s, put down at {[e[1] for e in events]} s; plan built in {wall_build:.1f} s", flush=True)
-    for i in range(n + 1):
-        t = i * dt
-        if t >= next_sample - 1e-9:
-            s = dict(t_s=round(t, 3), wall_s=round(time.perf_counter() - wall0, 1), rss_mb=round(rss_mb(), 1), maxrss_mb=round(maxrss_mb(), 1),
-                     payload_kg=payload_mass(t), qp_failures=qp_fail, ticks=ticks,
-                     com_h_err_max_mm=round(1e3 * max(h_err), 1) if h_err else None,
-                     theta_err_N=round(float(np.median(th_err)), 2) if th_err else None,
-                     tick_ms_median=round(float(np.median(tick_ms)), 2) if tick_ms else None,
-                     distance_from_start_m=round(float(np.linalg.norm(x[0:2] - setup.x0[0:2])), 2))
-            if args.tracemalloc:
-                import tracemalloc
+    stopped: KeyboardInterrupt | None = None  # Ctrl-C or SIGTERM: soak.json gets what ran, marked partial
+    try:
+        for i in range(n + 1):
+            t = i * dt
+            if t >= next_sample - 1e-9:
+                s = dict(t_s=round(t, 3), wall_s=round(time.perf_counter() - wall0, 1), rss_mb=round(rss_mb(), 1), maxrss_mb=round(maxrss_mb(), 1),
+                         payload_kg=payload_mass(t), qp_failures=qp_fail, ticks=ticks,
+                         com_h_err_max_mm=round(1e3 * max(h_err), 1) if h_err else None,
+                         theta_err_N=round(float(np.median(th_err)), 2) if th_err else None,
+                         tick_ms_median=round(float(np.median(tick_ms)), 2) if tick_ms else None,
+                         distance_from_start_m=round(float(np.linalg.norm(x[0:2] - setup.x0[0:2])), 2))
+                if args.tracemalloc:
+                    import tracemalloc
 
-                s["py_heap_mb"] = round(tracemalloc.get_traced_memory()[0] / 2**20, 2)
-            samples.append(s)
-            print(json.dumps(s), flush=True)
-            next_sample += 60.0
-            h_err.clear()
-            th_err.clear()
-            tick_ms.clear()
-        if i == n:
-            break
-        ctrl.commit_touchdowns(t)
-        mass_t = payload_mass(t)
-        theta = mass_t * GRAVITY
-        heading = float(ctrl.reference.heading(t))
-        offset_w = rot_z(heading) @ ctrl.payload_offset
-        if i % every == 0:
-            t1 = time.perf_counter()
-            out = ctrl.step(t, x, payload_point=x[0:3] + offset_w)
-            tick_ms.append(1e3 * (time.perf_counter() - t1))
-            forces = out.forces
-            ticks += 1
-            if getattr(out.info, "fallback", False):
-                qp_fail += 1
-            com_ref, _, _ = ctrl.reference.sample(t)
-            h_err.append(abs(x[2] - com_ref[2]))
-            th_err.append(float(np.linalg.norm(np.asarray(out.info.theta_hat) - theta)))
-        active, points = ctrl.current_contacts(t)
-        x = rk4_step(x, dt, m, ContactForces(points=points, forces=forces, active=active), Disturbance(theta, x[0:3] + offset_w), disturbance_offset=offset_w)
-        if not np.all(np.isfinite(x)) or x[2] < sc.plant.fall_height_ratio * setup.robot.com_height:
-            fell = True
-            print(f"FELL at t = {t:.2f} s", flush=True)
-            break
+                    s["py_heap_mb"] = round(tracemalloc.get_traced_memory()[0] / 2**20, 2)
+                samples.append(s)
+                print(json.dumps(s), flush=True)
+                next_sample += 60.0
+                h_err.clear()
+                th_err.clear()
+                tick_ms.clear()
+            if i == n:
+                break
+            ctrl.commit_touchdowns(t)
+            mass_t = payload_mass(t)
+            theta = mass_t * GRAVITY
+            heading = float(ctrl.reference.heading(t))
+            offset_w = rot_z(heading) @ ctrl.payload_offset
+            if i % every == 0:
+                t1 = time.perf_counter()
+                out = ctrl.step(t, x, payload_point=x[0:3] + offset_w)
+                tick_ms.append(1e3 * (time.perf_counter() - t1))
+                forces = out.forces
+                ticks += 1
+                if getattr(out.info, "fallback", False):
+                    qp_fail += 1
+                com_ref, _, _ = ctrl.reference.sample(t)
+                h_err.append(abs(x[2] - com_ref[2]))
+                th_err.append(float(np.linalg.norm(np.asarray(out.info.theta_hat) - theta)))
+            active, points = ctrl.current_contacts(t)
+            x = rk4_step(x, dt, m, ContactForces(points=points, forces=forces, active=active), Disturbance(theta, x[0:3] + offset_w), disturbance_offset=offset_w)
+            if not np.all(np.isfinite(x)) or x[2] < sc.plant.fall_height_ratio * setup.robot.com_height:
+                fell = True
+                print(f"FELL at t = {t:.2f} s", flush=True)
+                break
+    except KeyboardInterrupt as exc:
+        stopped = exc
+        print(f"stopped at t = {t:.2f} s", flush=True)
     wall = time.perf_counter() - wall0
     samples.append(dict(t_s=round(t, 3), wall_s=round(wall, 1), rss_mb=round(rss_mb(), 1), maxrss_mb=round(maxrss_mb(), 1),
                         payload_kg=payload_mass(t), qp_failures=qp_fail, ticks=ticks, final=True,
@@ -171,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         simulated_s=round(t, 2), wall_s=round(wall, 1), real_time_factor=round(t / wall, 2), fell=fell, qp_failures=qp_fail, mpc_ticks=ticks,
         rss_first_min_mb=float(rss[0]) if rss.size else None, rss_last_mb=float(rss[-1]) if rss.size else None,
         rss_growth_after_1min_mb=float(rss[-1] - rss[0]) if rss.size else None, maxrss_mb=maxrss_mb(),
-        samples=samples,
+        samples=samples, partial=stopped is not None,
     )
     if args.tracemalloc and len(samples) > 2:
         heap = [s["py_heap_mb"] for s in samples[1:]]
@@ -181,8 +187,11 @@ def main(argv: list[str] | None = None) -> int:
     (out / "soak.json").write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=1))
     print(f"soak.json in {out}/")
+    if stopped is not None:
+        return interrupt_status(stopped)
     return 1 if fell else 0
 
 
 if __name__ == "__main__":
+    stop_on_sigterm()
     sys.exit(main())

@@ -51,3 +51,26 @@ def test_the_flag_parsers() -> None:
                         (cli_number(), "inf"), (cli_number(integer=True), "x")]:
         with pytest.raises(argparse.ArgumentTypeError):
             parse(text)
+
+
+def test_a_stopped_soak_writes_what_ran(tmp_path, monkeypatch) -> None:
+    """Ctrl-C or SIGTERM (a KeyboardInterrupt) in the middle of the soak: soak.json has the run so far."""
+    import json
+
+    import acmpc.model
+    from acmpc.exceptions import Terminated
+
+    soak = importlib.import_module("acmpc_sims.soak")
+    step, calls = acmpc.model.rk4_step, [0]
+
+    def stop_after_2000(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] > 2000:  # 2 s of the 1 kHz plant
+            raise Terminated
+        return step(*args, **kwargs)
+
+    monkeypatch.setattr(acmpc.model, "rk4_step", stop_after_2000)
+    assert soak.main(["--minutes", "0.5", "--out", str(tmp_path)]) == 143
+    result = json.loads((tmp_path / "soak.json").read_text())
+    assert result["partial"] is True and not result["fell"]
+    assert 1.9 < result["simulated_s"] < 2.1 and result["mpc_ticks"] > 90
