@@ -117,6 +117,17 @@ def test_cli_bad_config_exits_2_with_one_line(args: list[str], needle: str, tmp_
     assert len(lines) == 1 and needle in lines[0], r.stderr
 
 
+@pytest.mark.parametrize("flag", ["--out", "--record-qps"])
+def test_cli_output_that_cannot_be_a_directory_exits_2_before_running(flag: str, tmp_path: Path) -> None:
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    extra = [] if flag == "--out" else ["--out", str(tmp_path / "o")]
+    r = _cli("run", str(ROOT / "configs" / "stand.toml"), *extra, flag, str(a_file))
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith(f"acmpc: error: {flag}: cannot make the directory"), r.stderr
+    assert a_file.read_text() == ""
+
+
 def test_cli_broken_toml_exits_2(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[payload\nmass = 3\n")

@@ -74,8 +74,15 @@ def _run(args: argparse.Namespace) -> int:
         overrides.append("pybullet.gui=true")
     if args.no_video:
         overrides.append("output.video=false")
+    out = Path(args.out) if args.out else Path("out") / Path(args.config).stem
     try:
         sc = load_scenario(args.config, overrides)
+        for flag, directory in (("--out", out), ("--record-qps", Path(args.record_qps) if args.record_qps else None)):
+            try:  # before the (long) set-up and run: the log must have somewhere to go
+                if directory is not None:
+                    directory.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ConfigError(flag, f"cannot make the directory {str(directory)!r} ({exc.strerror or exc})") from None
         if sc.sim == "pybullet":
             from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet  # imports pybullet
 
@@ -95,7 +102,6 @@ def _run(args: argparse.Namespace) -> int:
     except (ConfigError, SolverUnavailableError) as exc:
         print(f"acmpc: error: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else Path("out") / Path(args.config).stem
     try:
         summary = runner(out, sc.output.progress and sys.stderr.isatty())
     except KeyboardInterrupt as exc:
