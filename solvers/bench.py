@@ -1263,7 +1263,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"acmpc bench: error: {problems[0]}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"acmpc bench: error: --out: cannot make the directory {str(out)!r} ({exc.strerror or exc})", file=sys.stderr)
+        return 2
     store_path = out / "summary.json"
     store: dict[str, Any] = {}
     if store_path.exists():

@@ -320,9 +320,11 @@ def test_bench_tick_writes_its_table_and_profiles_the_tick(tmp_path, capsys) -> 
 @pytest.mark.parametrize("flags,needle", [
     (["--eps", "-1"], "--eps"), (["--horizons", "10,x"], "--horizons"), (["--horizons", "0"], "--horizons"),
     (["--limit", "0"], "--limit"), (["--time-limit", "-1"], "--time-limit"), (["--nlp-stride", "0"], "--nlp-stride"),
-    (["--run-timeout", "0"], "--run-timeout"),
+    (["--run-timeout", "0"], "--run-timeout"), (["--out", "A_FILE"], "--out"),
 ])
 def test_bad_bench_flags_name_the_flag(flags, needle, tmp_path, capsys):
+    (tmp_path / "A_FILE").write_text("")
+    flags = [str(tmp_path / f) if f == "A_FILE" else f for f in flags]
     assert bench.main(["--out", str(tmp_path), "--sources", "external", *flags]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"acmpc bench: error: {needle}:"), err

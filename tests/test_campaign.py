@@ -258,12 +258,16 @@ def test_putdown_cells_carry_the_box_from_the_start_and_put_it_down_while_walkin
     (["--fractions", "-0.1"], "--fractions"), (["--fractions", "abc"], "--fractions"), (["--push-levels", "50,x"], "--push-levels"),
     (["--trials", "0"], "--trials"), (["--workers", "0"], "--workers"), (["--push-max", "-5"], "--push-max"),
     (["--jitter", "nan"], "--jitter"), (["--trial-timeout", "-1"], "--trial-timeout"), (["--max-h-err", "0"], "--max-h-err"),
+    (["--report"], "--report"),  # no trials.jsonl there
+    (["--out", "A_FILE"], "--out"),  # a file, not a directory
 ])
 def test_bad_campaign_flags_name_the_flag(flags: list[str], needle: str, tmp_path, capsys) -> None:
     import argparse
 
     p = argparse.ArgumentParser()
     camp.add_arguments(p)
+    (tmp_path / "A_FILE").write_text("")
+    flags = [str(tmp_path / f) if f == "A_FILE" else f for f in flags]
     args = p.parse_args([CONFIG, "--out", str(tmp_path), "--no-progress", *flags])
     assert camp.main(args) == 2
     err = capsys.readouterr().err

@@ -677,6 +677,10 @@ def main(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out) if args.out else Path("out") / f"campaign_{sim}"
     if args.report:
+        missing = [str(d / "trials.jsonl") for d in (out, *map(Path, args.merge)) if not (d / "trials.jsonl").is_file()]
+        if missing:
+            print(f"acmpc: error: --report: no trials in {', '.join(missing)} (a campaign's --out directory)", file=sys.stderr)
+            return 2
         recs = load_records(out / "trials.jsonl")
         for extra in args.merge:  # campaigns run with other seeds (e.g. a second process started later)
             recs += load_records(Path(extra) / "trials.jsonl")
@@ -693,6 +697,10 @@ def main(args: argparse.Namespace) -> int:
                 raise ValueError(f"{flag}: must be a number > 0, got {v}")
         if args.trial_timeout < 0:
             raise ValueError(f"--trial-timeout: must be a number >= 0 [s] (0: none), got {args.trial_timeout}")
+        try:  # before any trial: the records must have somewhere to go
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"--out: cannot make the directory {str(out)!r} ({exc.strerror or exc})") from None
         spec = CampaignSpec(
             config=args.config, trials=args.trials, sim=sim, seed=args.seed, kinds=tuple(args.kinds.split(",")),
             fractions=_numbers("--fractions", args.fractions), controllers=tuple(ctls.split(",")),
