@@ -286,13 +286,17 @@ def run_placo(sc, out_dir: Path | None = None) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     from acmpc.config import load_scenario
+    from acmpc.exceptions import ConfigError
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("config")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    sc = load_scenario(args.config, [*args.overrides, 'sim="pybullet"', "output.video=false"])
+    try:
+        sc = load_scenario(args.config, [*args.overrides, 'sim="pybullet"', "output.video=false"])
+    except ConfigError as exc:
+        ap.error(str(exc))
     s = run_placo(sc, Path(args.out) if args.out else None)
     print(json.dumps({k: s[k] for k in ("fell", "duration_s", "distance_m", "com_height_err_final_m", "qp_failures", "real_time_factor", "mpc_tick_ms", "error")}, indent=1))
     return 0

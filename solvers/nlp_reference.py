@@ -575,10 +575,12 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="NLP (CasADi/IPOPT) reference vs the MPC's QP on recorded ticks")
-    ap.add_argument("--stride", type=int, default=10, help="every N-th recorded tick gets an IPOPT solve")
+    from acmpc.validation import cli_number
+
+    ap.add_argument("--stride", type=cli_number(lo=1, integer=True), default=10, help="every N-th recorded tick gets an IPOPT solve")
     ap.add_argument("--backend", default="piqp")
-    ap.add_argument("--eps", type=float, default=1e-6)
-    ap.add_argument("--max-ticks", type=int, default=None, help="per recording")
+    ap.add_argument("--eps", type=cli_number(lo=0.0, strict=True), default=1e-6)
+    ap.add_argument("--max-ticks", type=cli_number(lo=1, integer=True), default=None, help="per recording")
     ap.add_argument("--init", choices=["lin", "qp"], default="lin", help="IPOPT initial point: the tick's linearisation point or the QP solution")
     ap.add_argument("--out", default=None, help="write rows and summary as JSON here")
     args = ap.parse_args(argv)

@@ -138,12 +138,13 @@ def _piqp(pr: qpsolvers.Problem, repeats: int = 3) -> tuple[float, int, bool, np
 
 
 def main(argv: list[str] | None = None) -> int:
+    from acmpc.validation import cli_number
     from acmpc_solvers.nlp_reference import load_tick, mpc_for_config
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dir", default="out/qps/centroidal", help="recorded ticks (acmpc run --record-qps)")
     ap.add_argument("--config", default="configs/walk_payload.toml", help="the scenario they were recorded with")
-    ap.add_argument("--stride", type=int, default=2)
+    ap.add_argument("--stride", type=cli_number(lo=1, integer=True), default=2)
     ap.add_argument("--mode", choices=("wrench", "blocking"), default="wrench",
                     help="wrench: one 6-D wrench per sole; blocking: forces held over knot pairs from knot 4 on")
     args = ap.parse_args(argv)

@@ -26,13 +26,20 @@ CASES = [
     ("acmpc_sims.wbc_replay", ["configs/pybullet/walk_push.toml", "--axis", "5"], "--axis"),
     ("acmpc_solvers.bench_tick", ["--solvers", "bogus"], "--solvers"),
     ("acmpc_solvers.bench_tick", ["--profile", "-1"], "--profile"),
+    ("acmpc_solvers.nlp_reference", ["--stride", "0"], "--stride"),
+    ("acmpc_solvers.nlp_reference", ["--eps", "-1"], "--eps"),
+    ("acmpc_solvers.wrench_timing", ["--stride", "0"], "--stride"),
+    ("acmpc_sims.placo_baseline", ["configs/pybullet/walk.toml", "--set", "payload.mass=-1"], "payload.mass"),
 ]
 
 
 @pytest.mark.parametrize("module,flags,needle", CASES)
 def test_a_bad_flag_exits_2_naming_it(module: str, flags: list[str], needle: str, capsys) -> None:
-    if module in ("acmpc_sims.push_bound", "acmpc_sims.wbc_replay", "acmpc_sims.push_limits", "acmpc_sims.payload_sweep"):
+    if module in ("acmpc_sims.push_bound", "acmpc_sims.wbc_replay", "acmpc_sims.push_limits", "acmpc_sims.payload_sweep",
+                  "acmpc_sims.placo_baseline"):
         pytest.importorskip("pybullet")
+    if module == "acmpc_sims.placo_baseline":
+        pytest.importorskip("placo")
     main = importlib.import_module(module).main
     with pytest.raises(SystemExit) as info:
         main(flags)
