@@ -54,6 +54,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from .planning import GRAVITY_ACC
+from .validation import cli_numbers, is_number
 
 CONTROLLERS: dict[str, list[str]] = {
     "placo": [],
@@ -114,25 +115,21 @@ class CampaignSpec:
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
             raise ValueError(f"--trials: must be an integer >= 1, got {self.trials!r}")
         for flag, values in (("--fractions", self.fractions), ("--push-levels", self.push_levels)):
-            if not values or not all(_finite(v) and v >= 0 for v in values):
+            if not values or not all(is_number(v) and v >= 0 for v in values):
                 raise ValueError(f"{flag}: must be numbers >= 0, got {list(values)!r}")
         for flag, v in (("--push-max", self.push_max_N), ("--jitter", self.jitter_m)):
-            if not _finite(v) or v < 0:
+            if not is_number(v) or v < 0:
                 raise ValueError(f"{flag}: must be a number >= 0, got {v!r}")
-        if self.timeout_s is not None and (not _finite(self.timeout_s) or self.timeout_s <= 0):
+        if self.timeout_s is not None and (not is_number(self.timeout_s) or self.timeout_s <= 0):
             raise ValueError(f"--trial-timeout: must be a number > 0 [s] (0 on the command line: none), got {self.timeout_s!r}")
-
-
-def _finite(v: object) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _numbers(flag: str, text: str) -> tuple[float, ...]:
     """A comma-separated list of numbers from the command line (ValueError naming ``flag``)."""
     try:
-        return tuple(float(x) for x in text.split(","))
-    except ValueError:
-        raise ValueError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+        return cli_numbers()(text)
+    except argparse.ArgumentTypeError as exc:
+        raise ValueError(f"{flag}: {exc}") from None
 
 
 def push_max_newtons(c: "CampaignSpec", m_body: float) -> float:
@@ -140,7 +137,7 @@ def push_max_newtons(c: "CampaignSpec", m_body: float) -> float:
     if c.push_max_weight is None:
         return float(c.push_max_N)
     w = c.push_max_weight
-    if not isinstance(w, (int, float)) or isinstance(w, bool) or not math.isfinite(w) or w < 0:
+    if not is_number(w) or w < 0:
         raise ValueError(f"--push-max-weight: must be a fraction of the body weight >= 0, got {w!r}")
     return float(w) * m_body * GRAVITY_ACC
 
@@ -695,8 +692,6 @@ def main(args: argparse.Namespace) -> int:
         for flag, v in (("--max-wall-s", args.max_wall_s), ("--max-h-err", args.max_h_err)):
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{flag}: must be a number > 0, got {v}")
-        if args.trial_timeout < 0:
-            raise ValueError(f"--trial-timeout: must be a number >= 0 [s] (0: none), got {args.trial_timeout}")
         try:  # before any trial: the records must have somewhere to go
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +23,7 @@ from .exceptions import ConfigError
 from .mpc import MpcSettings
 from .planning import QUADRUPED_GAITS, WalkCommand
 from .qp.types import KKT_SOLVERS
-from .validation import vector
+from .validation import is_number, vector
 from .wbc import WbcSettings
 
 SIM_KINDS = ("centroidal", "pybullet")
@@ -469,8 +468,7 @@ class Scenario:
         return dataclasses.replace(self.adaptation, enabled=self.controller.adaptive)
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+_is_number = is_number
 
 
 def _positive(name: str, v: Any) -> None:

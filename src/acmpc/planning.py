@@ -208,13 +208,13 @@ class WalkCommand:
         if self.gait not in QUADRUPED_GAITS:
             raise ConfigError("walk.gait", f"got {self.gait!r}; allowed: {', '.join(QUADRUPED_GAITS)}")
         parts = {  # [s] what each field adds to the plan's length
-            "walk.n_steps": n * (float(self.single_support_s) + float(self.double_support_s)),
+            "walk.n_steps": n * self.step_period,
             "walk.initial_stand_s": float(self.initial_stand_s),
             "walk.final_stand_s": float(self.final_stand_s),
         }
         if sum(parts.values()) > MAX_PLAN_S:
             worst = max(parts, key=parts.get)
-            if worst == "walk.n_steps" and self.single_support_s + self.double_support_s > MAX_PLAN_S:  # one step is too long
+            if worst == "walk.n_steps" and self.step_period > MAX_PLAN_S:  # one step is too long
                 worst = "walk.single_support_s" if self.single_support_s >= self.double_support_s else "walk.double_support_s"
             raise ConfigError(worst, f"the walk would last {sum(parts.values()):.4g} s (initial stand + n_steps x "
                                      f"(single + double support) + final stand); at most {MAX_PLAN_S:g} s per plan "

@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
+import math
+from typing import Any
+
 import numpy as np
 
 from .exceptions import ConfigError
+
+
+def is_number(v: Any) -> bool:
+    """A finite int or float (not a bool)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def vector(value, n: int, name: str, lo: float | None = None, allow_lo: bool = True) -> np.ndarray:
@@ -33,9 +42,6 @@ def cli_numbers(lo: float | None = None, integer: bool = False):
     """A comma-separated list of finite numbers (integers if ``integer``), each >= ``lo`` if given."""
 
     def parse(text: str) -> tuple:
-        import argparse
-        import math
-
         kind = "integers" if integer else "numbers"
         try:
             values = tuple((int if integer else float)(x) for x in text.split(",") if x.strip())
@@ -54,8 +60,6 @@ def cli_names(allowed: "tuple[str, ...] | list[str]"):
     """A comma-separated list of names, each one of ``allowed``."""
 
     def parse(text: str) -> tuple[str, ...]:
-        import argparse
-
         names = tuple(x.strip() for x in text.split(",") if x.strip())
         bad = [n for n in names if n not in allowed]
         if not names or bad:
@@ -69,9 +73,6 @@ def cli_number(lo: float | None = None, strict: bool = False, integer: bool = Fa
     """One finite number (an integer if ``integer``), >= ``lo`` (> ``lo`` if ``strict``) if given."""
 
     def parse(text: str):
-        import argparse
-        import math
-
         try:
             v = (int if integer else float)(text)
         except ValueError:

@@ -107,7 +107,7 @@ class WbcSettings:
     solver: str = "quadprog"
 
     def __post_init__(self) -> None:
-        for name in ("limit_horizon_s", "velocity_horizon_s", "limit_rows_below"):
+        for name in ("limit_horizon_s", "velocity_horizon_s", "limit_rows_below", "mu"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
                 raise ConfigError(f"wbc.{name}", f"must be a number > 0, got {v!r}")
@@ -119,8 +119,6 @@ class WbcSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
                 raise ConfigError(f"wbc.{name}", f"must be a number >= 0, got {v!r}")
-        if not isinstance(self.mu, (int, float)) or isinstance(self.mu, bool) or not np.isfinite(self.mu) or self.mu <= 0:
-            raise ConfigError("wbc.mu", f"must be a number > 0 (the ground's friction coefficient), got {self.mu!r}")
         for name, lo_open in (("torque_margin", True), ("torque_rows_above", False)):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not (0 < v <= 1 if lo_open else 0 <= v <= 1):
