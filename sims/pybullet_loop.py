@@ -390,6 +390,14 @@ class PybulletPlant:
         self.foot_f: dict = {}
         self.plan_stance: list[bool] = []
         self.deficit = np.zeros(3)
+        # [N] (world) the ground's measured net force minus the whole-body QP's planned one, low-passed over
+        # pybullet.wbc_force_bias_s on the axes the deficit measures: the whole-body model's steady error,
+        # taken off the forces the whole-body QP is asked for (0 when off)
+        self.force_bias = np.zeros(3)
+        self.bias_axes = np.array([sc.pybullet.adaptation_deficit_source == "measured" or a == 2 for a in range(3)])
+        self.bias_on = sc.pybullet.wbc_force_bias_s > 0.0 and sc.pybullet.adaptation_deficit_source != "wbc"
+        self.bias_gain = min(1.0, self.wbc_every * self.dt / sc.pybullet.wbc_force_bias_s) if self.bias_on else 0.0
+        self.bias_max = sc.pybullet.wbc_force_bias_max_ratio * setup.robot.mass * float(np.linalg.norm(GRAVITY))
         self.force_cap: np.ndarray | None = None  # [N] per point foot (`_force_cap`), this MPC tick's
         self._log: RunLog | None = None
         self.leg_clearance_min = math.inf  # [m] closest the lower legs came (humanoids), at the MPC ticks
@@ -506,6 +514,7 @@ class PybulletPlant:
             torque_ratio_argmax=float(np.argmax(self.tau_ratio)),
             **{f"wbc_force_{n.lower()}": self.wbc_forces[contacts.slice(k)].sum(0) for k, n in enumerate(env.foot_names)},
             wbc_force_deficit=self.deficit,
+            wbc_force_bias=self.force_bias,
             base_rpy=pin.rpy.matrixToRpy(self.rotation),  # floating base roll, pitch, yaw [rad] (world)
         )
         if self.force_cap is not None:  # [N] per foot: the MPC's cap on its normal force this tick
@@ -537,9 +546,14 @@ class PybulletPlant:
             if not stance[foot]:
                 f_cmd[contacts.slice(foot)] = 0.0
         a_com = (self.forces.sum(0) + m * GRAVITY + self.theta_hat) / m
+        f_wbc = f_cmd
+        if self.bias_on:  # ask for less of what the ground gives beyond the plan, spread as the normal forces are
+            fz = np.maximum(f_cmd[:, 2], 0.0)
+            if fz.sum() > 1.0:
+                f_wbc = f_cmd - np.outer(fz / fz.sum(), self.force_bias)
         cmd = WbcCommand(
             stance=stance,
-            forces=f_cmd,
+            forces=f_wbc,
             com=c_ref,
             com_vel=v_ref,
             com_acc=a_com,
@@ -569,6 +583,9 @@ class PybulletPlant:
         self.tau_ratio = np.abs(tau) / wbc.tau_max
         if res.status != "solved" or np.max(self.tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
             self.saturated = True
+        if self.bias_on and res.status == "solved":
+            gap = np.where(self.bias_axes, env.total_contact_force() - res.forces.sum(0), 0.0)
+            self.force_bias = np.clip(self.force_bias + self.bias_gain * (gap - self.force_bias), -self.bias_max, self.bias_max)
         if sc.pybullet.adaptation_deficit_source == "measured":  # the ground's net force now (the last torques' effect)
             self.deficit_sum += env.total_contact_force() - f_cmd.sum(0)
             self.deficit_n += 1

@@ -56,6 +56,8 @@ def test_overrides_reach_the_dataclasses() -> None:
         ({"controller": {"adaptive": "yes"}}, "controller.adaptive"),
         ({"payload": {"offset": [1, 2]}}, "payload.offset"),
         ({"pybullet": {"adaptation_deficit_source": "contacts"}}, "pybullet.adaptation_deficit_source"),
+        ({"pybullet": {"wbc_force_bias_s": -1.0}}, "pybullet.wbc_force_bias_s"),
+        ({"pybullet": {"wbc_force_bias_max_ratio": 1.5}}, "pybullet.wbc_force_bias_max_ratio"),
         ({"controller": {"payload_mount": [0.0, 0.1]}}, "controller.payload_mount"),
         ({"pybullet": {"force_cap_ratio": 1.2}}, "pybullet.force_cap_ratio"),
         ({"pybullet": {"force_cap_ratio": -0.1}}, "pybullet.force_cap_ratio"),

@@ -263,11 +263,14 @@ def test_g1_stands_and_walks_on_its_sole_centres(tmp_path: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("config", ["g1_walk_payload.toml", "romeo_walk_payload.toml"])
 def test_other_humanoids_carry_an_unknown_load_in_pybullet(config: str, tmp_path: Path) -> None:
-    """G1 (the preset, 33 kg) with a 5 kg box in its hands and Romeo (a robot of the user's own, 40.5 kg)
-    with 4 kg on its root link, four steps: both URDFs have links without an inertial tag (made massless in
-    the world, as in Pinocchio) and sole frames off their soles' centres.  Measured over 10 steps: G1
-    theta_rel_err 0.028, final height error 0.2 mm; Romeo 0.0009, 0.07 mm."""
-    sc = load_scenario(ROOT / "configs" / "pybullet" / config, ["walk.n_steps=4", "output.plots=false"])
+    """G1 (the preset, 33 kg) with a 5 kg box in its hands, its config's 10 steps, and Romeo (a robot of the
+    user's own, 40.5 kg) with 4 kg on its root link, four steps: both URDFs have links without an inertial
+    tag (made massless in the world, as in Pinocchio) and sole frames off their soles' centres.  Measured:
+    G1 theta_rel_err 0.028, final height error 0.24 mm; Romeo (10 steps) 0.0009, 0.07 mm.  G1 runs the
+    whole walk since its config takes the vertical deficit from the ground (2026-12-24): after 4 steps its
+    estimate's sideways part is mid-sway (-2.4 N, theta_rel_err 0.0504; 0.0085 with the plan's deficit)."""
+    steps = 10 if config.startswith("g1") else 4
+    sc = load_scenario(ROOT / "configs" / "pybullet" / config, [f"walk.n_steps={steps}", "output.plots=false"])
     s = run_pybullet(build_pybullet(sc), tmp_path, video=False)
     assert not s["fell"] and s["wbc_failures"] == 0 and s["qp_failures"] == 0, s
     assert s["theta_rel_err"] < 0.05, s["theta_rel_err"]
@@ -676,3 +679,28 @@ def test_g1_front_load_runaway_stops_with_the_ground_s_vertical_force() -> None:
     assert runs["wbc"]["theta_rel_err"] > 1.0, runs["wbc"]  # the run-away (on this machine it then falls, at 7.2 s)
     s = runs["measured_vertical"]
     assert not s["fell"] and s["theta_rel_err"] < 0.05 and s["com_height_err_final_m"] < 0.005, s
+
+
+@pytest.mark.slow
+def test_force_bias_keeps_the_payload_estimate_and_the_height(tmp_path: Path) -> None:
+    """Go2 standing with its unknown 7.7 kg box (5 s).  Its feet touch 4.1 mm from the modelled point, so the
+    ground gives 2.6 N more than the whole-body QP plans.  With the vertical deficit from the ground
+    (`pybullet.adaptation_deficit_source = "measured_vertical"`) theta_hat_z is the box's weight, but that
+    gap is nowhere taken up and the CoM stands about 6 mm high; with `pybullet.wbc_force_bias_s = 1` the
+    gap is taken off the forces asked of the whole-body QP: the same estimate and the height within 1 mm.
+    (The default, `"wbc"`, takes the gap into theta_hat_z: 2.6 N light, height right.)"""
+    runs = {}
+    for bias_s in (0.0, 1.0):
+        sc = load_scenario(ROOT / "configs" / "pybullet" / "go2_stand.toml",
+                           ['pybullet.adaptation_deficit_source="measured_vertical"', f"pybullet.wbc_force_bias_s={bias_s}",
+                            "output.plots=false", "output.video=false"])
+        out = tmp_path / f"bias_{bias_s:g}"
+        runs[bias_s] = (run_pybullet(build_pybullet(sc), out, video=False), np.load(out / "log.npz"))
+    for bias_s, (s, log) in runs.items():
+        weight = s["theta_true"][2]
+        assert not s["fell"] and abs(s["theta_hat_final"][2] - weight) <= 0.01 * abs(weight), (bias_s, s)
+    (s0, log0), (s1, log1) = runs[0.0], runs[1.0]
+    assert s0["com_height_err_final_m"] > 0.003, s0  # the model's gap left as a height offset
+    assert s1["com_height_err_final_m"] < 0.001, s1
+    assert np.all(log0["wbc_force_bias"] == 0.0)
+    assert 1.0 < log1["wbc_force_bias"][-1, 2] < 5.0 and np.all(log1["wbc_force_bias"][:, :2] == 0.0)  # [N], vertical only

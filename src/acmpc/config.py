@@ -291,6 +291,14 @@ class PybulletConfig:
     # the ground's net force on the robot as PyBullet reports it (also torque clipping, contact compliance),
     # "measured_vertical" the whole-body QP's horizontal forces and the ground's measured vertical force
     adaptation_deficit_source: str = "wbc"
+    # [s] with a measured source: the gap between the ground's measured force and the whole-body QP's plan
+    # (on the axes the source measures), low-passed over this time constant, is the whole-body model's
+    # steady error (where the feet touch, unmodelled masses) and is taken off the forces the whole-body QP
+    # is asked for, so the ground gives the MPC's forces while theta_hat estimates the payload alone
+    # (0: off; then a measured source leaves that error as a CoM offset).  At most
+    # wbc_force_bias_max_ratio of the robot's weight
+    wbc_force_bias_s: float = 0.0
+    wbc_force_bias_max_ratio: float = 0.1
     # theta_hat is held on an MPC tick when, since the previous one, the whole-body QP failed (the
     # commanded forces were not realised at all), or (optional) some joint torque reached this
     # fraction of its URDF limit (> 1: never; the shipped rule before the deficit filter was 0.999)
@@ -324,6 +332,10 @@ class PybulletConfig:
             raise ConfigError("force_cap_ratio", f"must be a number in [0, 1] (0: off), got {self.force_cap_ratio!r}")
         if not _is_number(self.limb_torque_ratio) or not 0.0 <= self.limb_torque_ratio <= 1.0:
             raise ConfigError("limb_torque_ratio", f"must be a number in [0, 1] (0: off), got {self.limb_torque_ratio!r}")
+        if not _is_number(self.wbc_force_bias_s) or self.wbc_force_bias_s < 0:
+            raise ConfigError("wbc_force_bias_s", f"must be a number >= 0 [s] (0: off), got {self.wbc_force_bias_s!r}")
+        if not _is_number(self.wbc_force_bias_max_ratio) or not 0.0 <= self.wbc_force_bias_max_ratio <= 1.0:
+            raise ConfigError("wbc_force_bias_max_ratio", f"must be a number in [0, 1] (a fraction of the robot's weight), got {self.wbc_force_bias_max_ratio!r}")
         if self.adaptation_deficit_source not in DEFICIT_SOURCES:
             raise ConfigError("adaptation_deficit_source", f"got {self.adaptation_deficit_source!r}, allowed: {', '.join(DEFICIT_SOURCES)}")
         if not self.hold_adaptation_axes or set(self.hold_adaptation_axes) - set("xyz"):
