@@ -583,16 +583,19 @@ class PybulletPlant:
         self.tau_ratio = np.abs(tau) / wbc.tau_max
         if res.status != "solved" or np.max(self.tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
             self.saturated = True
-        if self.bias_on and res.status == "solved":
-            gap = np.where(self.bias_axes, env.total_contact_force() - res.forces.sum(0), 0.0)
+        source = sc.pybullet.adaptation_deficit_source
+        measured = env.total_contact_force() if source != "wbc" else None  # the ground's net force now (the last torques' effect)
+        planned = res.forces.sum(0) if res.status == "solved" else None
+        if self.bias_on and planned is not None:
+            gap = np.where(self.bias_axes, measured - planned, 0.0)
             self.force_bias = np.clip(self.force_bias + self.bias_gain * (gap - self.force_bias), -self.bias_max, self.bias_max)
-        if sc.pybullet.adaptation_deficit_source == "measured":  # the ground's net force now (the last torques' effect)
-            self.deficit_sum += env.total_contact_force() - f_cmd.sum(0)
+        if source == "measured":
+            self.deficit_sum += measured - f_cmd.sum(0)
             self.deficit_n += 1
-        elif res.status == "solved":
-            realised = res.forces.sum(0)
-            if sc.pybullet.adaptation_deficit_source == "measured_vertical":  # the ground's weight, the plan's sideways force
-                realised[2] = env.total_contact_force()[2]
+        elif planned is not None:
+            realised = planned.copy()
+            if source == "measured_vertical":  # the ground's weight, the plan's sideways force
+                realised[2] = measured[2]
             self.deficit_sum += realised - f_cmd.sum(0)
             self.deficit_n += 1
         self.wbc_forces = res.forces
