@@ -121,6 +121,12 @@ def test_heading_and_final_stance() -> None:
     assert com.heading(0.0) == pytest.approx(-0.5)
     assert np.all(np.diff(com.heading(com.times)) >= -1e-12)  # turning left monotonically
     assert all(f.position[2] == 0.0 for f in plan.footsteps)
+    # one time (the plants' per-step path, plain floats) is the feet's mean yaw, and the array path's value
+    for t in np.linspace(-0.1, plan.duration + 0.1, 97).tolist():
+        h = com.heading(t)
+        assert isinstance(h, float)
+        assert h == (plan.foot_yaw(0, t) + plan.foot_yaw(1, t)) / 2
+        assert h == pytest.approx(float(com.heading(np.array([t]))[0]), abs=1e-12)
 
 
 def test_lateral_walk_never_narrows_stance() -> None:

@@ -64,3 +64,19 @@ def test_held_contacts_give_the_same_step(moving: bool | None):
         x_a = rk4_step(x_a, 1e-3, 90.0, contacts, dist, disturbance_offset=offset)
         x_b = rk4_step_held(x_b, 1e-3, 90.0, moments, dist, disturbance_offset=offset)
         assert np.array_equal(x_a, x_b)
+
+
+def test_rate_terms_held_over_steps_give_the_same_steps():
+    """The centroidal plant computes `held_rate_terms` once while the forces, the payload and its offset are
+    held, while the CoM (and with it the payload's point) moves: `rk4_affine` on them is `rk4_step` to the last bit."""
+    from acmpc.model import contact_moments, held_rate_terms, rk4_affine
+
+    rng = np.random.default_rng(11)
+    contacts = ContactForces(points=rng.normal(0, 0.5, (8, 3)), forces=rng.normal(0, 200, (8, 3)), active=rng.random(8) < 0.6)
+    theta, offset = rng.normal(0, 100, 3), rng.normal(0, 0.3, 3)
+    x_a = x_b = np.concatenate([[0.0, 0.0, 0.9], rng.normal(0, 5, 3), rng.normal(0, 2, 3)])
+    terms = held_rate_terms(90.0, contact_moments(contacts), Disturbance(theta, x_b[0:3] + offset), disturbance_offset=offset)
+    for _ in range(30):
+        x_a = rk4_step(x_a, 1e-3, 90.0, contacts, Disturbance(theta, x_a[0:3] + offset), disturbance_offset=offset)
+        x_b = rk4_affine(x_b, 1e-3, terms)
+        assert np.array_equal(x_a, x_b)

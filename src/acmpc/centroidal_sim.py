@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .model import ContactForces, Disturbance, contact_moments, rk4_step_held, rot_z
+from .model import ContactForces, Disturbance, contact_moments, held_rate_terms, rk4_affine, rot_z
 from .runlog import RunLog
 from .runner import MpcInputs, run_closed_loop
 from .setup import Setup, build_setup, payload_offset, robot_contacts, run_meta, true_disturbance
@@ -40,6 +40,10 @@ class CentroidalPlant:
         self._offset_w = np.zeros(3)
         self._advance_s = 0.0  # [s] wall time integrating the plant
         self._held: tuple | None = None  # (forces, active, points, contact_moments): the contacts held over plant steps
+        self._terms: tuple | None = None  # (moments, theta, offset, `held_rate_terms`): the rate held over plant steps
+        self._ramp: float | None = None  # the payload fraction `_theta` was computed for
+        self._heading: tuple | None = None  # (heading [rad], body-frame offset) `_offset_w` was computed for
+        self._pushes = bool(np.any(sc.push.force)) and sc.push.duration_s > 0
 
     def meta(self) -> dict[str, Any]:
         return dict(plant_rate_hz=self.setup.scenario.plant.rate_hz)
@@ -51,8 +55,13 @@ class CentroidalPlant:
         ctrl = self.setup.controller
         self.t = t = i * self.dt
         ctrl.commit_touchdowns(t)
-        self._theta = true_disturbance(self.setup.scenario, t)  # the payload; the log adds the push
-        self._offset_w = rot_z(float(ctrl.reference.heading(t))) @ ctrl.payload_offset
+        sc = self.setup.scenario
+        ramp = sc.payload.fraction_at(t)
+        if ramp != self._ramp:  # the payload (the log adds the push); the same array while it is unchanged
+            self._ramp, self._theta = ramp, true_disturbance(sc, t)
+        key = (float(ctrl.reference.heading(t)), ctrl.payload_offset)
+        if self._heading is None or key[0] != self._heading[0] or key[1] is not self._heading[1]:
+            self._heading, self._offset_w = key, rot_z(key[0]) @ key[1]
         return t
 
     def mpc_inputs(self, t: float) -> MpcInputs:
@@ -75,18 +84,25 @@ class CentroidalPlant:
         setup, sc = self.setup, self.setup.scenario
         x = self.x
         active, points = setup.controller.current_contacts(t)
-        push = sc.push.force_at(t, setup.push_start_s)
-        if np.any(push):  # at the CoM, held over the plant step like the contact forces
+        push = sc.push.force_at(t, setup.push_start_s) if self._pushes else None
+        if push is not None and np.any(push):  # at the CoM, held over the plant step like the contact forces
             points, forces_all, active = np.vstack([points, x[0:3]]), np.vstack([self.forces, push]), np.append(active, True)
             moments = contact_moments(ContactForces(points=points, forces=forces_all, active=active))
+            terms = held_rate_terms(setup.robot.mass, moments, Disturbance(self._theta, x[0:3] + self._offset_w),
+                                    disturbance_offset=self._offset_w)
         else:  # the same forces on the same contacts as the last step (until the next MPC tick or contact event)
             held = self._held
             if held is None or held[0] is not self.forces or held[1] is not active or held[2] is not points:
                 held = self._held = (self.forces, active, points,
                                      contact_moments(ContactForces(points=points, forces=self.forces, active=active)))
-            moments = held[3]
-        self.x = rk4_step_held(x, self.dt, setup.robot.mass, moments, Disturbance(self._theta, x[0:3] + self._offset_w),
-                               disturbance_offset=self._offset_w)
+            cached = self._terms
+            if cached is None or cached[0] is not held[3] or cached[1] is not self._theta or cached[2] is not self._offset_w:
+                # with the offset given, the disturbance's point is not used: its moment is offset x theta
+                cached = self._terms = (held[3], self._theta, self._offset_w,
+                                        held_rate_terms(setup.robot.mass, held[3], Disturbance(self._theta, x[0:3] + self._offset_w),
+                                                        disturbance_offset=self._offset_w))
+            terms = cached[3]
+        self.x = rk4_affine(x, self.dt, terms)
         return bool(not np.isfinite(self.x).all() or self.x[2] < sc.plant.fall_height_ratio * setup.robot.com_height)
 
     def elapsed(self) -> float:

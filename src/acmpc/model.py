@@ -138,12 +138,28 @@ def rk4_step_held(
     disturbance_offset: np.ndarray | None = None,
 ) -> np.ndarray:
     """`rk4_step` with the contacts given as `contact_moments` (the same arithmetic)."""
+    return rk4_affine(x, dt, held_rate_terms(mass, moments, disturbance, disturbance_offset))
 
-    # With forces and points held, the rate is affine in the state:
-    #   c' = h_l / m,  h_l' = F + m g,  h_w' = T0 - c x Fc,
-    # with T0 = sum p_j x f_j (+ the disturbance's constant part) and Fc the
-    # forces whose arm is measured from the CoM; the four RK4 stages then
-    # cost scalar arithmetic only (same stages as `centroidal_rate`).
+
+def held_rate_terms(
+    mass: float,
+    moments: tuple[np.ndarray, np.ndarray],
+    disturbance: Disturbance | None = None,
+    disturbance_offset: np.ndarray | None = None,
+) -> tuple[float, ...]:
+    """The constants of the centroidal rate while forces, contact points and the disturbance are held.
+
+    With them held, the rate is affine in the state::
+
+        c' = h_l / m,  h_l' = F + m g + theta,  h_w' = T0 - c x Fc,
+
+    with T0 = sum p_j x f_j (+ the disturbance's constant part) and Fc the
+    forces whose arm is measured from the CoM.  Returns the 10 floats
+    (1/m [1/kg], Fc [N], T0 [N m], F + m g + theta [N]), world frame, for
+    `rk4_affine`; a caller holding all of them over several steps computes
+    them once.  ``disturbance_offset`` (p_theta - c, held) makes the
+    disturbance's moment a constant and ``disturbance.point`` unused.
+    """
     F, T0 = moments
     Fc = F
     g_total = F + mass * GRAVITY
@@ -154,10 +170,13 @@ def rk4_step_held(
         else:  # (p - c) x theta = p x theta - c x theta
             T0 = T0 + cross(disturbance.point, disturbance.force)
             Fc = Fc + disturbance.force
-    fx, fy, fz = Fc.tolist()
-    tx, ty, tz = T0.tolist()
-    gx, gy, gz = g_total.tolist()
-    inv_m = 1.0 / mass
+    return (1.0 / mass, *Fc.tolist(), *T0.tolist(), *g_total.tolist())
+
+
+def rk4_affine(x: np.ndarray, dt: float, terms: tuple[float, ...]) -> np.ndarray:
+    """One RK4 step [s] of the affine centroidal rate given by `held_rate_terms` (scalar arithmetic:
+    the four stages of `centroidal_rate` with the forces held)."""
+    inv_m, fx, fy, fz, tx, ty, tz, gx, gy, gz = terms
 
     def rate(xs: list[float]) -> list[float]:
         cx, cy, cz = xs[0], xs[1], xs[2]

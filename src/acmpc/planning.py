@@ -477,22 +477,29 @@ class ContactPlan:
         yaw = prev.yaw + m * (nxt.yaw - prev.yaw)
         return pos, vel, acc, yaw
 
+    def _foot_yaw_at(self, foot: int, t: float) -> float:
+        """`foot_yaw` of a checked ``foot`` at one time t [s]: plain floats."""
+        constant = self._yaw_constant[foot]
+        if constant is not None:  # every footstep of the foot has this yaw: so has every swing
+            return constant
+        fs = self._per_foot[foot]
+        i = self._last_started(foot, t)
+        prev = fs[i]
+        if t < prev.t_end or i + 1 >= len(fs):
+            return float(prev.yaw)
+        nxt = fs[i + 1]
+        s = self._phase(prev, nxt, t)[0]
+        return float(prev.yaw + s**3 * (10.0 - 15.0 * s + 6.0 * s * s) * (nxt.yaw - prev.yaw))
+
     def foot_yaw(self, foot: int, t: np.ndarray | float) -> np.ndarray | float:
         """Yaw [rad] of ``foot`` at times t [s]: stance yaw, or the minimum-jerk swing yaw."""
         foot = self._check_foot(foot)
+        if np.ndim(t) == 0:  # scalar: no arrays
+            return self._foot_yaw_at(foot, float(t))
         fs = self._per_foot[foot]
         constant = self._yaw_constant[foot]
         if constant is not None:  # every footstep of the foot has this yaw: so has every swing
-            return constant if np.ndim(t) == 0 else np.full(np.shape(t), constant)
-        if np.ndim(t) == 0:  # scalar: no arrays
-            t = float(t)
-            i = self._last_started(foot, t)
-            prev = fs[i]
-            if t < prev.t_end or i + 1 >= len(fs):
-                return float(prev.yaw)
-            nxt = fs[i + 1]
-            s = self._phase(prev, nxt, t)[0]
-            return float(prev.yaw + s**3 * (10.0 - 15.0 * s + 6.0 * s * s) * (nxt.yaw - prev.yaw))
+            return np.full(np.shape(t), constant)
         tt = np.asarray(t, dtype=float).reshape(-1)
         starts, yaws, ends = self._arrays[foot]
         i = np.clip(np.searchsorted(starts, tt, side="right") - 1, 0, len(fs) - 1)
@@ -618,8 +625,14 @@ class ComReference:
         A swinging foot's yaw follows its minimum-jerk swing yaw, so the
         heading is smooth; yaws are not wrapped.
         """
-        n = self._plan.n_feet
-        return sum(np.asarray(self._plan.foot_yaw(foot, t)) for foot in range(n)) / n
+        plan = self._plan
+        n = plan.n_feet
+        if isinstance(t, float):  # one time (the plants' per-step calls): plain floats, the same sum
+            total = 0.0
+            for foot in range(n):
+                total += plan._foot_yaw_at(foot, t)
+            return total / n
+        return sum(np.asarray(plan.foot_yaw(foot, t)) for foot in range(n)) / n
 
 
 # --------------------------------------------------------------------------
