@@ -375,6 +375,7 @@ class PybulletPlant:
         self.tau_ratio = np.zeros(model.nv - 6)  # |tau| / limit of the torques applied now
         self.wbc_fail = 0
         self.limits_relaxed = 0
+        self.torque_limits_dropped = 0  # whole-body ticks solved without the torque limits (the plant clipped)
         self.at_limit_ticks = np.zeros(model.nv - 6, int)  # MPC ticks with a joint's measured position within 0.5 deg of a URDF limit
         self.saturated = False  # since the last MPC tick: a whole-body failure (or a torque at its limit, if asked)
         self.deficit_sum, self.deficit_n = np.zeros(3), 0  # whole-body net contact force - MPC's [N] (world), summed since the last MPC tick
@@ -579,9 +580,10 @@ class PybulletPlant:
         if res.status != "solved":
             self.wbc_fail += 1
         self.limits_relaxed += int(res.limits_relaxed)
+        self.torque_limits_dropped += int(res.torque_limits_dropped)
         tau = res.tau
         self.tau_ratio = np.abs(tau) / wbc.tau_max
-        if res.status != "solved" or np.max(self.tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
+        if res.status != "solved" or res.torque_limits_dropped or np.max(self.tau_ratio) >= sc.pybullet.hold_adaptation_torque_ratio:
             self.saturated = True
         source = sc.pybullet.adaptation_deficit_source
         measured = env.total_contact_force() if source != "wbc" else None  # the ground's net force now (the last torques' effect)
@@ -618,6 +620,7 @@ class PybulletPlant:
             video_render_s=render_s,
             wbc_failures=self.wbc_fail,
             wbc_limits_relaxed=self.limits_relaxed,
+            wbc_torque_limits_dropped=self.torque_limits_dropped,
             limb_rows_dropped=self.ctrl.limb_rows_dropped,
             position_limit_ticks={n: int(c) for n, c in zip(env.joint_names, self.at_limit_ticks) if c},
             adaptation_held_ticks=self.held_ticks,

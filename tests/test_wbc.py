@@ -183,6 +183,39 @@ def test_limits_that_cannot_be_met_are_dropped_not_fatal(talos) -> None:
     assert np.all(np.abs(out.tau) <= wbc.tau_max * (1 + 1e-6))
 
 
+def test_torque_limits_that_conflict_with_the_contacts_are_dropped_last(talos) -> None:
+    """Each corner must push at least 250 N (`f_min`, twice the robot's weight in all) with knees limited to 1 N m:
+    infeasible with every limit and without the joint limits, so the QP is solved with the dynamics, no-slip and
+    friction rows alone (the plant clips); the torques it returns are the dynamics' own, not the last tick's held
+    ones (before 2026-12-24 it held those: a 0.7 m/s ANYmal trot ran a knee through 3 rad that way)."""
+    spec, model, robot = talos
+    q, v = np.asarray(robot.q_ref).copy(), np.zeros(model.nv)
+    wbc = make(talos, f_min=250.0)
+    cmd = standing_command(robot)
+    cmd.com = np.asarray(pin.centerOfMass(model, model.createData(), q))
+    normal = wbc.compute(q, v, cmd)
+    assert normal.status == "solved" and not normal.torque_limits_dropped
+    wbc.tau_max = wbc.tau_max.copy()
+    knees = [_joint(model, f"leg_{side}_4_joint")[1] - 6 for side in ("left", "right")]
+    wbc.tau_max[knees] = 1.0  # [N m]: pushing 2000 N the knees need ~145 N m
+    wbc.last_tau = np.full(model.nv - 6, 7.0)  # what holding the last torques would have returned
+    out = wbc.compute(q, v, cmd)
+    assert out.status == "solved" and out.limits_relaxed and out.torque_limits_dropped
+    assert np.all(np.abs(out.tau[knees]) > 10.0)  # beyond the limit: the plant clips them
+    # the torques are the dynamics' own: M v_dot + h - sum J_p' f_p = (0, tau)
+    data = model.createData()
+    pin.computeJointJacobians(model, data, q)
+    pin.updateFramePlacements(model, data)
+    gen = pin.rnea(model, data, q, v, out.v_dot).copy()
+    for surface, fid in enumerate(wbc.sole_ids):
+        J = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+        for r, f in zip(wbc.contact_offsets(surface, data.oMf[fid].rotation), out.forces[wbc.contacts.slice(surface)]):
+            skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+            gen -= (J[:3] - skew @ J[3:]).T @ f
+    np.testing.assert_allclose(gen[:6], 0.0, atol=1e-6)
+    np.testing.assert_allclose(gen[6:], out.tau, atol=1e-6)
+
+
 def _box_command(robot, model, q, box_kg: float) -> WbcCommand:
     """Standing with a box of ``box_kg`` in both hands: its weight estimated exactly, half on each hand."""
     cmd = standing_command(robot, extra_mass=box_kg)

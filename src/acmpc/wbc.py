@@ -25,7 +25,14 @@ with look-ahead ``h`` (``limit_horizon_s``) and margin ``limit_margin_rad``,
 ``|v + a h_v| <= v_max`` (``velocity_horizon_s``).  A joint already past its
 margin is driven back.  If the limits make the QP infeasible (they can
 conflict with the torque limits and the contacts), it is solved again
-without them and the tick is counted (`WbcOutput.limits_relaxed`).
+without them and the tick is counted (`WbcOutput.limits_relaxed`).  If the
+torque limits themselves conflict with the contacts and the dynamics (four
+feet in no-slip contact while the body's momentum asks more than the
+joints give), the tick is solved with the dynamics, no-slip and friction
+rows alone; the plant clips the torques (`WbcOutput.torque_limits_dropped`).
+Holding the last torques instead, as the controller did before, ran an
+ANYmal knee through a full turn at 0.7 m/s.  Only a QP infeasible even
+then holds the last torques.
 
 Closed loop (`WholeBodyController.close_loop`, ``hand_loop``): an object held rigidly by two
 links (the box in both hands) adds 6 rows ``J_rel v_dot = -Jdot_rel v - kd_loop J_rel v`` (the two
@@ -164,6 +171,7 @@ class WbcOutput:
     status: str
     solve_ms: float
     limits_relaxed: bool = False  # the joint-limit bounds made the QP infeasible and were dropped this tick
+    torque_limits_dropped: bool = False  # infeasible even without the joint limits: solved without the torque limits too (tau may exceed them; the plant clips)
     at_limit: np.ndarray | None = None  # (nv - 6,) bool: joints whose position-limit bound is active (within 1e-6)
 
 
@@ -540,30 +548,33 @@ class WholeBodyController:
         c[e0 + n_hi :] = b_lo
         # torque limits: first only the joints near their limit at the last tick (the others are
         # far from it), and the joint-limit rows of the joints near a bound; if the solution breaks
-        # any limit, solve again with every row.  If the joint limits make it infeasible, drop them.
+        # any limit, solve again with every row.  If the joint limits make it infeasible, drop them (then the torque limits).
         near = np.flatnonzero(np.abs(self.last_tau) >= s.torque_rows_above * self.tau_max)
         pruned = np.concatenate([
             lay.fixed_rows, lay.n_fixed + near, lay.n_fixed + na + near,
             e0 + np.flatnonzero(b_hi <= s.limit_rows_below), e0 + n_hi + np.flatnonzero(b_lo >= -s.limit_rows_below),
         ])
-        relaxed = False
-        # (rows, every torque row in): the pruned rows, every row, every row but the joint limits
-        attempts = ((pruned, len(near) == na), (None, True), (e0, True))
+        # the attempts: the pruned rows; every row; every row but the joint limits; last, if the torque limits
+        # themselves conflict with the no-slip rows and the dynamics, those rows and friction alone (the plant
+        # clips the torques; `WbcOutput.torque_limits_dropped`)
+        plan = ["pruned", "all"] + (["no_joint_limits"] if n_hi + n_lo else []) + ["no_torque_limits"]
+        relaxed = torques_dropped = False
         x = None
-        for rows, all_torques in attempts:
-            if rows is None:
+        for kind in plan:
+            if kind == "all" and x is None and not n_hi + n_lo:
+                continue  # every row holds the pruned ones, which were infeasible: on to dropping rows
+            if kind == "pruned":
+                Cs, cs = C[pruned], c[pruned]
+            elif kind == "all":
                 Cs, cs = C, c
-            elif isinstance(rows, int):  # the limits were infeasible with the rest: without them
+            else:  # without the joint limits, then without the torque limits too
                 relaxed = True
-                Cs, cs = C[:rows], c[:rows]
-            else:
-                Cs, cs = C[rows], c[rows]
+                torques_dropped = kind == "no_torque_limits"
+                Cs, cs = C[: lay.n_fixed if torques_dropped else e0], c[: lay.n_fixed if torques_dropped else e0]
             x, status, solve_ms = self._solve(H, g, Cs, cs, ne)
             if x is None:
-                if relaxed or not n_hi + n_lo:
-                    break
-                continue  # try without the limit rows
-            if relaxed or all_torques:
+                continue
+            if kind != "pruned" or len(near) == na:
                 break
             tau_try = T @ x + ha
             acc = x[lim_v]
@@ -589,7 +600,8 @@ class WholeBodyController:
             tight = (fin_hi & (acc >= a_hi - 1e-6)) | (fin_lo & (acc <= a_lo + 1e-6))
             at_limit[lim_v[tight] - 6] = True
         return WbcOutput(tau=tau, forces=forces, v_dot=v_dot, status=status, solve_ms=solve_ms,
-                         limits_relaxed=relaxed and x is not None, at_limit=at_limit)
+                         limits_relaxed=relaxed and x is not None, at_limit=at_limit,
+                         torque_limits_dropped=torques_dropped and x is not None)
 
     def _solve(self, H: np.ndarray, g: np.ndarray, C: np.ndarray, c: np.ndarray, n_eq: int) -> tuple[np.ndarray | None, str, float]:
         """``min 1/2 x'Hx + g'x  s.t.  C[:n_eq] x = c[:n_eq], C[n_eq:] x >= c[n_eq:]``: quadprog called
