@@ -30,8 +30,8 @@ torque limits themselves conflict with the contacts and the dynamics (four
 feet in no-slip contact while the body's momentum asks more than the
 joints give), the tick is solved with the dynamics, no-slip and friction
 rows alone; the plant clips the torques (`WbcOutput.torque_limits_dropped`).
-Holding the last torques instead, as the controller did before, ran an
-ANYmal knee through a full turn at 0.7 m/s.  Only a QP infeasible even
+Holding the last torques instead, as the controller did before, swung an
+ANYmal knee 3 rad in 0.04 s at 0.7 m/s.  Only a QP infeasible even
 then holds the last torques.
 
 Closed loop (`WholeBodyController.close_loop`, ``hand_loop``): an object held rigidly by two
