@@ -77,14 +77,14 @@ class RobotConfig:
         if not isinstance(self.foot_frames, (list, tuple)) or not all(isinstance(f, str) and f for f in self.foot_frames) \
                 or len(self.foot_frames) not in (0, 4):
             raise ConfigError("robot.foot_frames", f"expected 4 frame names (front-left, front-right, rear-left, rear-right), got {self.foot_frames!r}")
-        if self.foot_radius is not None and (not _is_number(self.foot_radius) or not self.foot_radius >= 0):
+        if self.foot_radius is not None and (not is_number(self.foot_radius) or not self.foot_radius >= 0):
             raise ConfigError("robot.foot_radius", f"must be a number >= 0 [m], got {self.foot_radius!r}")
         if self.foot_sphere_centre is not None and self.foot_radius is None:
             raise ConfigError("robot.foot_sphere_centre", "given without robot.foot_radius: give both (the sphere's radius [m] and "
                                                           "its centre in the foot frame [m]), or neither (both from the URDF)")
         for name, n in (("sole_offset", 3), ("sole_half_extents", 2), ("foot_sphere_centre", 3)):
             v = getattr(self, name)
-            if v is not None and (not isinstance(v, (list, tuple)) or len(v) != n or not all(_is_number(x) for x in v)):
+            if v is not None and (not isinstance(v, (list, tuple)) or len(v) != n or not all(is_number(x) for x in v)):
                 raise ConfigError(f"robot.{name}", f"expected a list of {n} numbers, got {v!r}")
         if self.sole_half_extents is not None and min(self.sole_half_extents) <= 0:
             raise ConfigError("robot.sole_half_extents", f"must be > 0 [m], got {self.sole_half_extents!r}")
@@ -138,13 +138,13 @@ class PayloadConfig:
             raise ConfigError("kind", f"got {self.kind!r}, allowed: {', '.join(PAYLOAD_KINDS)}")
         if self.offset_frame not in OFFSET_FRAMES:
             raise ConfigError("offset_frame", f"got {self.offset_frame!r}, allowed: {', '.join(OFFSET_FRAMES)}")
-        if not _is_number(self.mass) or self.mass < 0:
+        if not is_number(self.mass) or self.mass < 0:
             raise ConfigError("mass", f"must be a number >= 0 [kg], got {self.mass!r}")
-        if not _is_number(self.ramp_s) or self.ramp_s < 0:
+        if not is_number(self.ramp_s) or self.ramp_s < 0:
             raise ConfigError("ramp_s", f"must be a number >= 0 [s], got {self.ramp_s!r}")
-        if not _is_number(self.start_s) or self.start_s < 0:
+        if not is_number(self.start_s) or self.start_s < 0:
             raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
-        if not all(_is_number(v) and v > 0 for v in self.box_size):
+        if not all(is_number(v) and v > 0 for v in self.box_size):
             raise ConfigError("box_size", f"must be 3 numbers > 0 [m] (the box's edges), got {list(self.box_size)!r}")
         if self.profile:
             if self.start_s != 0 or self.ramp_s != 0:
@@ -161,7 +161,7 @@ class PayloadConfig:
 def _pairs(key: str, value: Any) -> tuple[tuple[float, float], ...]:
     """A list of [number, number] pairs (``payload.profile``) as a tuple of float pairs."""
     ok = isinstance(value, (list, tuple)) and all(
-        isinstance(v, (list, tuple)) and len(v) == 2 and all(_is_number(x) for x in v) for v in value)
+        isinstance(v, (list, tuple)) and len(v) == 2 and all(is_number(x) for x in v) for v in value)
     if not ok:
         raise ConfigError(key, f"expected a list of [t_s, fraction] pairs, e.g. [[2, 0], [3, 1]], got {value!r}")
     return tuple((float(a), float(b)) for a, b in value)
@@ -258,7 +258,7 @@ class OutputConfig:
 
     def __post_init__(self) -> None:
         _positive("video_period_s", self.video_period_s)
-        if not all(_is_number(v) and 1 <= v <= 4096 for v in self.video_size):
+        if not all(is_number(v) and 1 <= v <= 4096 for v in self.video_size):
             raise ConfigError("video_size", f"must be 2 numbers in [1, 4096] [px] (width, height), got {list(self.video_size)!r}")
 
 
@@ -325,16 +325,16 @@ class PybulletConfig:
             raise ConfigError("terrain", f"got {self.terrain!r}, allowed: flat, blocks")
         _positive("terrain_height_m", self.terrain_height_m)
         _positive("terrain_block_m", self.terrain_block_m)
-        if not _is_number(self.touchdown_height_m) or self.touchdown_height_m < 0:
+        if not is_number(self.touchdown_height_m) or self.touchdown_height_m < 0:
             raise ConfigError("touchdown_height_m", f"must be a number >= 0 [m] (0: off), got {self.touchdown_height_m!r}")
         _positive("hold_adaptation_torque_ratio", self.hold_adaptation_torque_ratio)
-        if not _is_number(self.force_cap_ratio) or not 0.0 <= self.force_cap_ratio <= 1.0:
+        if not is_number(self.force_cap_ratio) or not 0.0 <= self.force_cap_ratio <= 1.0:
             raise ConfigError("force_cap_ratio", f"must be a number in [0, 1] (0: off), got {self.force_cap_ratio!r}")
-        if not _is_number(self.limb_torque_ratio) or not 0.0 <= self.limb_torque_ratio <= 1.0:
+        if not is_number(self.limb_torque_ratio) or not 0.0 <= self.limb_torque_ratio <= 1.0:
             raise ConfigError("limb_torque_ratio", f"must be a number in [0, 1] (0: off), got {self.limb_torque_ratio!r}")
-        if not _is_number(self.wbc_force_bias_s) or self.wbc_force_bias_s < 0:
+        if not is_number(self.wbc_force_bias_s) or self.wbc_force_bias_s < 0:
             raise ConfigError("wbc_force_bias_s", f"must be a number >= 0 [s] (0: off), got {self.wbc_force_bias_s!r}")
-        if not _is_number(self.wbc_force_bias_max_ratio) or not 0.0 <= self.wbc_force_bias_max_ratio <= 1.0:
+        if not is_number(self.wbc_force_bias_max_ratio) or not 0.0 <= self.wbc_force_bias_max_ratio <= 1.0:
             raise ConfigError("wbc_force_bias_max_ratio", f"must be a number in [0, 1] (a fraction of the robot's weight), got {self.wbc_force_bias_max_ratio!r}")
         if self.adaptation_deficit_source not in DEFICIT_SOURCES:
             raise ConfigError("adaptation_deficit_source", f"got {self.adaptation_deficit_source!r}, allowed: {', '.join(DEFICIT_SOURCES)}")
@@ -360,14 +360,14 @@ class PushConfig:
     walk_phase: float = -1.0  # < 0: use start_s; in [0, 1]: fraction of the stepping part of the walk
 
     def __post_init__(self) -> None:
-        if not _is_number(self.start_s) or self.start_s < 0:
+        if not is_number(self.start_s) or self.start_s < 0:
             raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
-        if not _is_number(self.duration_s) or self.duration_s < 0:
+        if not is_number(self.duration_s) or self.duration_s < 0:
             raise ConfigError("duration_s", f"must be a number >= 0 [s], got {self.duration_s!r}")
-        if self.duration_s == 0 and any(_is_number(f) and f != 0 for f in self.force):
+        if self.duration_s == 0 and any(is_number(f) and f != 0 for f in self.force):
             raise ConfigError("duration_s", f"a push of force {list(self.force)!r} N needs duration_s > 0 [s] "
                                             "(0 means no push)")
-        if not _is_number(self.walk_phase) or self.walk_phase > 1:
+        if not is_number(self.walk_phase) or self.walk_phase > 1:
             raise ConfigError("walk_phase", f"must be a number in [0, 1] (or < 0: use start_s), got {self.walk_phase!r}")
 
     def start_time(self, stepping: tuple[float, float]) -> float:
@@ -417,13 +417,13 @@ class CommandChange:
     double_support_s: float = 0.0
 
     def __post_init__(self) -> None:
-        if not _is_number(self.t) or self.t < 0:
+        if not is_number(self.t) or self.t < 0:
             raise ConfigError("t", f"must be a time >= 0 [s], got {self.t!r}")
         if isinstance(self.n_steps, bool) or not isinstance(self.n_steps, int) or self.n_steps < 0:
             raise ConfigError("n_steps", f"must be an integer >= 0, got {self.n_steps!r}")
         for name in ("single_support_s", "double_support_s"):
             v = getattr(self, name)
-            if not _is_number(v) or v < 0:
+            if not is_number(v) or v < 0:
                 raise ConfigError(name, f"must be a duration > 0 [s] (or 0: keep the current one), got {v!r}")
         if self.gait and self.gait not in QUADRUPED_GAITS:
             raise ConfigError("gait", f"got {self.gait!r}; allowed: {', '.join(QUADRUPED_GAITS)} (or \"\" to keep the current gait)")
@@ -467,7 +467,7 @@ class Scenario:
             raise ConfigError("duration_s", "a [[schedule]] changes the plan while it runs: give the run length duration_s > 0 [s]")
         if self.sim not in SIM_KINDS:
             raise ConfigError("sim", f"got {self.sim!r}, allowed: {', '.join(SIM_KINDS)}")
-        if not _is_number(self.duration_s) or self.duration_s < 0:
+        if not is_number(self.duration_s) or self.duration_s < 0:
             raise ConfigError("duration_s", f"must be a number >= 0 [s], got {self.duration_s!r}")
 
     def effective_mpc(self) -> MpcSettings:
@@ -480,11 +480,10 @@ class Scenario:
         return dataclasses.replace(self.adaptation, enabled=self.controller.adaptive)
 
 
-_is_number = is_number
 
 
 def _positive(name: str, v: Any) -> None:
-    if not _is_number(v) or v <= 0:
+    if not is_number(v) or v <= 0:
         raise ConfigError(name, f"must be a number > 0, got {v!r}")
 
 
@@ -505,7 +504,7 @@ def _type_name(default: Any) -> str:
 def _coerce(key: str, value: Any, default: Any) -> Any:
     """Check ``value`` against the type of the field's default; convert lists to tuples."""
     if isinstance(default, dict):  # a table of numbers (robot.joint_overrides)
-        if not isinstance(value, dict) or not all(isinstance(k, str) and _is_number(v) for k, v in value.items()):
+        if not isinstance(value, dict) or not all(isinstance(k, str) and is_number(v) for k, v in value.items()):
             raise ConfigError(key, f"expected a table of name = number, got {value!r}")
         return {k: float(v) for k, v in value.items()}
     if isinstance(default, bool):
@@ -517,7 +516,7 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
             raise ConfigError(key, f"expected an integer, got {value!r}")
         return value
     if isinstance(default, float):
-        if not _is_number(value):
+        if not is_number(value):
             raise ConfigError(key, f"expected a number, got {value!r}")
         return float(value)
     if isinstance(default, str):
@@ -529,13 +528,13 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
             raise ConfigError(key, f"expected a list of names, got {value!r}")
         return tuple(value)
     if isinstance(default, tuple) or default is None:
-        if _is_number(value) and isinstance(default, tuple):
+        if is_number(value) and isinstance(default, tuple):
             return tuple(float(value) for _ in default)
-        if isinstance(value, (list, tuple)) and all(_is_number(v) for v in value):
+        if isinstance(value, (list, tuple)) and all(is_number(v) for v in value):
             if isinstance(default, tuple) and len(value) != len(default):
                 raise ConfigError(key, f"expected {len(default)} numbers, got {len(value)}: {value!r}")
             return tuple(float(v) for v in value)
-        if default is None and _is_number(value):
+        if default is None and is_number(value):
             return float(value)
         raise ConfigError(key, f"expected {_type_name(default)}, got {value!r}")
     return value

@@ -35,7 +35,7 @@ from .adaptation import AdaptiveGains
 from .exceptions import ConfigError
 from .model import GRAVITY, cross
 from .sparse import SparsePattern
-from .validation import vector
+from .validation import is_number, vector
 
 ETA_REFERENCES = ("turn", "zero")
 ETA_TANGENTS = ("predicted", "measured")
@@ -128,7 +128,7 @@ class MpcSettings:
             raise ConfigError("horizon", f"must be an integer >= 2, got {self.horizon!r}")
         for name in ("dt", "rate_hz", "mu", "f_max", "hessian_floor", "w_slack_lyapunov", "w_slack_eta"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
+            if not is_number(v) or v <= 0:
                 raise ConfigError(name, f"must be a number > 0, got {v!r}")
         if not 0.0 <= self.f_min < self.f_max:
             raise ConfigError("f_min", f"must satisfy 0 <= f_min < f_max, got {self.f_min!r}")

@@ -38,6 +38,7 @@ import numpy as np
 
 from .exceptions import ConfigError
 from .planning import GRAVITY_ACC
+from .validation import is_number
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,7 @@ class StepTimingSettings:
             raise ConfigError("step_timing", f"must be true or false, got {self.enabled!r}")
         for name in ("margin_m", "min_remaining_s", "min_swing_s", "min_double_support_s", "min_single_support_s"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
+            if not is_number(v) or v <= 0:
                 raise ConfigError(f"step_timing_{name}", f"must be a number > 0, got {v!r}")
         if not isinstance(self.angular_momentum, bool):
             raise ConfigError("step_timing_angular_momentum", f"must be true or false, got {self.angular_momentum!r}")

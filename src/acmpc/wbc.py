@@ -68,6 +68,7 @@ from .model import cross, rot_z
 from .mpc import skew
 from .qp import QPBackend, QPSettings, QPStatus, make_backend
 from .robot import frame_id
+from .validation import is_number
 
 
 @dataclass(frozen=True)
@@ -116,7 +117,7 @@ class WbcSettings:
     def __post_init__(self) -> None:
         for name in ("limit_horizon_s", "velocity_horizon_s", "limit_rows_below", "mu"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
+            if not is_number(v) or v <= 0:
                 raise ConfigError(f"wbc.{name}", f"must be a number > 0, got {v!r}")
         if not isinstance(self.limit_margin_rad, (int, float)) or self.limit_margin_rad < 0:
             raise ConfigError("wbc.limit_margin_rad", f"must be a number >= 0 [rad], got {self.limit_margin_rad!r}")
@@ -124,11 +125,11 @@ class WbcSettings:
                      "w_posture_arms_loop", "kp_com", "kd_com", "kp_swing", "kd_swing", "kp_torso", "kd_torso", "kp_posture",
                      "kd_posture", "kd_stance", "f_min", "torso_lean_per_Nm", "torso_lean_max"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
+            if not is_number(v) or v < 0:
                 raise ConfigError(f"wbc.{name}", f"must be a number >= 0, got {v!r}")
         for name, lo_open in (("torque_margin", True), ("torque_rows_above", False)):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (0 < v <= 1 if lo_open else 0 <= v <= 1):
+            if not is_number(v) or not (0 < v <= 1 if lo_open else 0 <= v <= 1):
                 allowed = "(0, 1]" if lo_open else "[0, 1]"
                 raise ConfigError(f"wbc.{name}", f"must be a number in {allowed} (a fraction of the URDF torque limits), got {v!r}")
 
@@ -570,7 +571,8 @@ class WholeBodyController:
             else:  # without the joint limits, then without the torque limits too
                 relaxed = True
                 torques_dropped = kind == "no_torque_limits"
-                Cs, cs = C[: lay.n_fixed if torques_dropped else e0], c[: lay.n_fixed if torques_dropped else e0]
+                last = lay.n_fixed if torques_dropped else e0
+                Cs, cs = C[:last], c[:last]
             x, status, solve_ms = self._solve(H, g, Cs, cs, ne)
             if x is None:
                 continue
