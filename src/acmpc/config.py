@@ -197,6 +197,13 @@ class ControllerConfig:
     step_timing_angular_momentum: bool = False  # the capture point counts the angular momentum to take out
     reanchor: bool = True
     reanchor_threshold_m: float = 0.08  # [m] sideways offset of a landed footstep that re-anchors the walk
+    # start the walk once the payload estimate has settled (`acmpc.controller.StartSettings`; off: the plan's start)
+    start_when_settled: bool = False
+    settle_window_s: float = 0.4  # [s] theta_hat must stay within the tolerance over this long
+    settle_tol_weight: float = 0.02  # that tolerance, a fraction of the robot's weight (each world component, max - min)
+    settle_lead_s: float = 0.3  # [s] the first lift-off is kept at least this far ahead while unsettled
+    settle_chunk_s: float = 0.2  # [s] each postponement adds this much beyond the lead
+    settle_max_wait_s: float = 3.0  # [s] longest postponement; then the walk starts anyway
     # [m] trunk frame: where the controller assumes a quadruped's trunk payload (payload.kind = "box") acts:
     # the mount it knows; the load's mass and where on the mount it sits (payload.offset) stay unknown
     payload_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -208,7 +215,15 @@ class ControllerConfig:
 
         RecoverySettings(self.recovery, self.recovery_threshold_m, self.recovery_min_steps)  # validates
         ReanchorSettings(self.reanchor, self.reanchor_threshold_m)  # validates
+        self.start_settings()  # validates
         self.step_timing_settings()  # validates
+
+    def start_settings(self):
+        """The `acmpc.controller.StartSettings` these fields describe."""
+        from .controller import StartSettings
+
+        return StartSettings(enabled=self.start_when_settled, window_s=self.settle_window_s, tol_weight=self.settle_tol_weight,
+                             lead_s=self.settle_lead_s, chunk_s=self.settle_chunk_s, max_wait_s=self.settle_max_wait_s)
 
     def step_timing_settings(self):
         """The `acmpc.step_timing.StepTimingSettings` these fields describe."""

@@ -27,6 +27,7 @@ from .planning import (GRAVITY_ACC, ComReference, ContactPlan, FeetGeometry, Foo
                        replan_walk, retime_walk)
 from .qp import QPBackend, QPStatus
 from .step_timing import Region, StepTimingSettings, choose_double_support, choose_single_support
+from .validation import is_number
 
 
 @dataclass
@@ -121,6 +122,35 @@ class ReanchorSettings:
             raise ConfigError("reanchor_threshold_m", f"must be a number > 0 [m], got {self.threshold_m!r}")
 
 
+@dataclass(frozen=True)
+class StartSettings:
+    """Start the walk once the payload estimate has settled (an unknown load is on at the start).
+
+    While theta_hat has moved by more than ``tol_weight`` times the robot's weight (any world
+    component, max - min) over the last ``window_s`` [s] of MPC ticks, the first lift-off is kept at
+    least ``lead_s`` [s] ahead: the walk is replanned in place, unchanged, its first lift-off
+    ``lead_s + chunk_s`` from now (`AdaptiveMpcController.replan`, reason "settle").  After
+    ``max_wait_s`` [s] of such delay the walk goes ahead as planned.  The run lasts that much longer
+    when its length is the plan's (``duration_s = 0``)."""
+
+    enabled: bool = False
+    window_s: float = 0.4
+    tol_weight: float = 0.02
+    lead_s: float = 0.3
+    chunk_s: float = 0.2
+    max_wait_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ConfigError("start_when_settled", f"must be true or false, got {self.enabled!r}")
+        for name, key, strict in (("window_s", "settle_window_s", True), ("tol_weight", "settle_tol_weight", True),
+                                  ("lead_s", "settle_lead_s", True), ("chunk_s", "settle_chunk_s", True),
+                                  ("max_wait_s", "settle_max_wait_s", False)):
+            v = getattr(self, name)
+            if not is_number(v) or not (v > 0 if strict else v >= 0):
+                raise ConfigError(key, f"must be a number {'>' if strict else '>='} 0, got {v!r}")
+
+
 def payload_com_shift(theta_hat: np.ndarray, arm: np.ndarray, mass: float) -> np.ndarray:
     """Horizontal CoM reference shift [m] that keeps the CoP of the plan under the estimated payload.
 
@@ -158,6 +188,7 @@ class AdaptiveMpcController:
         step_timing: StepTimingSettings | None = None,
         reanchor: ReanchorSettings | None = None,
         trot: TrotGeometry | None = None,
+        start: StartSettings | None = None,
     ):
         self.mass = float(mass)
         self.contacts = contacts  # surface i is the plan's foot i
@@ -217,6 +248,11 @@ class AdaptiveMpcController:
         self.reanchor = reanchor if reanchor is not None else ReanchorSettings(enabled=False)
         self._anchor_seen = 0  # entries of footholds.landed (it only grows) already compared with their plan
         self._anchor_pending = False  # a catching step landed: re-anchor at the next double support
+        self.start = start if start is not None else StartSettings()
+        self.start_delay_s = 0.0  # [s] how much later the walk starts than planned (`StartSettings`)
+        self.start_settled_s: float | None = None  # [s] when the estimate was found settled (None: not yet / not asked)
+        self._start_open = self.start.enabled  # still deciding whether the walk may start
+        self._theta_window: list[tuple[float, np.ndarray]] = []  # (t, theta_hat) of the last window_s
 
     # ----------------------------------------------------------- contacts
     def use_limb_torque(self, joints: int) -> None:
@@ -345,10 +381,13 @@ class AdaptiveMpcController:
         com_state: tuple[np.ndarray, np.ndarray] | None = None,
         first_foot: int | None = None,
         reason: str = "command",
+        restart: bool = False,
     ) -> int:
         """Continue the walk from time t [s] with ``command`` (`acmpc.planning.replan_walk`; a quadruped's
         gait: `acmpc.planning.replan_trot`, ``command.gait`` may change, ``first_foot`` unused); returns the
-        index of the first new footstep.
+        index of the first new footstep.  With every foot down the first lift-off is
+        ``command.initial_stand_s`` after t; a quadruped keeps the old plan's next lift-off instead
+        unless ``restart``.
 
         Footsteps that have started (and a swing in progress) stay; their measured footholds
         stay; the adjustments of footsteps that are replaced are dropped.  ``com_state`` =
@@ -364,7 +403,8 @@ class AdaptiveMpcController:
             sum(1 for ft in range(self.plan.n_feet) if self.plan.contact(ft, t + 1e-9) is None and self.plan.next_footstep(ft, t + 1e-9) is not None)
         if self.plan.n_feet == 4:
             self.plan, self.reference = replan_trot(self.plan, self.reference, t, command, self.trot,
-                                                    com_state=com_state, footholds=self.footholds.landed)
+                                                    com_state=com_state, footholds=self.footholds.landed,
+                                                    restart=restart)
         else:
             self.plan, self.reference = replan_walk(self.plan, self.reference, t, command, self.feet,
                                                     com_state=com_state, first_foot=first_foot, footholds=self.footholds.landed)
@@ -401,6 +441,37 @@ class AdaptiveMpcController:
         if angular:
             v = v + np.array([x[7], -x[6]]) / (self.mass * z)
         return x[0:2] + v / omega
+
+    def _hold_start_until_settled(self, t: float) -> None:
+        """`StartSettings`: postpone the first lift-off while the payload estimate is still moving."""
+        if not self._start_open:
+            return
+        st = self.start
+        first_lift, last_touchdown = self.plan.stepping_interval()
+        if last_touchdown <= 0.0 or self.command is None or (self.feet is None and self.trot is None):
+            self._start_open = False  # nothing to start (a stand), or a plan the controller cannot replan
+            return
+        if t >= first_lift - 1e-9:
+            self._start_open = False  # the walk has started
+            return
+        self._theta_window.append((t, self.estimator.theta_hat.copy()))
+        while self._theta_window and self._theta_window[0][0] < t - st.window_s - 1e-9:
+            self._theta_window.pop(0)
+        full = self._theta_window[0][0] <= t - st.window_s + 0.5 * self.period
+        spread = np.ptp(np.array([th for _, th in self._theta_window]), axis=0).max()
+        if full and spread <= st.tol_weight * self.mass * GRAVITY_ACC:
+            self.start_settled_s = float(t)
+            self._start_open = False
+            return
+        if first_lift - t >= st.lead_s - 1e-9 or self.start_delay_s >= st.max_wait_s - 1e-9:
+            return
+        wait = min(st.lead_s + st.chunk_s, first_lift - t + st.max_wait_s - self.start_delay_s)
+        cmd = self.command
+        stance = self.plan.stance(t + 1e-9)
+        first_foot = min((ft for ft in range(self.plan.n_feet) if stance[ft] is not None), key=lambda ft: stance[ft].t_end)
+        self.replan(t, dataclasses.replace(cmd, initial_stand_s=float(wait)), first_foot=first_foot, reason="settle", restart=True)
+        self.command = cmd  # later replans keep the command's own initial stand
+        self.start_delay_s += float(t + wait - first_lift)
 
     def _recover_if_pushed(self, t: float, x: np.ndarray) -> None:
         """Capture-point recovery (`RecoverySettings`): add steps when the capture point left the plan's near the walk's end."""
@@ -648,6 +719,7 @@ class AdaptiveMpcController:
         t_tick = time.perf_counter()
         x_finite = bool(np.isfinite(x).all())
         if x_finite:
+            self._hold_start_until_settled(t)
             self._reanchor_after_catch(t)
             self._adapt_step_timing(t, x)
             self._recover_if_pushed(t, x)

@@ -1326,6 +1326,7 @@ def replan_trot(
     com_state: tuple[np.ndarray, np.ndarray] | None = None,
     preview_s: float = PREVIEW_S,
     footholds: Mapping[int, tuple[np.ndarray, float]] | None = None,
+    restart: bool = False,
 ) -> tuple[ContactPlan, ComReference]:
     """Continue a quadruped gait from time t [s] with a new command (online replanning; the trot's `replan_walk`).
 
@@ -1340,7 +1341,8 @@ def replan_trot(
     down least recently (for an unchanged gait, the group after the one in the air); with all four
     feet down, it is the next lift-off of the old plan (with the new gait's group of that foot), or,
     when the old plan has none (the walk had ended), ``cmd.initial_stand_s`` after t with the group
-    that moved least recently.  ZMP and CoM reference as `replan_walk`: from the old reference's state
+    that moved least recently; with ``restart``, ``cmd.initial_stand_s`` after t with the group of the
+    old plan's next lift-off (the same gait, later).  ZMP and CoM reference as `replan_walk`: from the old reference's state
     at t, or from ``com_state`` = (position, velocity) [m, m/s] world; unchanged before t.
     ``footholds`` maps a kept footstep's index to where it touched down (centre [m] world, yaw [rad]):
     the new steps start from there.
@@ -1378,13 +1380,13 @@ def replan_trot(
         t_land = Fraction(max(latest[f].t_start for f in flying)).limit_denominator(10**6)
         first_lift = t_land + ds
         first_group = least_recent
-    elif next_lift is not None and next_lift > tq:
+    elif next_lift is not None and next_lift > tq and not restart:
         t_land = None
         first_lift, first_group = next_lift, next_group
     else:
         t_land = None
         first_lift = tq + Fraction(cmd.initial_stand_s)
-        first_group = least_recent
+        first_group = next_group if restart and next_lift is not None else least_recent
     placed = _kept_placements(kept, footholds)
     last = max(latest.values(), key=lambda f: (f.t_start, f.index))
     body_yaw = placed[last.index][2]

@@ -94,7 +94,11 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
             prepared = ctrl.prepare_patterns()
             prepare_s = time.perf_counter() - wall0
             wall0 = time.perf_counter()  # the run's wall time starts after it
-        for i in range(plant.n_steps):
+        n_total = plant.n_steps
+        steps_per_s = plant.n_steps / setup.duration_s if setup.duration_s > 0 else 0.0
+        i = -1
+        while i + 1 < n_total:
+            i += 1
             t = plant.sense(i)
             if i % plant.mpc_every == 0:
                 while pending and pending[0].t <= t + 1e-9:
@@ -106,6 +110,8 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
                                 force_deficit=inp.force_deficit, rotation=inp.rotation, force_cap=inp.force_cap,
                                 limb_torque=inp.limb_torque)
                 mpc_s += time.perf_counter() - t_mpc
+                if ctrl.start_delay_s and not sc.duration_s > 0:  # the walk starts later: the run follows its plan
+                    n_total = plant.n_steps + int(round(ctrl.start_delay_s * steps_per_s))
                 com_plan, _, _ = ctrl.reference.sample(t)
                 yaw = out.yaw if out.yaw is not None else ctrl.horizon_contacts(t).yaw[0]
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
@@ -131,6 +137,9 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
         summary["wall_s_per_sim_s"] = wall_split(wall, plant.elapsed(), mpc_s, plant.wall_parts())
         summary["solver_prepared"] = prepared  # solvers set up before the loop (`solver.prepare`), and the time [s]
         summary["solver_prepare_s"] = prepare_s
+        if ctrl.start.enabled:  # `StartSettings`: when the estimate settled and how much later the walk started
+            summary["start_settled_s"] = ctrl.start_settled_s
+            summary["start_delay_s"] = float(ctrl.start_delay_s)
         if ctrl.replans:
             summary["replans"] = ctrl.replans  # every replan: time, reason, command, the next footsteps
         if ctrl.step_timing.enabled:

@@ -105,6 +105,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
         recovery=RecoverySettings(sc.controller.recovery, sc.controller.recovery_threshold_m, sc.controller.recovery_min_steps),
         step_timing=sc.controller.step_timing_settings(),
         reanchor=ReanchorSettings(sc.controller.reanchor, sc.controller.reanchor_threshold_m),
+        start=sc.controller.start_settings(),
     )
     duration = sc.duration_s if sc.duration_s > 0 else plan.duration
     c0, _, _ = reference.sample(0.0)
