@@ -703,6 +703,11 @@ class HumanoidEnv:
         """A timed push: ``force`` [N, world] on ``link`` during ``[t_start, t_start + duration)``."""
         return self.add_external_force(force, link, point_world=point_world, t_start=t_start, duration=duration)
 
+    def retime_external_force(self, handle: int, t_start: float) -> None:
+        """Move the force ``handle`` to start at ``t_start`` [s], keeping how long it lasts."""
+        ef = self._forces[handle]
+        ef.t_end, ef.t_start = float(t_start) + (ef.t_end - ef.t_start), float(t_start)
+
     def remove_external_force(self, handle: int) -> None:
         self._forces.pop(handle, None)
 

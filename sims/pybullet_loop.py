@@ -61,6 +61,7 @@ class PybulletRun:
     wbc: WholeBodyController
     feet: list[FootSwitch] = field(default_factory=list)  # one per contact surface (foot)
     limb_cols: list[np.ndarray] | None = None  # with joint-torque rows: each foot's limb velocity indices
+    push_handle: int | None = None  # the scenario's push in the PyBullet world (`HumanoidEnv.push`), if any
 
     def __post_init__(self) -> None:
         if not self.feet:
@@ -120,7 +121,7 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     if sc.push.duration_s > 0 and not model.existFrame(sc.push.link):
         env.close()
         raise ConfigError("push.link", f"no link {sc.push.link!r} in the {robot.name} model (\"\": the torso, {torso})")
-    add_disturbances(env, sc, push_start_s=setup.push_start_s)
+    push_handle = add_disturbances(env, sc, push_start_s=setup.push_start_s)
     held = [pl for pl in env.payloads if isinstance(pl, BoxPayload) and len(pl.links) == 2]
     if sc.wbc.hand_loop and held:  # the box in both hands: a closed loop (its mass stays unknown)
         wbc.close_loop(*held[0].links)
@@ -129,7 +130,7 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
         limb_cols = limb_joint_columns(model, wbc.sole_ids)
         setup.controller.use_limb_torque(max(len(c) for c in limb_cols))
     # the plan starts where the robot stands
-    return PybulletRun(setup=setup, env=env, wbc=wbc, limb_cols=limb_cols)
+    return PybulletRun(setup=setup, env=env, wbc=wbc, limb_cols=limb_cols, push_handle=push_handle)
 
 
 def plan_start_offset(env: HumanoidEnv, plan: ContactPlan, wbc: WholeBodyController,
@@ -164,7 +165,7 @@ def limb_joint_columns(model: pin.Model, frame_ids) -> list[np.ndarray]:
     return out
 
 
-def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> None:
+def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> int | None:
     """The scenario's payload and push in the PyBullet world (unknown to every controller).
 
     A box is held by the hands (strapped on a quadruped's trunk) from t = 0, its weight from
@@ -173,7 +174,7 @@ def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> Non
     a point load acts at ``payload.offset`` from the CoM in the heading frame (``offset_frame =
     "heading"``) or at a point fixed in ``payload.link``'s URDF frame (``"link"``), on the same schedule.
     ``payload.force`` acts at the first hand (the trunk).  ``push_start_s`` [s]: when the push starts on
-    this controller's clock.
+    this controller's clock.  Returns the push's force handle (None without a push).
     """
     pl = sc.payload
     if pl.mass > 0 or np.any(np.asarray(pl.force) != 0):
@@ -195,7 +196,8 @@ def add_disturbances(env: HumanoidEnv, sc: Scenario, push_start_s: float) -> Non
                 env.add_external_force(weight, pl.link, com_offset_world=offset, offset_in_heading=True, t_start=pl.start_s,
                                        fraction=pl.fraction_at)
     if sc.push.duration_s > 0:
-        env.push(sc.push.force, sc.push.link, t_start=push_start_s, duration=sc.push.duration_s)
+        return env.push(sc.push.force, sc.push.link, t_start=push_start_s, duration=sc.push.duration_s)
+    return None
 
 
 def _payload_point(run: PybulletRun, sc: Scenario, com: np.ndarray) -> np.ndarray:
@@ -406,6 +408,11 @@ class PybulletPlant:
 
     def start(self, log: RunLog) -> None:
         self._log = log
+
+    def retime_push(self, t_start: float) -> None:
+        """Start the scenario's push at ``t_start`` [s] instead (the walk it is timed on starts later)."""
+        if self.run.push_handle is not None:
+            self.run.env.retime_external_force(self.run.push_handle, t_start)
 
     def meta(self) -> dict[str, Any]:
         sc = self.sc

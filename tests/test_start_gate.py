@@ -57,6 +57,19 @@ def test_the_walk_waits_for_the_estimate_of_an_unknown_payload(tmp_path: Path) -
     assert json.loads((tmp_path / "summary.json").read_text())["start_delay_s"] == s1["start_delay_s"]
 
 
+def test_a_push_timed_on_the_walk_moves_with_it(tmp_path: Path) -> None:
+    """``push.walk_phase``: the push keeps its place in the postponed walk (theta_true shows it there)."""
+    push = ["push.force=[0, 40, 0]", "push.duration_s=0.2", "push.walk_phase=0.3", "walk.n_steps=4"]
+    s0, setup0 = _run("walk_payload.toml", *push)
+    s1, setup1 = _run("walk_payload.toml", *push, "controller.start_when_settled=true", out=tmp_path)
+    assert s1["start_delay_s"] > 0.2
+    assert setup1.push_start_s == pytest.approx(setup0.push_start_s + s1["start_delay_s"], abs=1e-9)
+    log = np.load(tmp_path / "log.npz")
+    on = log["t"][np.abs(log["theta_true"][:, 1]) > 1.0]
+    assert on.min() == pytest.approx(setup1.push_start_s, abs=0.021) and on.max() < setup1.push_start_s + 0.2
+    assert not s1["fell"]
+
+
 def test_a_settled_estimate_leaves_the_run_as_it_was(tmp_path: Path) -> None:
     """No payload: theta_hat stays put, the gate opens before the planned lift-off and nothing changes."""
     s0, _ = _run("walk.toml", "walk.n_steps=4", out=tmp_path / "off")
@@ -109,3 +122,22 @@ def test_bad_start_settings_name_the_field(key: str, value: str, needle: str) ->
 def test_start_settings_defaults_are_off() -> None:
     assert StartSettings().enabled is False
     assert load_scenario(ROOT / "configs" / "walk.toml").controller.start_settings() == StartSettings()
+
+
+@pytest.mark.slow
+def test_go2_with_its_box_walks_off_fast_once_the_estimate_has_settled(tmp_path: Path) -> None:
+    """PyBullet, Go2 with its unknown 7.7 kg box (48 %) at 0.5 m/s, the walk planned 0.5 s after the load is on
+    (it falls so, at 1.9 s): with the gate it waits for the estimate and trots on; a push timed on the walk's
+    phase is moved in the PyBullet world too."""
+    from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
+
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml",
+                       [*QUIET, "output.video=false", "walk.forward_speed=0.5", "controller.start_when_settled=true",
+                        "push.force=[0, 5, 0]", "push.duration_s=0.1", "push.walk_phase=0.5"])
+    run = build_pybullet(sc)
+    push0 = run.setup.push_start_s
+    s = run_pybullet(run, tmp_path, video=False)
+    assert not s["fell"], s
+    assert s["start_delay_s"] > 0.5 and s["theta_rel_err"] < 0.15
+    ef = run.env._forces[run.push_handle]
+    assert ef.t_start == pytest.approx(push0 + s["start_delay_s"]) and ef.t_end == pytest.approx(ef.t_start + 0.1)

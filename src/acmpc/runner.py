@@ -96,6 +96,7 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
             wall0 = time.perf_counter()  # the run's wall time starts after it
         n_total = plant.n_steps
         steps_per_s = plant.n_steps / setup.duration_s if setup.duration_s > 0 else 0.0
+        delay, push0 = 0.0, setup.push_start_s
         i = -1
         while i + 1 < n_total:
             i += 1
@@ -110,8 +111,15 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
                                 force_deficit=inp.force_deficit, rotation=inp.rotation, force_cap=inp.force_cap,
                                 limb_torque=inp.limb_torque)
                 mpc_s += time.perf_counter() - t_mpc
-                if ctrl.start_delay_s and not sc.duration_s > 0:  # the walk starts later: the run follows its plan
-                    n_total = plant.n_steps + int(round(ctrl.start_delay_s * steps_per_s))
+                if ctrl.start_delay_s != delay:  # the walk starts later (`StartSettings`)
+                    delay = ctrl.start_delay_s
+                    if not sc.duration_s > 0:  # the run follows its plan
+                        n_total = plant.n_steps + int(round(delay * steps_per_s))
+                    if sc.push.walk_phase >= 0:  # a push timed on the walk's phase moves with it
+                        setup.push_start_s = push0 + delay
+                        retime = getattr(plant, "retime_push", None)
+                        if retime is not None:
+                            retime(setup.push_start_s)
                 com_plan, _, _ = ctrl.reference.sample(t)
                 yaw = out.yaw if out.yaw is not None else ctrl.horizon_contacts(t).yaw[0]
                 viol = friction_violation(out.forces, out.active, yaw, s.mu_bar, s.f_min)
