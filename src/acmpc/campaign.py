@@ -87,7 +87,8 @@ FRONT_OFFSET = (0.35, 0.0, 0.0)
 QUIET = ["output.plots=false", "output.progress=false", "output.video=false"]
 PUSH_DURATION_S = 0.2
 SUMMARY_KEYS = ("fell", "com_height_err_final_m", "distance_m", "theta_rel_err", "theta_err_N", "qp_failures", "duration_s", "wall_time_s",
-                "adaptation_held_ticks", "wbc_failures", "wbc_limits_relaxed", "wbc_torque_limits_dropped", "leg_clearance_min_m", "leg_penetration_ticks")
+                "adaptation_held_ticks", "wbc_failures", "wbc_limits_relaxed", "wbc_torque_limits_dropped", "leg_clearance_min_m", "leg_penetration_ticks",
+                "start_delay_s")
 
 
 @dataclass
