@@ -115,6 +115,8 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
                     delay = ctrl.start_delay_s
                     if not sc.duration_s > 0:  # the run follows its plan
                         n_total = plant.n_steps + int(round(delay * steps_per_s))
+                        if bar is not None:
+                            bar.total = n_total
                     if sc.push.walk_phase >= 0:  # a push timed on the walk's phase moves with it
                         setup.push_start_s = push0 + delay
                         retime = getattr(plant, "retime_push", None)
