@@ -394,7 +394,7 @@ class AdaptiveMpcController:
         (position, velocity) [m, m/s] world restarts the CoM reference from there (the payload
         shift of the reference is taken out), else it continues from the old reference.
         """
-        if (self.plan.n_feet == 4 and self.trot is None) or (self.plan.n_feet != 4 and self.feet is None):
+        if not self.can_replan():
             raise RuntimeError("replanning needs the controller's FeetGeometry (two feet: feet=...) or TrotGeometry (trot=...)")
         if com_state is not None:
             com_state = (np.asarray(com_state[0], float) - self.com_shift, np.asarray(com_state[1], float))
@@ -419,6 +419,11 @@ class AdaptiveMpcController:
                                  yaw_rate=float(command.yaw_rate),
                                  next_footsteps=[(int(f.index), int(f.foot), float(f.t_start), f.position[:2].tolist()) for f in nxt[:4]]))
         return n_kept
+
+    def can_replan(self) -> bool:
+        """Whether `replan` has what the planner needs: the FeetGeometry of a two-foot plan or the
+        TrotGeometry of a quadruped's."""
+        return (self.trot if self.plan.n_feet == 4 else self.feet) is not None
 
     def remaining_steps(self, t: float) -> int:
         """Footsteps of the plan that start after t [s], the swings in progress not counted."""
@@ -448,7 +453,7 @@ class AdaptiveMpcController:
             return
         st = self.start
         first_lift, last_touchdown = self.plan.stepping_interval()
-        if last_touchdown <= 0.0 or self.command is None or (self.feet is None and self.trot is None):
+        if last_touchdown <= 0.0 or self.command is None or not self.can_replan():
             self._start_open = False  # nothing to start (a stand), or a plan the controller cannot replan
             return
         if t >= first_lift - 1e-9:
