@@ -499,8 +499,28 @@ def test_go2_box_height_is_known_through_its_mount(tmp_path: Path) -> None:
     late = np.degrees(log["base_rpy"][log["t"] > 6.0, :2])
     assert np.abs(late).max() < 4.0, np.abs(late).max(axis=0)
     assert s["com_height_err_final_m"] < 0.005
-    off = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml", [*base, "controller.payload_mount=[0, 0, 0]"])
+    # without the mount it falls with the 5 cm footstep bounds of its config until 2026-12-25; with today's 15 cm
+    # the feet catch the roll and that run stands too (measured), so the mount's effect is pinned at 5 cm
+    off = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml",
+                        [*base, "controller.payload_mount=[0, 0, 0]", "mpc.step_lower=[-0.05, -0.05]", "mpc.step_upper=[0.05, 0.05]"])
     assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
+
+
+@pytest.mark.slow
+def test_go1_catches_a_sideways_push_with_its_15cm_footstep_bounds() -> None:
+    """Go1 with its 6 kg box, a 50 N sideways push of 0.2 s at 3.1 s (10 N s on 19 kg: the capture point moves
+    about 9 cm).  With the config's footstep bounds (15 cm either way) the feet land under it; with the 5 cm
+    the Unitree configs had until 2026-12-25 it falls (measured: at 4.03 s)."""
+    base = ["push.force=[0, 50, 0]", "push.start_s=3.1", "push.duration_s=0.2", "walk.n_steps=12",
+            "output.plots=false", "output.video=false"]
+    cfg = ROOT / "configs" / "pybullet" / "go1_trot_payload.toml"
+    sc = load_scenario(cfg, base)
+    assert sc.mpc.step_upper == (0.15, 0.15)
+    s = run_pybullet(build_pybullet(sc), None, video=False)
+    assert not s["fell"], s
+    assert s["com_height_err_final_m"] < 0.005
+    narrow = load_scenario(cfg, [*base, "mpc.step_lower=[-0.05, -0.05]", "mpc.step_upper=[0.05, 0.05]"])
+    assert run_pybullet(build_pybullet(narrow), None, video=False)["fell"]
 
 
 def test_force_cap_is_where_a_leg_joint_reaches_its_torque_limit() -> None:
@@ -541,8 +561,9 @@ def test_laikago_on_blocks_keeps_its_load_within_what_its_legs_can_push(tmp_path
     torque limits allow (`pybullet.force_cap_ratio`) it trots the 10 s.  That fall came with the robot
     started 4.9 mm off its plan (as before `pybullet.start_on_plan`, 2026-12-23); started on the plan the
     uncapped MPC asks at most 379 N and this trial stands without the cap too, so the counterfactual is
-    pinned in the old start."""
-    base = ['payload.kind="box"', 'pybullet.terrain="blocks"', "pybullet.swing_height_m=0.08", "payload.mass=18.06",
+    pinned in the old start.  The footstep bounds are the 10 cm it was measured with: with the 15 cm of the
+    config since 2026-12-25 it stands too, but the MPC, still within each foot's cap, asks up to 436 N (measured)."""
+    base = ["mpc.step_lower=[-0.1, -0.1]", "mpc.step_upper=[0.1, 0.1]", 'payload.kind="box"', 'pybullet.terrain="blocks"', "pybullet.swing_height_m=0.08", "payload.mass=18.06",
             "walk.forward_speed=0.21720635771473845", "walk.yaw_rate=-0.11062524860883238",
             "payload.offset=[0.016317, 0.027458, 0.100000]", "pybullet.terrain_seed=1020",
             "pybullet.friction=0.6452525066609401", "push.force=[6.1532, 16.9101, 0.0]", "push.start_s=5.0414",
@@ -553,7 +574,8 @@ def test_laikago_on_blocks_keeps_its_load_within_what_its_legs_can_push(tmp_path
     assert s["com_height_err_final_m"] < 0.005
     log = np.load(tmp_path / "log.npz")
     mpc_fz = np.stack([log[f"mpc_force_{k}"][:, 2] for k in ("fl", "fr", "rl", "rr")], axis=1)
-    assert mpc_fz.max() < 400.0  # measured: 332 N at most (633 N without the cap)
+    assert mpc_fz.max() < 400.0  # measured: 332-374 N at most (633 N without the cap)
+    assert np.all(mpc_fz <= log["force_cap"] + 1e-6)  # each foot within what its leg can push, every tick
     off = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
                         [*base, "pybullet.force_cap_ratio=0", "pybullet.start_on_plan=false"])
     assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
