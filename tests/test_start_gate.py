@@ -127,7 +127,8 @@ def test_start_settings_defaults_are_off() -> None:
 @pytest.mark.slow
 def test_go2_with_its_box_walks_off_fast_once_the_estimate_has_settled(tmp_path: Path) -> None:
     """PyBullet, Go2 with its unknown 7.7 kg box (48 %) at 0.5 m/s, the walk planned 0.5 s after the load is on
-    (it falls so, at 1.9 s): with the gate it waits for the estimate and trots on; a push timed on the walk's
+    (so it fell at 1.9 s with the 5 cm footstep bounds of its config until 2026-12-25; with 15 cm it stands
+    without the gate too): with the gate it waits for the estimate and trots on; a push timed on the walk's
     phase is moved in the PyBullet world too."""
     from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
 
