@@ -436,7 +436,11 @@ def test_unknown_lateral_offset_of_a_quadruped_payload_is_estimated_as_a_moment(
     assert abs(log["moment_hat"][-1, 0] - true_roll_moment) <= 0.2 * abs(true_roll_moment), log["moment_hat"][-1]
     assert abs(np.degrees(log["base_rpy"][-1, 0])) < 1.0
     assert s["com_height_err_final_m"] <= 0.005
-    off = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml", [*base, "attitude.kp=[0, 0, 0]", "attitude.gamma=[0, 0, 0]"])
+    # without the attitude terms it falls (pinned without the step timing of four-foot gaits, as it was measured: with
+    # `controller.step_timing_groups` following the whole DCM error the swinging pair lands early as the trunk rolls
+    # and that run stands, measured 2026-12-25)
+    off = load_scenario(ROOT / "configs" / "pybullet" / "laikago_trot_payload.toml",
+                        [*base, "attitude.kp=[0, 0, 0]", "attitude.gamma=[0, 0, 0]", "controller.step_timing_groups=false"])
     assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
 
 
@@ -499,28 +503,57 @@ def test_go2_box_height_is_known_through_its_mount(tmp_path: Path) -> None:
     late = np.degrees(log["base_rpy"][log["t"] > 6.0, :2])
     assert np.abs(late).max() < 4.0, np.abs(late).max(axis=0)
     assert s["com_height_err_final_m"] < 0.005
-    # without the mount it falls with the 5 cm footstep bounds of its config until 2026-12-25; with today's 15 cm
-    # the feet catch the roll and that run stands too (measured), so the mount's effect is pinned at 5 cm
+    # without the mount it falls with the 5 cm footstep bounds of its config until 2026-12-25 and no step timing of
+    # four-foot gaits; with today's 15 cm, or with `controller.step_timing_groups` following the whole DCM error, the
+    # feet catch the roll and that run stands too (measured), so the mount's effect is pinned as it was measured
     off = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml",
-                        [*base, "controller.payload_mount=[0, 0, 0]", "mpc.step_lower=[-0.05, -0.05]", "mpc.step_upper=[0.05, 0.05]"])
+                        [*base, "controller.payload_mount=[0, 0, 0]", "mpc.step_lower=[-0.05, -0.05]", "mpc.step_upper=[0.05, 0.05]",
+                         "controller.step_timing_groups=false"])
     assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
 
 
 @pytest.mark.slow
 def test_go1_catches_a_sideways_push_with_its_15cm_footstep_bounds() -> None:
     """Go1 with its 6 kg box, a 50 N sideways push of 0.2 s at 3.1 s (10 N s on 19 kg: the capture point moves
-    about 9 cm).  With the config's footstep bounds (15 cm either way) the feet land under it; with the 5 cm
-    the Unitree configs had until 2026-12-25 it falls (measured: at 4.03 s)."""
+    about 9 cm).  The footstep bounds alone (no step timing of four-foot gaits, `controller.step_timing_groups`,
+    as they were measured): with the config's 15 cm either way the feet land under it; with the 5 cm the
+    Unitree configs had until 2026-12-25 it falls (measured: at 4.03 s).  With the step timing too it stands
+    (measured: 3 retimes, final height error 3.1 mm)."""
     base = ["push.force=[0, 50, 0]", "push.start_s=3.1", "push.duration_s=0.2", "walk.n_steps=12",
             "output.plots=false", "output.video=false"]
+    narrow = ["mpc.step_lower=[-0.05, -0.05]", "mpc.step_upper=[0.05, 0.05]"]
     cfg = ROOT / "configs" / "pybullet" / "go1_trot_payload.toml"
-    sc = load_scenario(cfg, base)
+    sc = load_scenario(cfg, [*base, "controller.step_timing_groups=false"])
     assert sc.mpc.step_upper == (0.15, 0.15)
     s = run_pybullet(build_pybullet(sc), None, video=False)
     assert not s["fell"], s
     assert s["com_height_err_final_m"] < 0.005
-    narrow = load_scenario(cfg, [*base, "mpc.step_lower=[-0.05, -0.05]", "mpc.step_upper=[0.05, 0.05]"])
-    assert run_pybullet(build_pybullet(narrow), None, video=False)["fell"]
+    assert run_pybullet(build_pybullet(load_scenario(cfg, [*base, *narrow, "controller.step_timing_groups=false"])), None, video=False)["fell"]
+    timed = run_pybullet(build_pybullet(load_scenario(cfg, [*base, "controller.step_timing_groups=true"])), None, video=False)
+    assert not timed["fell"] and any(r["phase"] == "group_swing" for r in timed["step_retimes"])
+    assert timed["com_height_err_final_m"] < 0.005
+
+
+@pytest.mark.slow
+def test_go2_lands_its_swinging_pair_early_after_a_push_of_half_its_weight() -> None:
+    """Go2 with 4.8 kg on its trunk (seed-11 trial 10 of the push campaign, `sims/CAMPAIGN.md`, "step timing for
+    quadrupeds"): a 79 N push of 0.2 s, mostly sideways, early in a swing.  With the step timing of gaits of
+    more feet (`controller.step_timing_groups`, `acmpc.step_timing.choose_group_touchdown`) the swinging pair
+    lands early (measured: 86 ms) and the trot goes on; without it the robot tips about its standing diagonal
+    and falls (measured: at 3.44 s)."""
+    base = ["walk.n_steps=10", "payload.mass=4.83", "walk.forward_speed=0.18373", "walk.yaw_rate=0.060565",
+            "payload.offset=[-0.015229, -0.003184, 0.1]", "pybullet.friction=0.88942", "push.force=[23.2305, 75.1655, 0.0]",
+            "push.start_s=2.4959", "push.duration_s=0.2", "output.plots=false", "output.video=false"]
+    cfg = ROOT / "configs" / "pybullet" / "go2_trot_payload.toml"
+    s = run_pybullet(build_pybullet(load_scenario(cfg, [*base, "controller.step_timing_groups=true"])), None, video=False)
+    assert not s["fell"], s
+    first = s["step_retimes"][0]
+    assert first["phase"] == "group_swing" and 2.5 < first["t"] < 2.8
+    (old, new), (lift, lift_kept) = first["events_s"]
+    assert new < old - 0.05 and lift == lift_kept  # lands early, the next pair lifts when planned
+    assert s["com_height_err_final_m"] < 0.005
+    off = run_pybullet(build_pybullet(load_scenario(cfg, [*base, "controller.step_timing_groups=false"])), None, video=False)
+    assert off["fell"] and not off.get("step_retimes")
 
 
 def test_force_cap_is_where_a_leg_joint_reaches_its_torque_limit() -> None:

@@ -17,6 +17,7 @@ from acmpc.step_timing import (
     StepTimingSettings,
     capture_deficit,
     choose_double_support,
+    choose_group_touchdown,
     choose_single_support,
     hull_distance,
     hull_nearest,
@@ -254,3 +255,120 @@ def test_the_weight_shift_counts_only_the_vertical_estimate() -> None:
     np.testing.assert_allclose(ctrl.com_shift, payload_com_shift(th, arm, ctrl.mass), atol=1e-12)
     np.testing.assert_allclose(ctrl.weight_shift, payload_com_shift(np.array([0.0, 0.0, th[2]]), arm, ctrl.mass), atol=1e-12)
     assert np.linalg.norm(ctrl.weight_shift[:2]) > 1e-3 and not np.allclose(ctrl.weight_shift, ctrl.com_shift)
+
+
+# a trot's diagonal: FR and RL stand, FL and RR swing (point feet, 0.38 x 0.3 m, the plan's DCM at the origin)
+TROT_STANDING = np.array([[0.19, -0.15], [-0.19, 0.15]])
+TROT_LANDING = np.array([[0.19, 0.15], [-0.19, -0.15]])
+OMEGA_Q = math.sqrt(9.81 / 0.3)
+
+
+def _at_origin(t: float) -> np.ndarray:  # noqa: ARG001 - the plan's DCM, standing still
+    return np.zeros(2)
+
+
+def test_group_touchdown_keeps_an_undisturbed_trot_and_lands_early_after_a_push() -> None:
+    # lift-off at 1.0 s, touchdown planned at 1.3 s; now 1.1 s.  On the plan: no change
+    args = (0.3, TROT_STANDING, TROT_LANDING, 1.0, 1.3)
+    assert choose_group_touchdown(ON, 1.1, np.zeros(2), _at_origin, *args) is None
+    # an error along the standing diagonal: the CoP moves along it and holds it
+    assert choose_group_touchdown(ON, 1.1, np.array([0.076, -0.06]), _at_origin, *args) is None
+    # 9 cm off the diagonal towards FL: in the 0.2 s left it grows by e^(omega 0.2) = 3.1, 7 cm beyond the feet
+    err = np.array([0.056, 0.071])
+    choice = choose_group_touchdown(ON, 1.1, err, _at_origin, *args)
+    assert choice is not None
+    assert choice.deficit_planned_m > ON.margin_m and choice.deficit_m <= choice.deficit_planned_m - ON.margin_m
+    # never sooner than half the planned swing after the lift-off, nor 0.03 s from now
+    assert 1.15 - 1e-9 <= choice.event_s < 1.3 and choice.durations_s == ()
+    # the deficit: the plan's DCM plus the grown error at the touchdown, against the hull of all four feet
+    held = hull_nearest(err, TROT_STANDING)  # the standing feet's centre is the origin
+    at = held + (err - held) * math.exp(OMEGA_Q * (choice.event_s - 1.1))
+    assert choice.deficit_m == pytest.approx(hull_distance(at, np.vstack([TROT_STANDING, TROT_LANDING])))
+    # the plan's own DCM counts: the same error with the plan's DCM 5 cm the other way is caught
+    assert choose_group_touchdown(ON, 1.1, err, lambda t: np.array([-0.03, -0.04]), *args) is None
+    # late in the swing the earliest touchdown is 0.03 s away: nothing left to gain
+    assert choose_group_touchdown(ON, 1.28, err, _at_origin, *args) is None
+
+
+def test_group_touchdown_with_one_standing_foot_and_a_crawl() -> None:
+    # a crawl: three feet stand; an error their triangle holds: no change; one it cannot: land the foot early
+    standing = np.array([[0.19, -0.15], [-0.19, 0.15], [-0.19, -0.15]])
+    landing = np.array([[0.19, 0.15]])
+    assert choose_group_touchdown(ON, 1.1, np.array([0.05, -0.02]), _at_origin, 0.3, standing, landing, 1.0, 1.3) is None
+    assert choose_group_touchdown(ON, 1.1, np.array([0.15, 0.12]), _at_origin, 0.3, standing, landing, 1.0, 1.3) is not None
+    # one standing foot: the CoP is that foot
+    one = np.array([[0.0, 0.0]])
+    choice = choose_group_touchdown(ON, 1.1, np.array([0.1, 0.0]), _at_origin, 0.3, one, np.array([[0.0, 0.1], [0.0, -0.1]]), 1.0, 1.3)
+    assert choice is not None and choice.event_s < 1.3
+
+
+def test_group_settings_name_the_bad_field() -> None:
+    with pytest.raises(ConfigError, match="step_timing_group_min_swing_ratio"):
+        StepTimingSettings(group_min_swing_ratio=0.0)
+    with pytest.raises(ConfigError, match="step_timing_group_min_remaining_s"):
+        StepTimingSettings(group_min_remaining_s=-0.1)
+    with pytest.raises(ConfigError, match="step_timing_group_min_swing_ratio"):
+        load_scenario(ROOT / "configs" / "laikago_trot_payload.toml", ["controller.step_timing_group_min_swing_ratio=1.5"])
+
+
+def _trot_controller(*overrides: str):
+    sc = load_scenario(ROOT / "configs" / "laikago_trot_payload.toml", ["output.progress=false", *overrides])
+    return build_setup(sc).controller
+
+
+def test_controller_lands_a_pushed_trot_pair_early_and_leaves_an_undisturbed_one() -> None:
+    ctrl = _trot_controller("controller.step_timing_groups=true")
+    plan = ctrl.plan
+    lift = sorted(f.t_end for f in plan.footsteps if math.isfinite(f.t_end))[0]
+    t = lift + 0.1
+    swinging = [f for f in range(4) if plan.contact(f, t) is None]
+    assert len(swinging) == 2
+    c, v, _ = ctrl.reference.sample(t)
+    x = np.concatenate([c, ctrl.mass * v, np.zeros(3)])
+    ctrl._adapt_step_timing(t, x)
+    assert ctrl.retimes == [] and ctrl.plan is plan
+    # 0.6 m/s sideways: the DCM runs 10 cm off the standing diagonal
+    pushed = x.copy()
+    pushed[4] += 0.6 * ctrl.mass
+    ctrl._adapt_step_timing(t, pushed)
+    assert len(ctrl.retimes) == 1
+    r = ctrl.retimes[0]
+    assert r["phase"] == "group_swing"
+    old, new = r["events_s"][0]
+    assert new < old - 0.02
+    swing = old - lift
+    assert new >= lift + 0.5 * swing - 1e-9
+    for f in swinging:  # both feet of the pair land at the new time, where they were planned
+        land = ctrl.plan.next_footstep(f, t)
+        assert land.t_start == pytest.approx(new)
+        assert np.array_equal(land.position, plan.next_footstep(f, t).position)
+    # the next lift-off and the rest of the walk keep their times: the four feet stand together for longer
+    assert r["events_s"][1][0] == r["events_s"][1][1] > old
+    assert ctrl.plan.duration == pytest.approx(plan.duration)
+    later = [f for f in plan.footsteps if f.t_start > old + 1e-9]
+    by_index = {f.index: f for f in ctrl.plan.footsteps}
+    assert later and all(by_index[f.index].t_start == pytest.approx(f.t_start) for f in later)
+
+
+def test_group_timing_is_off_by_default_and_its_velocity_error_ignores_a_lag_behind_the_plan() -> None:
+    def swinging_state(ctrl):
+        plan = ctrl.plan
+        t = sorted(f.t_end for f in plan.footsteps if math.isfinite(f.t_end))[0] + 0.1
+        c, v, _ = ctrl.reference.sample(t)
+        return t, np.concatenate([c, ctrl.mass * v, np.zeros(3)])
+
+    # off by default (`controller.step_timing_groups`): a push changes nothing
+    ctrl = _trot_controller()
+    t, x = swinging_state(ctrl)
+    pushed = x.copy()
+    pushed[4] += 0.6 * ctrl.mass
+    ctrl._adapt_step_timing(t, pushed)
+    assert ctrl.retimes == []
+    # 12 cm behind the plan and as fast as it: the "velocity" error (the default) sees no push, the "dcm" one lands early
+    for error, retimed in (("velocity", False), ("dcm", True)):
+        ctrl = _trot_controller("controller.step_timing_groups=true", f'controller.step_timing_group_error="{error}"')
+        t, x = swinging_state(ctrl)
+        lag = x.copy()
+        lag[0:2] -= 0.12 * np.array([math.cos(0.6), math.sin(0.6)])
+        ctrl._adapt_step_timing(t, lag)
+        assert bool(ctrl.retimes) is retimed, error

@@ -179,7 +179,8 @@ class ControllerConfig:
     ``step_timing``: land the swing in progress earlier (and shorten the next double
     and single support) when a two-step capture model says the planned timing
     cannot catch the measured capture point, with the ``step_timing_*`` limits
-    (`acmpc.step_timing.StepTimingSettings`; two-foot walks only)."""
+    (`acmpc.step_timing.StepTimingSettings`); in a gait of more feet, land the swinging group earlier when
+    the capture point runs off the standing feet (`acmpc.step_timing.choose_group_touchdown`)."""
 
     adaptive: bool = True
     stability_constraints: bool = True
@@ -195,6 +196,12 @@ class ControllerConfig:
     step_timing_min_single_support_s: float = 0.4  # [s] the stance foot's shortest next swing
     step_timing_lateral_only: bool = True  # only a sideways capture deficit counts
     step_timing_angular_momentum: bool = False  # the capture point counts the angular momentum to take out
+    # gaits of more than two feet (a quadruped's trot, pace, bound, crawl): on (with step_timing), the error it
+    # follows ("velocity" or "dcm", `acmpc.step_timing.StepTimingSettings`), the swinging group's earliest touchdown
+    step_timing_groups: bool = False
+    step_timing_group_error: str = "velocity"
+    step_timing_group_min_remaining_s: float = 0.03  # [s] from now
+    step_timing_group_min_swing_ratio: float = 0.5  # after its lift-off, as a fraction of its planned swing
     reanchor: bool = True
     reanchor_threshold_m: float = 0.08  # [m] sideways offset of a landed footstep that re-anchors the walk
     # start the walk once the payload estimate has settled (`acmpc.controller.StartSettings`; off: the plan's start)
@@ -233,7 +240,9 @@ class ControllerConfig:
             enabled=self.step_timing, margin_m=self.step_timing_margin_m, min_remaining_s=self.step_timing_min_remaining_s,
             min_swing_s=self.step_timing_min_swing_s, min_double_support_s=self.step_timing_min_double_support_s,
             min_single_support_s=self.step_timing_min_single_support_s, lateral_only=self.step_timing_lateral_only,
-            angular_momentum=self.step_timing_angular_momentum,
+            angular_momentum=self.step_timing_angular_momentum, groups=self.step_timing_groups,
+            group_error=self.step_timing_group_error, group_min_remaining_s=self.step_timing_group_min_remaining_s,
+            group_min_swing_ratio=self.step_timing_group_min_swing_ratio,
         )
 
 

@@ -26,7 +26,7 @@ from .mpc import HorizonContacts, LimbTorque, Linearization, MpcQP, MpcSettings,
 from .planning import (GRAVITY_ACC, ComReference, ContactPlan, FeetGeometry, Footstep, TrotGeometry, WalkCommand, replan_trot,
                        replan_walk, retime_walk)
 from .qp import QPBackend, QPStatus
-from .step_timing import Region, StepTimingSettings, choose_double_support, choose_single_support
+from .step_timing import Region, StepTimingSettings, choose_double_support, choose_group_touchdown, choose_single_support
 from .validation import is_number
 
 
@@ -576,7 +576,7 @@ class AdaptiveMpcController:
     def _adapt_step_timing(self, t: float, x: np.ndarray) -> None:
         """Step-timing adaptation (`acmpc.step_timing`): after a push, land the swing in progress earlier,
         or in double support lift the next foot earlier; shorter double supports and swings after it."""
-        if not self.step_timing.enabled or self.plan.n_feet != 2:
+        if not self.step_timing.enabled:
             return
         eps = 1e-9
         plan = self.plan
@@ -585,6 +585,10 @@ class AdaptiveMpcController:
         # (`payload_com_shift`), and that offset is not a push; theta_hat's horizontal part is not taken
         # out (during a push it is the push)
         xi = self.capture_point(x, angular=self.step_timing.angular_momentum) - self.weight_shift[:2]
+        if plan.n_feet != 2:
+            if self.step_timing.groups:
+                self._adapt_group_timing(t, x, now)
+            return
         lo, hi = self._sole_box(0)
         swinging = [f for f, st in enumerate(now) if st is None]
         if len(swinging) == 1:
@@ -630,6 +634,47 @@ class AdaptiveMpcController:
             return  # not worth a change
         self.plan, self.reference = retime_walk(self.plan, self.reference, t, moves)
         self.retimes.append(dict(t=float(t), phase=phase, foot=int(foot), footstep=int(first.index),
+                                 events_s=[(float(a), float(b)) for a, b in moves],
+                                 deficit_m=(float(choice.deficit_planned_m), float(choice.deficit_m))))
+
+    def _plan_capture_point(self, t: float) -> np.ndarray:
+        """The plan's DCM [m] world xy at time t [s]: the reference CoM (with this tick's payload shift) plus its
+        velocity over omega, as `capture_point` of the measurement."""
+        c, v, _ = self.reference.sample(t)
+        return (c + self.com_shift)[:2] + v[:2] / self._omega()
+
+    def _adapt_group_timing(self, t: float, x: np.ndarray, now: tuple[Footstep | None, ...]) -> None:
+        """Step timing of a gait of more than two feet (`acmpc.step_timing.choose_group_touchdown`): land the
+        swinging group earlier when the DCM's error from the plan runs off the standing feet's hull."""
+        eps = 1e-9
+        plan = self.plan
+        swinging = [f for f, st in enumerate(now) if st is None]
+        if not swinging or len(swinging) == plan.n_feet:
+            return
+        lands = [plan.next_footstep(f, t + eps) for f in swinging]
+        if any(land is None or land.index in self.footholds.landed for land in lands):
+            return  # the walk ends in the air, or a foot of the group landed early (measured contact)
+        t_land = lands[0].t_start
+        if any(abs(land.t_start - t_land) > 1e-6 for land in lands):
+            return  # not one group's touchdown
+        lift = max(f.t_end for f in plan.footsteps_of(swinging[0]) if f.t_end <= t + eps)
+        standing = np.array([self.footholds.place(st)[0][:2] for st in now if st is not None], float)
+        landing = np.array([self.footholds.place(land)[0][:2] for land in lands], float)
+        if self.step_timing.group_error == "velocity":  # a push's part: the velocity's error over omega
+            err = (x[3:5] / self.mass - self.reference.sample(t)[1][:2]) / self._omega()
+        else:  # the whole DCM error, a lag behind the plan included
+            err = self.capture_point(x, angular=self.step_timing.angular_momentum) - self._plan_capture_point(t)
+        choice = choose_group_touchdown(self.step_timing, t, err, self._plan_capture_point, self.reference.com_height,
+                                        standing, landing, lift, t_land)
+        if choice is None or choice.event_s > t_land - 0.02:
+            return  # keep the plan, or not worth a change
+        # the next lift-off stays where it was planned: the feet stand together for longer, and the rest of the
+        # walk keeps its clock (landing early and lifting the next group as much earlier leaves the four-foot
+        # stance as short as planned)
+        lifts = [f.t_end for f in plan.footsteps if t_land + eps < f.t_end < math.inf]
+        moves = [(t_land, choice.event_s)] + ([(min(lifts), min(lifts))] if lifts else [])
+        self.plan, self.reference = retime_walk(self.plan, self.reference, t, moves)
+        self.retimes.append(dict(t=float(t), phase="group_swing", foot=int(swinging[0]), footstep=int(lands[0].index),
                                  events_s=[(float(a), float(b)) for a, b in moves],
                                  deficit_m=(float(choice.deficit_planned_m), float(choice.deficit_m))))
 

@@ -27,6 +27,17 @@ counts: `StepTimingSettings.lateral_only`).  The timing is changed
 only when the planned timing's deficit exceeds ``margin_m`` and a candidate lowers
 it by at least ``margin_m`` (the smallest deficit; ties to the later, longer
 timing), so an undisturbed walk keeps its plan exactly.
+
+Gaits of more feet (a quadruped's trot, pace, bound or crawl; `choose_group_touchdown`): the plan's own
+DCM leaves a trot's standing diagonal every step and is caught by the next pair, so the model follows the
+DCM's error from the plan.  While a group swings, the CoP that would hold the error is the standing feet's
+centre (the plan's ZMP) plus the error; the standing feet's hull (for a trot's pair, their segment: the robot tips about that line)
+gives the point of it nearest that, and what it cannot give grows as e^(omega T).  The deficit is the
+distance from the plan's DCM plus that error at the group's touchdown to the hull of the standing feet and
+the group's planned footholds: how far the MPC's footstep adjustment (19) would have to carry the feet.  The group lands earlier when
+that beats the planned touchdown by ``margin_m``, no sooner than ``group_min_remaining_s`` from now and
+``group_min_swing_ratio`` of its planned swing after its lift-off; the next lift-off stays where it was
+planned, so the feet stand together for longer and the rest of the walk keeps its clock.
 """
 
 from __future__ import annotations
@@ -41,6 +52,9 @@ from .planning import GRAVITY_ACC
 from .validation import is_number
 
 
+GROUP_ERRORS = ("velocity", "dcm")  # what error a gait of more feet follows (`StepTimingSettings.group_error`)
+
+
 @dataclass(frozen=True)
 class StepTimingSettings:
     """``enabled``: adapt the timing of two-foot walks; ``margin_m`` [m]: deficit that triggers (and the
@@ -51,7 +65,11 @@ class StepTimingSettings:
     ``lateral_only``: count only the deficit across the feet (sideways pushes; forwards and backwards
     the long soles, the step bounds and the MPC's angular momentum catch pushes the LIPM model calls lost);
     ``angular_momentum``: the DCM includes the centroidal angular momentum the contacts must take out
-    (`acmpc.controller.AdaptiveMpcController.capture_point`)."""
+    (`acmpc.controller.AdaptiveMpcController.capture_point`); gaits of more than two feet
+    (`choose_group_touchdown`): ``groups`` turns it on (with ``enabled``); ``group_error``: the error it
+    follows, ``"velocity"`` (the CoM velocity's error from the plan over omega: what a push changes first) or
+    ``"dcm"`` (the whole DCM error, a lag behind the plan included); ``group_min_remaining_s`` [s] the earliest
+    touchdown from now, ``group_min_swing_ratio`` the shortest swing as a fraction of the planned one."""
 
     enabled: bool = False
     margin_m: float = 0.05
@@ -62,14 +80,25 @@ class StepTimingSettings:
     candidates: int = 8
     lateral_only: bool = True
     angular_momentum: bool = False
+    groups: bool = False
+    group_error: str = "velocity"
+    group_min_remaining_s: float = 0.03
+    group_min_swing_ratio: float = 0.5
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
             raise ConfigError("step_timing", f"must be true or false, got {self.enabled!r}")
-        for name in ("margin_m", "min_remaining_s", "min_swing_s", "min_double_support_s", "min_single_support_s"):
+        for name in ("margin_m", "min_remaining_s", "min_swing_s", "min_double_support_s", "min_single_support_s", "group_min_remaining_s"):
             v = getattr(self, name)
             if not is_number(v) or v <= 0:
                 raise ConfigError(f"step_timing_{name}", f"must be a number > 0, got {v!r}")
+        if not isinstance(self.groups, bool):
+            raise ConfigError("step_timing_groups", f"must be true or false, got {self.groups!r}")
+        if self.group_error not in GROUP_ERRORS:
+            raise ConfigError("step_timing_group_error", f"got {self.group_error!r}; allowed: {', '.join(GROUP_ERRORS)}")
+        r = self.group_min_swing_ratio
+        if not is_number(r) or not 0.0 < r <= 1.0:
+            raise ConfigError("step_timing_group_min_swing_ratio", f"must be a number in (0, 1] (a fraction of the planned swing), got {r!r}")
         if not isinstance(self.angular_momentum, bool):
             raise ConfigError("step_timing_angular_momentum", f"must be true or false, got {self.angular_momentum!r}")
         if not isinstance(self.lateral_only, bool):
@@ -273,3 +302,45 @@ def choose_double_support(
         return None
     d, (tl, ss) = best
     return TimingChoice(t + max(tl, 1e-3), (ss,), d_plan, d)
+
+
+def choose_group_touchdown(
+    settings: StepTimingSettings, t: float, xi_err: np.ndarray, xi_ref, com_height: float,
+    standing: np.ndarray, landing: np.ndarray, lift_off_s: float, touchdown_s: float,
+) -> TimingChoice | None:
+    """A gait of more than two feet, while a group swings at time t [s]: when the group should land (None:
+    keep the plan).
+
+    ``xi_err`` (2,) [m]: the measured DCM minus the plan's, now (world); ``xi_ref``: the plan's DCM (2,) [m] at a
+    time [s]; ``standing`` (k, 2) [m]: where the standing feet's contacts are; ``landing`` (g, 2) [m]: the
+    swinging group's planned footholds; lift_off_s / touchdown_s [s]: the group's planned swing.  The plan's
+    CoP is the standing feet's centre z (`acmpc.planning.plan_trot`; taken where the feet stand, which the MPC's
+    footstep adjustment moves); the CoP that would hold the error is z + xi_err, the standing feet give the
+    point p of their hull nearest it (for a pair, the error along their segment), and the error grows as
+    e(T) = (p - z) + (xi_err - (p - z)) e^(omega T) (LIPM: d e / dt = omega (e - (p - z))).  The deficit is the
+    distance from xi_ref(t + T) + e(T) to the hull of all the feet (module docstring)."""
+    omega = math.sqrt(GRAVITY_ACC / com_height)
+    err = np.asarray(xi_err, float)
+    standing = np.asarray(standing, float).reshape(-1, 2)
+    z = standing.mean(axis=0)
+    feet = np.vstack([standing, np.asarray(landing, float).reshape(-1, 2)])
+    # one standing foot (or all on one spot): the CoP is that point; `hull_nearest` needs two distinct points
+    p = standing[0] if np.ptp(standing, axis=0).max() < 1e-9 else hull_nearest(z + err, standing)
+    held = p - z
+    rest = err - held
+
+    def deficit(t1: float) -> float:
+        return hull_distance(np.asarray(xi_ref(t + t1), float) + held + rest * math.exp(omega * t1), feet)
+
+    t1_plan = touchdown_s - t
+    d_plan = deficit(t1_plan)
+    if d_plan <= settings.margin_m:
+        return None
+    t1_min = max(settings.group_min_remaining_s, lift_off_s + settings.group_min_swing_ratio * (touchdown_s - lift_off_s) - t)
+    if t1_min >= t1_plan - 1e-3:
+        return None
+    best = _best([(float(t1),) for t1 in np.linspace(t1_plan, t1_min, settings.candidates)], deficit, d_plan, settings.margin_m)
+    if best is None:
+        return None
+    d, (t1,) = best
+    return TimingChoice(t + t1, (), d_plan, d)
