@@ -350,15 +350,16 @@ def test_controller_lands_a_pushed_trot_pair_early_and_leaves_an_undisturbed_one
     assert later and all(by_index[f.index].t_start == pytest.approx(f.t_start) for f in later)
 
 
-def test_group_timing_is_off_by_default_and_its_velocity_error_ignores_a_lag_behind_the_plan() -> None:
+def test_group_timing_has_its_switch_and_its_velocity_error_ignores_a_lag_behind_the_plan() -> None:
     def swinging_state(ctrl):
         plan = ctrl.plan
         t = sorted(f.t_end for f in plan.footsteps if math.isfinite(f.t_end))[0] + 0.1
         c, v, _ = ctrl.reference.sample(t)
         return t, np.concatenate([c, ctrl.mass * v, np.zeros(3)])
 
-    # off by default (`controller.step_timing_groups`): a push changes nothing
-    ctrl = _trot_controller()
+    # on by default; off (`controller.step_timing_groups = false`): a push changes nothing
+    assert _trot_controller().step_timing.groups
+    ctrl = _trot_controller("controller.step_timing_groups=false")
     t, x = swinging_state(ctrl)
     pushed = x.copy()
     pushed[4] += 0.6 * ctrl.mass

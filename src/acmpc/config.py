@@ -179,8 +179,9 @@ class ControllerConfig:
     ``step_timing``: land the swing in progress earlier (and shorten the next double
     and single support) when a two-step capture model says the planned timing
     cannot catch the measured capture point, with the ``step_timing_*`` limits
-    (`acmpc.step_timing.StepTimingSettings`); in a gait of more feet, land the swinging group earlier when
-    the capture point runs off the standing feet (`acmpc.step_timing.choose_group_touchdown`)."""
+    (`acmpc.step_timing.StepTimingSettings`); ``step_timing_groups``: in a gait of more feet, land the
+    swinging group earlier when the error from the plan (``step_timing_group_error``) runs off the standing
+    feet (`acmpc.step_timing.choose_group_touchdown`)."""
 
     adaptive: bool = True
     stability_constraints: bool = True
@@ -198,7 +199,7 @@ class ControllerConfig:
     step_timing_angular_momentum: bool = False  # the capture point counts the angular momentum to take out
     # gaits of more than two feet (a quadruped's trot, pace, bound, crawl): on (with step_timing), the error it
     # follows ("velocity" or "dcm", `acmpc.step_timing.StepTimingSettings`), the swinging group's earliest touchdown
-    step_timing_groups: bool = False
+    step_timing_groups: bool = True
     step_timing_group_error: str = "velocity"
     step_timing_group_min_remaining_s: float = 0.03  # [s] from now
     step_timing_group_min_swing_ratio: float = 0.5  # after its lift-off, as a fraction of its planned swing

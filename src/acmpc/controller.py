@@ -581,14 +581,14 @@ class AdaptiveMpcController:
         eps = 1e-9
         plan = self.plan
         now = plan.stance(t + eps)
-        # the DCM the feet must catch: a payload's weight holds the balanced CoM off the feet's centre
-        # (`payload_com_shift`), and that offset is not a push; theta_hat's horizontal part is not taken
-        # out (during a push it is the push)
-        xi = self.capture_point(x, angular=self.step_timing.angular_momentum) - self.weight_shift[:2]
         if plan.n_feet != 2:
             if self.step_timing.groups:
                 self._adapt_group_timing(t, x, now)
             return
+        # the DCM the feet must catch: a payload's weight holds the balanced CoM off the feet's centre
+        # (`payload_com_shift`), and that offset is not a push; theta_hat's horizontal part is not taken
+        # out (during a push it is the push)
+        xi = self.capture_point(x, angular=self.step_timing.angular_momentum) - self.weight_shift[:2]
         lo, hi = self._sole_box(0)
         swinging = [f for f, st in enumerate(now) if st is None]
         if len(swinging) == 1:
@@ -645,7 +645,8 @@ class AdaptiveMpcController:
 
     def _adapt_group_timing(self, t: float, x: np.ndarray, now: tuple[Footstep | None, ...]) -> None:
         """Step timing of a gait of more than two feet (`acmpc.step_timing.choose_group_touchdown`): land the
-        swinging group earlier when the DCM's error from the plan runs off the standing feet's hull."""
+        swinging group earlier when the error from the plan (``step_timing.group_error``) would carry the DCM off
+        the feet."""
         eps = 1e-9
         plan = self.plan
         swinging = [f for f, st in enumerate(now) if st is None]

@@ -29,15 +29,19 @@ it by at least ``margin_m`` (the smallest deficit; ties to the later, longer
 timing), so an undisturbed walk keeps its plan exactly.
 
 Gaits of more feet (a quadruped's trot, pace, bound or crawl; `choose_group_touchdown`): the plan's own
-DCM leaves a trot's standing diagonal every step and is caught by the next pair, so the model follows the
-DCM's error from the plan.  While a group swings, the CoP that would hold the error is the standing feet's
-centre (the plan's ZMP) plus the error; the standing feet's hull (for a trot's pair, their segment: the robot tips about that line)
-gives the point of it nearest that, and what it cannot give grows as e^(omega T).  The deficit is the
-distance from the plan's DCM plus that error at the group's touchdown to the hull of the standing feet and
-the group's planned footholds: how far the MPC's footstep adjustment (19) would have to carry the feet.  The group lands earlier when
-that beats the planned touchdown by ``margin_m``, no sooner than ``group_min_remaining_s`` from now and
-``group_min_swing_ratio`` of its planned swing after its lift-off; the next lift-off stays where it was
-planned, so the feet stand together for longer and the rest of the walk keeps its clock.
+DCM leaves a trot's standing diagonal every step and is caught by the next pair, so the model follows an
+error from the plan: by default the CoM velocity's error over omega (`StepTimingSettings.group_error =
+"velocity"`), what a push changes first; ``"dcm"``, the whole DCM error, also reads a heavy robot's lag
+behind its plan as a push and landed early at every step on Laikago's Table I cells (sims/CAMPAIGN.md).
+While a group swings, the CoP that would hold the error is the standing feet's centre (the plan's ZMP)
+plus the error; the standing feet's hull (for a trot's pair, their segment: the robot tips about that
+line) gives the point of it nearest that, and what it cannot give grows as e^(omega T).  The deficit is
+the distance from the plan's DCM plus that error at the group's touchdown to the hull of the standing feet
+and the group's planned footholds: how far the MPC's footstep adjustment (19) would have to carry the
+feet.  The group lands earlier when that beats the planned touchdown by ``margin_m``, no sooner than
+``group_min_remaining_s`` from now and ``group_min_swing_ratio`` of its planned swing after its lift-off;
+the next lift-off stays where it was planned, so the feet stand together for longer and the rest of the
+walk keeps its clock.
 """
 
 from __future__ import annotations
@@ -80,7 +84,7 @@ class StepTimingSettings:
     candidates: int = 8
     lateral_only: bool = True
     angular_momentum: bool = False
-    groups: bool = False
+    groups: bool = True
     group_error: str = "velocity"
     group_min_remaining_s: float = 0.03
     group_min_swing_ratio: float = 0.5
@@ -311,7 +315,8 @@ def choose_group_touchdown(
     """A gait of more than two feet, while a group swings at time t [s]: when the group should land (None:
     keep the plan).
 
-    ``xi_err`` (2,) [m]: the measured DCM minus the plan's, now (world); ``xi_ref``: the plan's DCM (2,) [m] at a
+    ``xi_err`` (2,) [m]: the error from the plan now (world): the measured DCM minus the plan's, or its velocity
+    part, the CoM velocity's error over omega (`StepTimingSettings.group_error`); ``xi_ref``: the plan's DCM (2,) [m] at a
     time [s]; ``standing`` (k, 2) [m]: where the standing feet's contacts are; ``landing`` (g, 2) [m]: the
     swinging group's planned footholds; lift_off_s / touchdown_s [s]: the group's planned swing.  The plan's
     CoP is the standing feet's centre z (`acmpc.planning.plan_trot`; taken where the feet stand, which the MPC's
