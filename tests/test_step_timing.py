@@ -47,6 +47,11 @@ def test_hull_distance_and_nearest_point() -> None:
     assert hull_distance(np.array([2.0, 0.5]), square) == pytest.approx(1.0)
     assert hull_distance(np.array([2.0, 2.0]), square) == pytest.approx(math.sqrt(2.0))
     np.testing.assert_allclose(hull_nearest(np.array([0.5, -3.0]), square), [0.5, 0.0])
+    # degenerate hulls: a segment (two point feet), beyond its end on its own line; one point, given twice
+    segment = np.array([[0.0, 0.0], [1.0, 0.0]])
+    np.testing.assert_allclose(hull_nearest(np.array([2.0, 0.0]), segment), [1.0, 0.0])
+    np.testing.assert_allclose(hull_nearest(np.array([0.5, 0.0]), segment), [0.5, 0.0])
+    assert hull_distance(np.array([0.0, 0.3]), np.array([[0.0, 0.1], [0.0, 0.1]])) == pytest.approx(0.2)
 
 
 def test_region_clamp_and_corners_follow_the_yaw() -> None:

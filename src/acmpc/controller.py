@@ -483,11 +483,7 @@ class AdaptiveMpcController:
         r = self.recovery
         if not r.enabled or self.feet is None or self.command is None or t < self._recovering_until:
             return
-        omega = self._omega()
-        c_ref, v_ref, _ = self.reference.sample(t)
-        xi = self.capture_point(x)
-        xi_ref = (c_ref + self.com_shift)[:2] + v_ref[:2] / omega
-        err = xi - xi_ref
+        err = self.capture_point(x) - self._plan_capture_point(t)
         if float(np.hypot(*err)) <= r.threshold_m:
             return
         cmd = self.command
@@ -630,8 +626,13 @@ class AdaptiveMpcController:
             phase, first = "double_support", land
         else:
             return
+        self._retime(t, moves, phase, foot, first, choice)
+
+    def _retime(self, t: float, moves: list[tuple[float, float]], phase: str, foot: int, first: Footstep, choice) -> None:
+        """Apply a step-timing choice (`retime_walk` of the plan's events ``moves``, (old, new) [s]) and log it in
+        ``retimes``, unless no event moves at least 0.02 s earlier (not worth a change)."""
         if all(new > old - 0.02 for old, new in moves):
-            return  # not worth a change
+            return
         self.plan, self.reference = retime_walk(self.plan, self.reference, t, moves)
         self.retimes.append(dict(t=float(t), phase=phase, foot=int(foot), footstep=int(first.index),
                                  events_s=[(float(a), float(b)) for a, b in moves],
@@ -667,17 +668,14 @@ class AdaptiveMpcController:
             err = self.capture_point(x, angular=self.step_timing.angular_momentum) - self._plan_capture_point(t)
         choice = choose_group_touchdown(self.step_timing, t, err, self._plan_capture_point, self.reference.com_height,
                                         standing, landing, lift, t_land)
-        if choice is None or choice.event_s > t_land - 0.02:
-            return  # keep the plan, or not worth a change
+        if choice is None:
+            return
         # the next lift-off stays where it was planned: the feet stand together for longer, and the rest of the
         # walk keeps its clock (landing early and lifting the next group as much earlier leaves the four-foot
         # stance as short as planned)
         lifts = [f.t_end for f in plan.footsteps if t_land + eps < f.t_end < math.inf]
         moves = [(t_land, choice.event_s)] + ([(min(lifts), min(lifts))] if lifts else [])
-        self.plan, self.reference = retime_walk(self.plan, self.reference, t, moves)
-        self.retimes.append(dict(t=float(t), phase="group_swing", foot=int(swinging[0]), footstep=int(lands[0].index),
-                                 events_s=[(float(a), float(b)) for a, b in moves],
-                                 deficit_m=(float(choice.deficit_planned_m), float(choice.deficit_m))))
+        self._retime(t, moves, "group_swing", swinging[0], lands[0], choice)
 
     # ----------------------------------------------------------- tick
     def _headings(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

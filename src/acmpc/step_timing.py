@@ -198,9 +198,11 @@ def capture_deficit(
 def hull_nearest(p: np.ndarray, points: np.ndarray) -> np.ndarray:
     """The point of the convex hull of ``points`` (k, 2) nearest p (2,) [m] (p itself inside)."""
     hull = _hull(points)  # plain floats: a handful of 2-vectors per call, every MPC tick
+    if not hull:  # all points on one spot (e.g. one point foot): the hull is that point
+        return np.asarray(points, float).reshape(-1, 2)[0].copy()
     px, py = (float(v) for v in np.asarray(p, float))
     n = len(hull)
-    inside = True
+    inside = n >= 3  # a segment (two standing point feet) or a point has no inside: the nearest edge point counts
     best, arg = math.inf, None
     for i in range(n):
         (ax, ay), (bx, by) = hull[i], hull[(i + 1) % n]
@@ -329,8 +331,7 @@ def choose_group_touchdown(
     standing = np.asarray(standing, float).reshape(-1, 2)
     z = standing.mean(axis=0)
     feet = np.vstack([standing, np.asarray(landing, float).reshape(-1, 2)])
-    # one standing foot (or all on one spot): the CoP is that point; `hull_nearest` needs two distinct points
-    p = standing[0] if np.ptp(standing, axis=0).max() < 1e-9 else hull_nearest(z + err, standing)
+    p = hull_nearest(z + err, standing)  # one standing foot: that point
     held = p - z
     rest = err - held
 
