@@ -251,13 +251,49 @@ def test_putdown_cells_carry_the_box_from_the_start_and_put_it_down_while_walkin
     assert len(profiles) == 4 and all(len(v) == 1 for v in profiles.values())  # paired across controllers
     assert len({next(iter(v)) for v in profiles.values()}) == 4  # and different between trials
     p = camp.sample_params(1, 0)
-    assert list(p)[-2:] == ["putdown_phase", "putdown_ramp_s"]
+    assert list(p)[-3:] == ["putdown_phase", "putdown_ramp_s", "lateral_unit"]
+
+
+def test_speed_range_and_lateral_speed_draws_keep_every_other_parameter():
+    """--speed-range and --lateral-max: each trial's forward speed is its U(0.1, 0.3) draw mapped onto the
+    range, its lateral speed U(-v, v) a draw after all the others; the defaults give the paper's trials
+    (the same overrides, no lateral speed), and every other parameter stays what the seed gave."""
+    from acmpc.config import load_scenario
+
+    cfg = str(ROOT / "configs" / "pybullet" / "a1_trot_payload.toml")
+    base = dict(config=cfg, trials=6, sim="pybullet", kinds=("trunk",), fractions=(0.2,), controllers=("adaptive",),
+                seed=4, body_mass_kg=13.7)
+    plain = camp.trial_specs(camp.CampaignSpec(**base))
+    assert plain == camp.trial_specs(camp.CampaignSpec(**base, speed_range=(0.1, 0.3), lateral_max=0.0))
+    assert not any(o.startswith("walk.lateral_speed") for s in plain for o in camp.trial_overrides(s))
+    omni = camp.trial_specs(camp.CampaignSpec(**base, speed_range=(-0.2, 0.4), lateral_max=0.15))
+    fwd, lat = [], []
+    for a, b in zip(plain, omni):
+        pa, pb = a["params"], b["params"]
+        assert {k: v for k, v in pa.items() if k != "forward_speed"} == {k: v for k, v in pb.items() if k not in ("forward_speed", "lateral_speed")}
+        u = (pa["forward_speed"] - 0.1) / 0.2
+        assert pb["forward_speed"] == pytest.approx(-0.2 + 0.6 * u, abs=1e-12)
+        assert pb["lateral_speed"] == pytest.approx(0.15 * pa["lateral_unit"], abs=1e-12)
+        walk = load_scenario(cfg, camp.trial_overrides(b)).walk
+        assert walk.forward_speed == pb["forward_speed"] and walk.lateral_speed == pb["lateral_speed"]
+        fwd.append(walk.forward_speed)
+        lat.append(walk.lateral_speed)
+        # the push instant does not depend on the speeds
+        assert [o for o in camp.trial_overrides(a) if o.startswith("push.start_s")] == \
+            [o for o in camp.trial_overrides(b) if o.startswith("push.start_s")]
+    assert min(fwd) >= -0.2 and max(fwd) <= 0.4 and max(map(abs, lat)) <= 0.15
+    assert min(fwd) < 0.1 and any(v < 0 for v in lat) and any(v > 0 for v in lat)  # the draws spread over the ranges
+    for bad, needle in (({"speed_range": (0.3, 0.1)}, "--speed-range"), ({"speed_range": (0.1,)}, "--speed-range"),
+                        ({"lateral_max": -0.1}, "--lateral-max"), ({"lateral_max": float("nan")}, "--lateral-max")):
+        with pytest.raises(ValueError, match=needle):
+            camp.CampaignSpec(**base, **bad)
 
 
 @pytest.mark.parametrize("flags,needle", [
     (["--fractions", "-0.1"], "--fractions"), (["--fractions", "abc"], "--fractions"), (["--push-levels", "50,x"], "--push-levels"),
     (["--trials", "0"], "--trials"), (["--workers", "0"], "--workers"), (["--push-max", "-5"], "--push-max"),
     (["--jitter", "nan"], "--jitter"), (["--trial-timeout", "-1"], "--trial-timeout"), (["--max-h-err", "0"], "--max-h-err"),
+    (["--speed-range", "0.3,0.1"], "--speed-range"), (["--speed-range", "fast"], "--speed-range"), (["--lateral-max", "-1"], "--lateral-max"),
     (["--report"], "--report"),  # no trials.jsonl there
     (["--out", "A_FILE"], "--out"),  # a file, not a directory
 ])

@@ -15,7 +15,9 @@ push magnitude).  Each cell runs
 ``--trials`` randomized trials per controller; trial ``i`` of a cell has the
 same random parameters for every controller (paired comparison):
 
-- forward speed U(0.1, 0.3) m/s, yaw rate U(-0.2, 0.2) rad/s;
+- forward speed U(0.1, 0.3) m/s (``--speed-range lo,hi``: U(lo, hi), negative for
+  backwards), yaw rate U(-0.2, 0.2) rad/s, lateral speed 0 (``--lateral-max v``:
+  U(-v, v) m/s, drawn after every other parameter, so the others stay the same);
 - point jitter: the front load's application point moves by U(-j, j) per axis
   (``--jitter``, default 0.03 m; the box is held by the hands, no jitter);
 - a push: time U(0.2, 0.8) of the walk phase, horizontal direction U(0, 2 pi),
@@ -86,6 +88,7 @@ PUSH_PAYLOAD_KG = 10.0
 FRONT_OFFSET = (0.35, 0.0, 0.0)
 QUIET = ["output.plots=false", "output.progress=false", "output.video=false"]
 PUSH_DURATION_S = 0.2
+SPEED_RANGE = (0.1, 0.3)  # [m/s] the paper's protocol: forward speed U(0.1, 0.3)
 SUMMARY_KEYS = ("fell", "com_height_err_final_m", "distance_m", "theta_rel_err", "theta_err_N", "qp_failures", "duration_s", "wall_time_s",
                 "adaptation_held_ticks", "wbc_failures", "wbc_limits_relaxed", "wbc_torque_limits_dropped", "leg_clearance_min_m", "leg_penetration_ticks",
                 "start_delay_s")
@@ -107,6 +110,8 @@ class CampaignSpec:
     push_max_N: float = 80.0
     push_max_weight: float | None = None  # set: the push maximum is this fraction of the robot's weight (replaces push_max_N)
     push_levels: tuple[float, ...] = (50.0, 100.0, 150.0, 175.0, 200.0)  # [N] cells of the push kinds
+    speed_range: tuple[float, float] = SPEED_RANGE  # [m/s] forward speed U(lo, hi) (heading frame)
+    lateral_max: float = 0.0  # [m/s] lateral speed U(-v, v) (heading frame, + to the left); 0: the config's
     body_mass_kg: float | None = None
     timeout_s: float | None = 180.0  # [s] wall clock per trial (a stalled simulation is a failed trial)
     extra: dict = field(default_factory=dict)
@@ -121,6 +126,11 @@ class CampaignSpec:
         for flag, v in (("--push-max", self.push_max_N), ("--jitter", self.jitter_m)):
             if not is_number(v) or v < 0:
                 raise ValueError(f"{flag}: must be a number >= 0, got {v!r}")
+        lo_hi = tuple(self.speed_range)
+        if len(lo_hi) != 2 or not all(is_number(v) for v in lo_hi) or lo_hi[0] > lo_hi[1]:
+            raise ValueError(f"--speed-range: expected lo,hi [m/s] with lo <= hi, got {list(lo_hi)!r}")
+        if not is_number(self.lateral_max) or self.lateral_max < 0:
+            raise ValueError(f"--lateral-max: must be a number >= 0 [m/s], got {self.lateral_max!r}")
         if self.timeout_s is not None and (not is_number(self.timeout_s) or self.timeout_s <= 0):
             raise ValueError(f"--trial-timeout: must be a number > 0 [s] (0 on the command line: none), got {self.timeout_s!r}")
 
@@ -173,7 +183,20 @@ def sample_params(seed: int, trial: int) -> dict[str, float]:
         # drawn after the others, so every earlier parameter of a trial is what it was before they existed
         putdown_phase=float(rng.uniform(0.2, 0.8)),  # "putdown": when, as a fraction of the walk phase
         putdown_ramp_s=float(rng.uniform(0.0, 1.0)),  # "putdown": over how long [s]
+        lateral_unit=float(rng.uniform(-1.0, 1.0)),  # lateral speed / `CampaignSpec.lateral_max`
     )
+
+
+def trial_velocity(params: dict[str, float], speed_range: tuple[float, float] = SPEED_RANGE,
+                   lateral_max: float = 0.0) -> tuple[float, float]:
+    """A trial's forward and lateral speed [m/s] (heading frame): its forward draw U(0.1, 0.3) mapped
+    linearly onto ``speed_range`` (the draw itself for the default range), its lateral draw times
+    ``lateral_max``."""
+    forward = params["forward_speed"]
+    if tuple(speed_range) != SPEED_RANGE:
+        u = (forward - SPEED_RANGE[0]) / (SPEED_RANGE[1] - SPEED_RANGE[0])
+        forward = float(speed_range[0] + u * (speed_range[1] - speed_range[0]))
+    return forward, float(lateral_max * params["lateral_unit"])
 
 
 def trial_overrides(spec: dict) -> list[str]:
@@ -184,8 +207,13 @@ def trial_overrides(spec: dict) -> list[str]:
     p = spec["params"]
     kind = "box" if spec["kind"] in PUSH_KINDS else spec["kind"]
     base = [*spec["overrides"], f"sim=\"{spec['sim']}\"", *KINDS[kind], *CONTROLLERS.get(spec["controller"], []), *QUIET]
-    walk = dataclasses.replace(load_scenario(spec["config"], base).walk, forward_speed=p["forward_speed"], yaw_rate=p["yaw_rate"])
+    walk = load_scenario(spec["config"], base).walk
+    lateral = p.get("lateral_speed", 0.0)
+    walk = dataclasses.replace(walk, forward_speed=p["forward_speed"], yaw_rate=p["yaw_rate"],
+                               lateral_speed=lateral if lateral else walk.lateral_speed)
     out = [*base, f"payload.mass={spec['mass_kg']}", f"walk.forward_speed={p['forward_speed']}", f"walk.yaw_rate={p['yaw_rate']}"]
+    if lateral:
+        out.append(f"walk.lateral_speed={lateral}")
     if spec["kind"] == "front":
         j = spec["jitter_m"]
         off = [FRONT_OFFSET[0] + j * p["jitter_x"], FRONT_OFFSET[1] + j * p["jitter_y"], FRONT_OFFSET[2] + j * p["jitter_z"]]
@@ -238,6 +266,9 @@ def trial_specs(c: CampaignSpec) -> list[dict]:
     specs = []
     for i in range(c.trials):
         params = sample_params(c.seed, i)
+        params["forward_speed"], lateral = trial_velocity(params, c.speed_range, c.lateral_max)
+        if lateral:
+            params["lateral_speed"] = lateral
         for kind in c.kinds:
             # payload kinds: one cell per payload fraction; push kinds: a 10 kg box, one cell per push magnitude
             cells = [(float(f), round(float(f) * m_body, 2), None) for f in c.fractions] if kind in KINDS else \
@@ -652,6 +683,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controllers", default=None, help="nominal,adaptive (+ placo with --sim pybullet, the default there)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override for every trial, e.g. walk.n_steps=4")
     p.add_argument("--jitter", type=float, default=0.03, help="front-load point jitter U(-j, j) per axis [m]")
+    p.add_argument("--speed-range", default="0.1,0.3", metavar="LO,HI",
+                   help="forward speed U(lo, hi) [m/s] per trial (negative: backwards, written --speed-range=-0.2,0); the default is the paper's protocol")
+    p.add_argument("--lateral-max", type=float, default=0.0, metavar="V",
+                   help="lateral speed U(-v, v) [m/s] per trial (0: the config's lateral speed)")
     p.add_argument("--push-max", type=float, default=80.0, help="push magnitude U(0, max) [N] (PyBullet)")
     p.add_argument("--push-max-weight", type=float, default=None, metavar="FRACTION",
                    help="instead of --push-max: the maximum as a fraction of the robot's weight (0.25: a quarter of m g)")
@@ -702,6 +737,7 @@ def main(args: argparse.Namespace) -> int:
             fractions=_numbers("--fractions", args.fractions), controllers=tuple(ctls.split(",")),
             overrides=tuple(args.overrides), jitter_m=args.jitter, push_max_N=args.push_max, push_max_weight=args.push_max_weight,
             push_levels=_numbers("--push-levels", args.push_levels),
+            speed_range=_numbers("--speed-range", args.speed_range), lateral_max=args.lateral_max,
             timeout_s=args.trial_timeout or None,
         )
     except ValueError as exc:
