@@ -64,6 +64,8 @@ def test_smoke_campaign_centroidal(tmp_path):
         assert (tmp_path / name).exists(), name
     recs = camp.load_records(tmp_path / "trials.jsonl")
     assert len(recs) == 4 and all(r["error"] is None for r in recs)
+    # each record carries the run's CoM tracking: a walk that stands but lags its plan shows here
+    assert all(0.0 < r["com_err_rms_m"] <= r["com_err_max_m"] for r in recs)
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
     assert len(rows) == 4 and all(int(r["n"]) == 1 for r in rows)
     by = {(r["fraction"], r["controller"]): r for r in rows}

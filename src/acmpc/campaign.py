@@ -89,7 +89,7 @@ FRONT_OFFSET = (0.35, 0.0, 0.0)
 QUIET = ["output.plots=false", "output.progress=false", "output.video=false"]
 PUSH_DURATION_S = 0.2
 SPEED_RANGE = (0.1, 0.3)  # [m/s] the paper's protocol: forward speed U(0.1, 0.3)
-SUMMARY_KEYS = ("fell", "com_height_err_final_m", "distance_m", "theta_rel_err", "theta_err_N", "qp_failures", "duration_s", "wall_time_s",
+SUMMARY_KEYS = ("fell", "com_height_err_final_m", "com_err_rms_m", "com_err_max_m", "distance_m", "theta_rel_err", "theta_err_N", "qp_failures", "duration_s", "wall_time_s",
                 "adaptation_held_ticks", "wbc_failures", "wbc_limits_relaxed", "wbc_torque_limits_dropped", "leg_clearance_min_m", "leg_penetration_ticks",
                 "start_delay_s")
 

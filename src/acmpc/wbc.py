@@ -79,7 +79,9 @@ class WbcSettings:
     w_com: float = 10.0
     w_swing: float = 1.0e3
     w_torso: float = 10.0
-    w_pelvis: float = 10.0  # pelvis (base link) orientation: planned heading, upright (0: no task)
+    # pelvis (base link) orientation: planned heading, upright (0: no task).  Where the torso task's body is the
+    # root link's (a quadruped's trunk, G1) both tasks act on one body and their weights add (20 by default)
+    w_pelvis: float = 10.0
     w_posture: float = 1.0e-1
     w_posture_arms: float = 1.0e-1  # the posture weight of the arm joints (`WholeBodyController` ``arm_frames``)
     w_reg: float = 1.0e-5
