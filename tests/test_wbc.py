@@ -275,3 +275,56 @@ def test_joint_damping_is_in_the_dynamics(talos) -> None:
     np.testing.assert_allclose(on.v_dot, off.v_dot, atol=1e-7)
     np.testing.assert_allclose(on.forces, off.forces, atol=1e-5)
     np.testing.assert_allclose(on.tau - off.tau, damping * v[6:], atol=1e-5)
+
+
+def _go2_wbc(**kw):
+    from acmpc.contacts import sphere_foot
+    from acmpc.robot import load_quadruped, quadruped_preset, resolve_robot_path
+
+    params = load_quadruped(quadruped_preset("go2"))
+    spec = params.spec
+    model = pin.buildModelFromUrdf(resolve_robot_path(spec.urdf), pin.JointModelFreeFlyer())
+    contacts = ContactSet(tuple(sphere_foot(f, c, spec.foot_radius) for f, c in zip(spec.foot_frames, spec.foot_centres)))
+    wbc = WholeBodyController(model, contacts, spec.trunk_frame, np.asarray(params.q_ref, float),
+                              dataclasses.replace(WbcSettings(), **kw))
+    return wbc, model, np.asarray(params.q_ref, float)
+
+
+def test_composite_inertia_is_pinocchios_centroidal_inertia() -> None:
+    from acmpc.wbc import composite_inertia
+
+    _, model, q_ref = _go2_wbc()
+    d = model.createData()
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        q = q_ref.copy()
+        q[7:] += rng.uniform(-0.5, 0.5, model.nq - 7)
+        q[3:7] = pin.Quaternion(pin.rpy.rpyToMatrix(*rng.uniform(-0.6, 0.6, 3))).coeffs()
+        pin.crba(model, d, q)
+        M = np.triu(d.M) + np.triu(d.M, 1).T
+        pin.forwardKinematics(model, d, q)
+        I = composite_inertia(M, d.oMi[1].rotation)
+        pin.ccrba(model, d, q, np.zeros(model.nv))
+        assert np.allclose(I, d.Ig.inertia, atol=1e-12)
+
+
+def test_torso_feedforward_lets_a_trot_stance_take_a_sideways_force() -> None:
+    """Two diagonal point feet cannot cancel the moment of a sideways force about their line: without the
+    feed-forward the trunk-orientation tasks refuse most of the MPC's sideways force; with it the whole-body
+    QP realises it (sims/CAMPAIGN.md, "held-out commands")."""
+    realised = {}
+    for ff in (False, True):
+        wbc, model, q = _go2_wbc(torso_feedforward=ff, w_force=10.0)
+        d = model.createData()
+        com = pin.centerOfMass(model, d, q)
+        m = sum(i.mass for i in model.inertias)
+        f = np.zeros((4, 3))
+        f[[0, 3], 2] = m * 9.81 / 2  # FL and RR stand
+        f[[0, 3], 1] = 10.0  # 20 N to the left
+        cmd = WbcCommand(stance=(True, False, False, True), forces=f, com=np.asarray(com), com_vel=np.zeros(3),
+                         com_acc=np.array([0.0, 20.0 / m, 0.0]), heading=0.0, swing=(None, None, None, None))
+        out = wbc.compute(q, np.zeros(model.nv), cmd)
+        assert out.status == "solved"
+        realised[ff] = out.forces.sum(0)[1]
+    # standing still, force weight 10: 10.5 N of 20 without, 16.2 N with (the legs' own inertia takes the rest)
+    assert realised[False] < 12.0 and realised[True] > 15.0, realised

@@ -114,6 +114,10 @@ class WbcSettings:
     # leave the damping in place, which Talos's heavy-box walks rely on (sims/CAMPAIGN.md, "joint damping");
     # on for light damped links that PyBullet's damping shakes (B1-Z1's wrist and gripper)
     joint_damping: bool = False
+    # the trunk-orientation tasks (torso and pelvis) add the angular acceleration the commanded forces' moment
+    # about the CoM (with the payload estimate's) gives the robot's composite inertia, legs locked: the tasks then
+    # let the body take the moment the MPC plans instead of fighting its forces (off: they hold the trunk still)
+    torso_feedforward: bool = False
     solver: str = "quadprog"
 
     def __post_init__(self) -> None:
@@ -472,6 +476,9 @@ class WholeBodyController:
             e_rot = R_des @ pin.log3(R_des.T @ oMf.rotation) * -1.0
             a_ang = s.kp_swing * e_rot + s.kd_swing * (np.array([0.0, 0.0, tgt.yaw_rate]) - vel[3:])
             task(J, np.concatenate([a_lin, a_ang]) - drift, s.w_swing)
+        # the commanded forces' moment about the CoM as an angular acceleration of the whole body, legs locked
+        # (world; `WbcSettings.torso_feedforward`)
+        w_ff = self._moment_acceleration(M, frames, lay, r, cmd) if s.torso_feedforward and nf else 0.0
         # CoM
         com, vcom = d.com[0], d.vcom[0]
         a_com = cmd.com_acc + s.kp_com * (cmd.com - com) + s.kd_com * (cmd.com_vel - vcom)
@@ -484,11 +491,11 @@ class WholeBodyController:
         R_head = rot_z(cmd.heading)
         R_des = R_head @ _rot_y(-lean)
         e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
-        task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_torso)
+        task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:] + w_ff, s.w_torso)
         if s.w_pelvis > 0:  # pelvis: upright, planned heading (without it the pelvis yaws off the feet in turns)
             J, drift, vel, oMf = self._frame(self.base_id, v)
             e_rot = -(R_head @ pin.log3(R_head.T @ oMf.rotation))
-            task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:], s.w_pelvis)
+            task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:] + w_ff, s.w_pelvis)
         sw = np.array(task_s)
         Jw = np.concatenate(task_J)
         Jw *= sw[:, None]
@@ -607,6 +614,15 @@ class WholeBodyController:
                          limits_relaxed=relaxed and x is not None, at_limit=at_limit,
                          torque_limits_dropped=torques_dropped and x is not None)
 
+    def _moment_acceleration(self, M: np.ndarray, frames: dict, lay: "_Layout", r: np.ndarray, cmd: WbcCommand) -> np.ndarray:
+        """[rad/s^2] (world): the moment about the CoM of the commanded forces at the stance points (and of the
+        payload estimate, ``cmd.payload_moment``) over the robot's composite rotational inertia about its CoM
+        (`composite_inertia`)."""
+        d = self.data
+        points = np.stack([frames[f][3].translation for f in lay.stance_feet])[lay.slot_of_point] + r
+        moment = np.cross(points - d.com[0], cmd.forces[lay.points]).sum(0) + np.asarray(cmd.payload_moment, float)
+        return np.linalg.solve(composite_inertia(M, d.oMi[1].rotation), moment)
+
     def _solve(self, H: np.ndarray, g: np.ndarray, C: np.ndarray, c: np.ndarray, n_eq: int) -> tuple[np.ndarray | None, str, float]:
         """``min 1/2 x'Hx + g'x  s.t.  C[:n_eq] x = c[:n_eq], C[n_eq:] x >= c[n_eq:]``: quadprog called
         directly (the small dense case it is fastest at), else the backend layer."""
@@ -623,6 +639,17 @@ class WholeBodyController:
         if result.status is QPStatus.SOLVED and result.x is not None:
             return result.x, "solved", ms
         return None, result.status.value, ms
+
+
+def composite_inertia(M: np.ndarray, R_base: np.ndarray) -> np.ndarray:
+    """[kg m^2] (world): the whole robot's rotational inertia about its CoM with the joints locked (Pinocchio's
+    ``data.Ig`` of ``ccrba``), from the free-flyer block of the joint-space inertia ``M`` (``crba``, base frame:
+    the mass m, ``-m [c]x`` and the inertia about the base origin), shifted to the CoM and turned by the base's
+    world rotation ``R_base``."""
+    m = M[0, 0]
+    cx = -M[0:3, 3:6] / m  # [c]x, the CoM in the base frame
+    I_com = M[3:6, 3:6] + m * (cx @ cx)  # I_o - m [c]x' [c]x
+    return R_base @ I_com @ R_base.T
 
 
 @dataclass(frozen=True, eq=False)
