@@ -64,6 +64,8 @@ def test_smoke_campaign_centroidal(tmp_path):
         assert (tmp_path / name).exists(), name
     recs = camp.load_records(tmp_path / "trials.jsonl")
     assert len(recs) == 4 and all(r["error"] is None for r in recs)
+    meta = json.loads((tmp_path / "campaign.json").read_text())
+    assert meta["speed_range"] == [0.1, 0.3] and meta["lateral_max"] == 0.0
     # each record carries the run's CoM tracking: a walk that stands but lags its plan shows here
     assert all(0.0 < r["com_err_rms_m"] <= r["com_err_max_m"] for r in recs)
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
@@ -285,6 +287,11 @@ def test_speed_range_and_lateral_speed_draws_keep_every_other_parameter():
             [o for o in camp.trial_overrides(b) if o.startswith("push.start_s")]
     assert min(fwd) >= -0.2 and max(fwd) <= 0.4 and max(map(abs, lat)) <= 0.15
     assert min(fwd) < 0.1 and any(v < 0 for v in lat) and any(v > 0 for v in lat)  # the draws spread over the ranges
+    # on the command line a range may start with a minus sign
+    from acmpc.cli import _join_negative_values, _parser
+
+    args = _parser().parse_args(_join_negative_values(["campaign", cfg, "--speed-range", "-0.2,0.4", "--lateral-max", "0.15"]))
+    assert args.speed_range == "-0.2,0.4" and args.lateral_max == 0.15
     for bad, needle in (({"speed_range": (0.3, 0.1)}, "--speed-range"), ({"speed_range": (0.1,)}, "--speed-range"),
                         ({"lateral_max": -0.1}, "--lateral-max"), ({"lateral_max": float("nan")}, "--lateral-max")):
         with pytest.raises(ValueError, match=needle):

@@ -488,7 +488,7 @@ def run_campaign(c: CampaignSpec, out_dir: Path, workers: int = 1, backend: str 
         config=str(c.config), sim=c.sim, trials=c.trials, seed=c.seed, kinds=list(c.kinds), fractions=list(c.fractions),
         controllers=list(c.controllers), overrides=list(c.overrides), jitter_m=c.jitter_m,
         push_max_N=next((sp["push_max_N"] for sp in every_spec), c.push_max_N), push_max_weight=c.push_max_weight,
-        push_levels=list(c.push_levels),
+        push_levels=list(c.push_levels), speed_range=list(c.speed_range), lateral_max=c.lateral_max,
         body_mass_kg=next((s["mass_kg"] / s["fraction"] for s in every_spec if s["fraction"]), c.body_mass_kg),
         workers=workers, backend=backend, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     ), indent=1) + "\n")
@@ -684,7 +684,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override for every trial, e.g. walk.n_steps=4")
     p.add_argument("--jitter", type=float, default=0.03, help="front-load point jitter U(-j, j) per axis [m]")
     p.add_argument("--speed-range", default="0.1,0.3", metavar="LO,HI",
-                   help="forward speed U(lo, hi) [m/s] per trial (negative: backwards, written --speed-range=-0.2,0); the default is the paper's protocol")
+                   help="forward speed U(lo, hi) [m/s] per trial (negative: backwards, e.g. -0.2,0.3); the default is the paper's protocol")
     p.add_argument("--lateral-max", type=float, default=0.0, metavar="V",
                    help="lateral speed U(-v, v) [m/s] per trial (0: the config's lateral speed)")
     p.add_argument("--push-max", type=float, default=80.0, help="push magnitude U(0, max) [N] (PyBullet)")

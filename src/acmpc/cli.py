@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         from acmpc_solvers.bench import main as bench_main
 
         return int(bench_main(argv[1:]) or 0)
-    args = _parser().parse_args(argv)
+    args = _parser().parse_args(_join_negative_values(argv))
     if args.command == "solvers":
         from .qp import available_backends
 
@@ -58,6 +58,24 @@ def main(argv: list[str] | None = None) -> int:
 
         return campaign_main(args)
     return _run(args)
+
+
+# flags whose value may start with a minus sign: argparse takes "-0.2,0.3" for a flag, so it is joined to its flag
+_SIGNED_VALUE_FLAGS = ("--speed-range",)
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--speed-range -0.2,0.3`` -> ``--speed-range=-0.2,0.3`` (what argparse can read)."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in _SIGNED_VALUE_FLAGS and i + 1 < len(argv) and argv[i + 1].startswith("-") and argv[i + 1][1:2] in "0123456789.":
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
 
 
 def _run(args: argparse.Namespace) -> int:
