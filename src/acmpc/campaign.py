@@ -207,13 +207,10 @@ def trial_overrides(spec: dict) -> list[str]:
     p = spec["params"]
     kind = "box" if spec["kind"] in PUSH_KINDS else spec["kind"]
     base = [*spec["overrides"], f"sim=\"{spec['sim']}\"", *KINDS[kind], *CONTROLLERS.get(spec["controller"], []), *QUIET]
-    walk = load_scenario(spec["config"], base).walk
-    lateral = p.get("lateral_speed", 0.0)
-    walk = dataclasses.replace(walk, forward_speed=p["forward_speed"], yaw_rate=p["yaw_rate"],
-                               lateral_speed=lateral if lateral else walk.lateral_speed)
+    walk = dataclasses.replace(load_scenario(spec["config"], base).walk, forward_speed=p["forward_speed"], yaw_rate=p["yaw_rate"])
     out = [*base, f"payload.mass={spec['mass_kg']}", f"walk.forward_speed={p['forward_speed']}", f"walk.yaw_rate={p['yaw_rate']}"]
-    if lateral:
-        out.append(f"walk.lateral_speed={lateral}")
+    if "lateral_speed" in p:  # a campaign with --lateral-max (the walk's timing and heading below do not depend on it)
+        out.append(f"walk.lateral_speed={p['lateral_speed']}")
     if spec["kind"] == "front":
         j = spec["jitter_m"]
         off = [FRONT_OFFSET[0] + j * p["jitter_x"], FRONT_OFFSET[1] + j * p["jitter_y"], FRONT_OFFSET[2] + j * p["jitter_z"]]
