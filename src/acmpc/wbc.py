@@ -280,6 +280,7 @@ class WholeBodyController:
         self._frame_ids: dict[str, int] = {}
         self._layouts: dict[tuple[bool, ...], _Layout] = {}
         self.loop: tuple[int, int] | None = None  # `close_loop`: the frame ids of the two holding links
+        self._heading: tuple[float, np.ndarray] = (math.nan, np.eye(3))  # the last heading [rad] and its rot_z
 
     def close_loop(self, frame_a: str, frame_b: str) -> None:
         """Both frames hold one rigid object (the box in both hands): a closed kinematic loop.
@@ -334,9 +335,15 @@ class WholeBodyController:
 
     def _layout(self, stance: tuple[bool, ...]) -> "_Layout":
         """The index arrays of one stance pattern (built on its first use)."""
-        lay = self._layouts.get(stance)
+        try:
+            lay = self._layouts.get(stance)  # a tuple of bools (numpy's hash and compare as Python's)
+        except TypeError:  # a list
+            lay = None
         if lay is None:
-            lay = self._layouts[stance] = _Layout.build(self, stance)
+            stance = tuple(bool(x) for x in stance)
+            lay = self._layouts.get(stance)
+            if lay is None:
+                lay = self._layouts[stance] = _Layout.build(self, stance)
         return lay
 
     def _kinematics(self, q: np.ndarray, v: np.ndarray) -> None:
@@ -365,15 +372,13 @@ class WholeBodyController:
         """
         s = self.settings
         h, hv, mg = s.limit_horizon_s, s.velocity_horizon_s, s.limit_margin_rad
-        qj = q[self._lim_q]
+        h2 = h**2
         vj = v[self._lim_v]
-        qn = qj + vj * h  # finite q, v: no inf - inf below
-        a_hi_p = 2.0 * (self.q_max - mg - qn) / h**2
-        a_lo_p = 2.0 * (self.q_min + mg - qn) / h**2
-        a_hi_v = (self.v_max - vj) / hv
-        a_lo_v = (-self.v_max - vj) / hv
-        a_hi = np.minimum(a_hi_p, a_hi_v)
-        a_lo = np.maximum(a_lo_p, a_lo_v)
+        qn = q[self._lim_q] + vj * h  # finite q, v: no inf - inf below
+        a_hi_p = 2.0 * (self.q_max - mg - qn) / h2  # q_max, q_min, v_max, tau_max: read each call (may be changed)
+        a_lo_p = 2.0 * (self.q_min + mg - qn) / h2
+        a_hi = np.minimum(a_hi_p, (self.v_max - vj) / hv)
+        a_lo = np.maximum(a_lo_p, (-self.v_max - vj) / hv)
         clash = a_lo > a_hi
         if clash.any():
             a_hi = np.where(clash, a_hi_p, a_hi)
@@ -398,7 +403,7 @@ class WholeBodyController:
         if self.damping is not None:  # the joints' viscous damping torques, as the plant applies them
             h = h.copy()
             h[6:] += self.damping * v[6:]
-        lay = self._layout(tuple(bool(x) for x in cmd.stance))
+        lay = self._layout(cmd.stance)
         groups = self.contacts.groups
         nf, n, ne = lay.nf, lay.n, lay.n_eq
         nfv = nv + nf  # first loop column (the loop's internal wrench, if any, after the forces)
@@ -425,12 +430,12 @@ class WholeBodyController:
         c[6:ne] = 0.0
         if nf:
             J_st = np.concatenate([frames[f][0] for f in lay.stance_feet])  # (6 S, nv)
-            R_st = np.stack([frames[f][3].rotation for f in lay.stance_feet])  # (S, 3, 3)
+            R_st = np.array([frames[f][3].rotation for f in lay.stance_feet])  # (S, 3, 3)
             r = np.einsum("pij,pj->pi", R_st[lay.slot_of_point], lay.corners)  # turned with the foot
             r[:, 2] -= lay.drop  # a point foot's contact: its sphere's bottom, below the centre in world z
             # corners' world linear Jacobians J_lin - [r]x J_ang: one product with the (3 P, 6 S) map
             A = lay.A0.copy()
-            A[lay.skew_rows, lay.skew_cols] = -skew(r)  # (P, 3, 3) blocks -[r]x
+            A[lay.skew_rows, lay.skew_cols] = r.ravel()[lay.skew_src] * lay.skew_sign  # (P, 3, 3) blocks -[r]x
             JcT = (A @ J_st).T
             f_des = cmd.forces[lay.points].ravel()
         else:
@@ -488,8 +493,10 @@ class WholeBodyController:
         ch, sh = math.cos(cmd.heading), math.sin(cmd.heading)
         pitch_moment = float(-sh * cmd.payload_moment[0] + ch * cmd.payload_moment[1])
         lean = min(max(s.torso_lean_per_Nm * pitch_moment, 0.0), s.torso_lean_max)
-        R_head = rot_z(cmd.heading)
-        R_des = R_head @ _rot_y(-lean)
+        if cmd.heading != self._heading[0]:  # the planned heading changes at the MPC's rate
+            self._heading = (cmd.heading, rot_z(cmd.heading))
+        R_head = self._heading[1]
+        R_des = R_head @ _rot_y(-lean) if lean > 0.0 else R_head
         e_rot = -(R_des @ pin.log3(R_des.T @ oMf.rotation))
         task(J[3:], s.kp_torso * e_rot - s.kd_torso * vel[3:] - drift[3:] + w_ff, s.w_torso)
         if s.w_pelvis > 0:  # pelvis: upright, planned heading (without it the pelvis yaws off the feet in turns)
@@ -511,10 +518,8 @@ class WholeBodyController:
         g[6:nv] -= wp * (s.kp_posture * dq - s.kd_posture * v[6:])
         g[nv:nfv] = -s.w_force * f_des
         g[nfv:] = 0.0
-        diag = np.full(n, s.w_reg)
+        diag = lay.diag.copy()  # w_reg, + w_force on the forces, + w_loop on the loop's wrench
         diag[6:nv] += wp
-        diag[nv:nfv] += s.w_force
-        diag[nfv:] += s.w_loop
         H.flat[:: n + 1] += diag
         # estimated external forces (the payload estimate) enter as generalised forces
         # (a force F at offset o from a frame: the wrench (F, o x F) about the frame, tau = J' wrench)
@@ -530,10 +535,9 @@ class WholeBodyController:
         # pyramids (a sole: its frame's axes; a point foot: the ground normal z, yawed with the foot's x
         # axis), -D f >= -(0, 0, 0, 0, -f_min) per point
         if nf:
-            if lay.point_foot_slot.any():
-                R_st = R_st.copy()
-                for slot in np.flatnonzero(lay.point_foot_slot):
-                    R_st[slot] = rot_z(float(np.arctan2(R_st[slot, 1, 0], R_st[slot, 0, 0])))
+            if lay.point_foot_slots.size:
+                pf = lay.point_foot_slots
+                R_st[pf] = rot_z(np.arctan2(R_st[pf, 1, 0], R_st[pf, 0, 0]))
             tx, ty, nz = R_st[:, :, 0], R_st[:, :, 1], R_st[:, :, 2]
             mnz = self.mu_bar * nz
             D = np.empty((len(lay.stance_feet), 5, 3))
@@ -589,8 +593,8 @@ class WholeBodyController:
                 break
             tau_try = T @ x + ha
             acc = x[lim_v]
-            ok = np.all(np.abs(tau_try) <= self.tau_max * (1.0 + 1e-9))
-            ok &= bool(np.all(acc[fin_hi] <= b_hi + 1e-6) and np.all(acc[fin_lo] >= b_lo - 1e-6))
+            ok = (bool((np.abs(tau_try) <= self.tau_max * (1.0 + 1e-9)).all()) and bool((acc[fin_hi] <= b_hi + 1e-6).all())
+                  and bool((acc[fin_lo] >= b_lo - 1e-6).all()))
             if ok:
                 break
         forces = np.zeros((self.contacts.n_points, 3))
@@ -670,13 +674,17 @@ class _Layout:
     corners: np.ndarray  # (P, 3) [m] the points in their foot frames (a sole's corners, a point foot's sphere centre)
     drop: np.ndarray  # (P,) [m] how far below its point (world z) each point's contact is: a point foot's sphere radius, else 0
     point_foot_slot: np.ndarray  # (S,) bool
+    point_foot_slots: np.ndarray  # its indices
     eq_start: tuple[int, ...]  # first no-slip row of each stance surface
     eq_rows: tuple[int, ...]  # 6 (sole) or 3 (point foot)
     n_eq: int
     n_fixed: int  # equality + pyramid rows
     A0: np.ndarray  # (3 P, 6 S): the corner map (I3, -[r]x) per point with r = 0
-    skew_rows: np.ndarray  # (P, 3, 3) where each point's -[r]x block goes in it
+    skew_rows: np.ndarray  # (6 P,) where each point's -[r]x block's off-diagonal entries go in it
     skew_cols: np.ndarray
+    skew_src: np.ndarray  # (6 P,) which entry of the points' offsets r.ravel() each is, and its sign
+    skew_sign: np.ndarray
+    diag: np.ndarray  # (n,) the Hessian's diagonal weights but the posture's: w_reg, + w_force, + w_loop
     fixed_rows: np.ndarray  # arange(n_fixed)
     pyr_rows: np.ndarray  # (15 P,) row and column of each pyramid entry (a (5, 3) block per point)
     pyr_cols: np.ndarray
@@ -702,13 +710,21 @@ class _Layout:
         A0 = np.zeros((3 * P, 6 * len(feet)))
         for pt in range(P):
             A0[3 * pt : 3 * pt + 3, 6 * slot[pt] : 6 * slot[pt] + 3] = np.eye(3)
+        # -[r]x = [[0, r2, -r1], [-r2, 0, r0], [r1, -r0, 0]]: (row, column, component of r, sign)
+        sk = ((0, 1, 2, 1.0), (0, 2, 1, -1.0), (1, 0, 2, -1.0), (1, 2, 0, 1.0), (2, 0, 1, 1.0), (2, 1, 0, -1.0))
+        n = wbc.nv + 3 * P + n_loop
+        diag = np.full(n, wbc.settings.w_reg)
+        diag[wbc.nv : wbc.nv + 3 * P] += wbc.settings.w_force
+        diag[wbc.nv + 3 * P :] += wbc.settings.w_loop
         return _Layout(
-            stance_feet=feet, nf=3 * P, n=wbc.nv + 3 * P + n_loop, points=points, slot_of_point=slot, corners=corners,
-            point_foot_slot=pf_slot,
+            stance_feet=feet, nf=3 * P, n=n, points=points, slot_of_point=slot, corners=corners,
+            point_foot_slot=pf_slot, point_foot_slots=np.flatnonzero(pf_slot),
             drop=np.array([wbc.radii[f] for f in feet for _ in groups[f]], float),
             eq_start=starts, eq_rows=rows, n_eq=n_eq, n_fixed=n_eq + 5 * P, A0=A0,
-            skew_rows=3 * np.arange(P)[:, None, None] + np.arange(3)[None, :, None] + np.zeros(3, int),
-            skew_cols=6 * slot[:, None, None] + 3 + np.arange(3)[None, None, :] + np.zeros((3, 1), int),
+            skew_rows=np.array([3 * pt + e[0] for pt in range(P) for e in sk], int),
+            skew_cols=np.array([6 * slot[pt] + 3 + e[1] for pt in range(P) for e in sk], int),
+            skew_src=np.array([3 * pt + e[2] for pt in range(P) for e in sk], int),
+            skew_sign=np.array([e[3] for _ in range(P) for e in sk]), diag=diag,
             fixed_rows=np.arange(n_eq + 5 * P),
             pyr_rows=(n_eq + 5 * k + i).ravel(), pyr_cols=(wbc.nv + 3 * k + j).ravel(),
             c_pyr=np.tile(np.array([0.0, 0.0, 0.0, 0.0, wbc.settings.f_min]), P),
