@@ -120,37 +120,55 @@ class Region:
     lo: np.ndarray
     hi: np.ndarray
 
-    def _axes(self) -> np.ndarray:
+    # The model runs every MPC tick on a handful of 2-vectors: the methods work on plain floats (``*_xy``).
+
+    def _frame_xy(self) -> tuple[float, float, float, float, float, float, float, float]:
+        """(cos yaw, sin yaw, centre x, centre y, lo x, lo y, hi x, hi y) as plain floats."""
         c, s = math.cos(self.yaw), math.sin(self.yaw)
-        return np.array([[c, -s], [s, c]])
+        ce, lo, hi = self.centre, self.lo, self.hi
+        return c, s, float(ce[0]), float(ce[1]), float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+    def clamp_xy(self, px: float, py: float) -> tuple[float, float]:
+        """The point of the region nearest (px, py) [m] world."""
+        c, s, cx, cy, lx, ly, hx, hy = self._frame_xy()
+        dx, dy = px - cx, py - cy
+        u = min(max(c * dx + s * dy, lx), hx)
+        v = min(max(-s * dx + c * dy, ly), hy)
+        return cx + c * u - s * v, cy + s * u + c * v
 
     def clamp(self, p: np.ndarray) -> np.ndarray:
         """The point of the region nearest p (2,) [m] world."""
-        R = self._axes()
-        local = np.clip(R.T @ (np.asarray(p, float) - self.centre), self.lo, self.hi)
-        return self.centre + R @ local
+        return np.array(self.clamp_xy(float(p[0]), float(p[1])))
+
+    def contains_xy(self, px: float, py: float) -> bool:
+        """Whether (px, py) [m] world lies in the region (edges included)."""
+        c, s, cx, cy, lx, ly, hx, hy = self._frame_xy()
+        dx, dy = px - cx, py - cy
+        u, v = c * dx + s * dy, -s * dx + c * dy
+        return lx <= u <= hx and ly <= v <= hy
 
     def contains(self, p: np.ndarray) -> bool:
         """Whether p (2,) [m] world lies in the region (edges included)."""
-        c, s = math.cos(self.yaw), math.sin(self.yaw)
-        dx, dy = float(p[0]) - float(self.centre[0]), float(p[1]) - float(self.centre[1])
-        u, v = c * dx + s * dy, -s * dx + c * dy
-        return bool(self.lo[0] <= u <= self.hi[0] and self.lo[1] <= v <= self.hi[1])
+        return self.contains_xy(float(p[0]), float(p[1]))
+
+    def corners_xy(self) -> list[tuple[float, float]]:
+        """The 4 world corners [m] as (x, y) pairs: lo, (hi x, lo y), hi, (lo x, hi y)."""
+        c, s, cx, cy, lx, ly, hx, hy = self._frame_xy()
+        return [(cx + c * u - s * v, cy + s * u + c * v) for u, v in ((lx, ly), (hx, ly), (hx, hy), (lx, hy))]
 
     def corners(self) -> np.ndarray:
         """(4, 2) [m] world corners."""
-        lo, hi = self.lo, self.hi
-        local = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
-        return self.centre + local @ self._axes().T
+        return np.array(self.corners_xy())
 
     def grown(self, lo: np.ndarray, hi: np.ndarray) -> "Region":
         """Minkowski sum with the local box [lo, hi] (a reach plus a sole)."""
         return Region(self.centre, self.yaw, self.lo + np.asarray(lo, float), self.hi + np.asarray(hi, float))
 
 
-def _hull(points: np.ndarray) -> list[tuple[float, float]]:
-    """Convex hull (counter-clockwise, k (x, y) pairs of plain floats) of 2-D points (Andrew's monotone chain)."""
-    pts = sorted(map(tuple, np.asarray(points, float).tolist()))  # plain floats
+def _hull(points) -> list[tuple[float, float]]:
+    """Convex hull (counter-clockwise, k (x, y) pairs of plain floats) of 2-D points (Andrew's monotone chain):
+    a (k, 2) array or a list of (x, y) pairs of floats."""
+    pts = sorted(points if isinstance(points, list) else map(tuple, np.asarray(points, float).tolist()))
 
     def half(seq):
         out: list = []
@@ -167,8 +185,15 @@ def _hull(points: np.ndarray) -> list[tuple[float, float]]:
 def hull_distance(p: np.ndarray, points: np.ndarray, axis: np.ndarray | None = None) -> float:
     """Distance [m] from p (2,) to the convex hull of ``points`` (k, 2); 0 inside.  With a unit
     ``axis`` (2,): only the offset's component along it (e.g. sideways)."""
-    d = np.asarray(p, float) - hull_nearest(p, points)
-    return float(abs(d @ axis)) if axis is not None else float(np.hypot(*d))
+    ax = None if axis is None else (float(axis[0]), float(axis[1]))
+    return _hull_distance_xy(float(p[0]), float(p[1]), points, ax)
+
+
+def _hull_distance_xy(px: float, py: float, points, axis: tuple[float, float] | None) -> float:
+    """`hull_distance` on plain floats (``points`` as `_hull` takes them)."""
+    qx, qy = _hull_nearest_xy(px, py, points)
+    dx, dy = px - qx, py - qy
+    return abs(dx * axis[0] + dy * axis[1]) if axis is not None else math.hypot(dx, dy)
 
 
 def capture_deficit(
@@ -179,28 +204,36 @@ def capture_deficit(
     reach ``landing_reach``, the sole's local box (sole_lo, sole_hi) about its centre, the stance foot's next
     centre reach ``next_reach`` (None: the walk ends with this step), touchdown in t1 [s], then t2 [s] of double
     and single support; ``lateral_only``: count only the deficit across the stance foot (its local y)."""
-    axis = np.array([-math.sin(stance.yaw), math.cos(stance.yaw)]) if lateral_only else None
-    p0 = stance.clamp(xi)
-    xi1 = p0 + (xi - p0) * math.exp(omega * t1)
+    axis = (-math.sin(stance.yaw), math.cos(stance.yaw)) if lateral_only else None
+    x, y = float(xi[0]), float(xi[1])
+    p0x, p0y = stance.clamp_xy(x, y)
+    e1 = math.exp(omega * t1)
+    x1, y1 = p0x + (x - p0x) * e1, p0y + (y - p0y) * e1
     reach1 = landing_reach.grown(sole_lo, sole_hi)
-    if reach1.contains(xi1) or stance.contains(xi1):  # inside the hull (the common case: no hull to build)
+    if reach1.contains_xy(x1, y1) or stance.contains_xy(x1, y1):  # inside the hull (no hull to build)
         return 0.0
-    d1 = hull_distance(xi1, np.vstack([stance.corners(), reach1.corners()]), axis)
+    d1 = _hull_distance_xy(x1, y1, stance.corners_xy() + reach1.corners_xy(), axis)
     if d1 == 0.0 or next_reach is None:
         return d1
-    landed = Region(landing_reach.clamp(xi1), landing_reach.yaw, np.asarray(sole_lo, float), np.asarray(sole_hi, float))
-    p1 = landed.clamp(xi1)
-    xi2 = p1 + (xi1 - p1) * math.exp(omega * t2)
-    d2 = hull_distance(xi2, np.vstack([landed.corners(), next_reach.grown(sole_lo, sole_hi).corners()]), axis)
+    landed = Region(np.array(landing_reach.clamp_xy(x1, y1)), landing_reach.yaw, np.asarray(sole_lo, float), np.asarray(sole_hi, float))
+    p1x, p1y = landed.clamp_xy(x1, y1)
+    e2 = math.exp(omega * t2)
+    x2, y2 = p1x + (x1 - p1x) * e2, p1y + (y1 - p1y) * e2
+    d2 = _hull_distance_xy(x2, y2, landed.corners_xy() + next_reach.grown(sole_lo, sole_hi).corners_xy(), axis)
     return min(d1, d2)
 
 
 def hull_nearest(p: np.ndarray, points: np.ndarray) -> np.ndarray:
     """The point of the convex hull of ``points`` (k, 2) nearest p (2,) [m] (p itself inside)."""
+    return np.array(_hull_nearest_xy(float(p[0]), float(p[1]), points))
+
+
+def _hull_nearest_xy(px: float, py: float, points) -> tuple[float, float]:
+    """`hull_nearest` on plain floats (``points`` as `_hull` takes them)."""
     hull = _hull(points)  # plain floats: a handful of 2-vectors per call, every MPC tick
     if not hull:  # all points on one spot (e.g. one point foot): the hull is that point
-        return np.asarray(points, float).reshape(-1, 2)[0].copy()
-    px, py = (float(v) for v in np.asarray(p, float))
+        first = points[0] if isinstance(points, list) else np.asarray(points, float).reshape(-1, 2)[0]
+        return float(first[0]), float(first[1])
     n = len(hull)
     inside = n >= 3  # a segment (two standing point feet) or a point has no inside: the nearest edge point counts
     best, arg = math.inf, None
@@ -215,7 +248,7 @@ def hull_nearest(p: np.ndarray, points: np.ndarray) -> np.ndarray:
         d = math.hypot(px - qx, py - qy)
         if d < best:
             best, arg = d, (qx, qy)
-    return np.array([px, py]) if inside or arg is None else np.array(arg)
+    return (px, py) if inside or arg is None else arg
 
 
 @dataclass(frozen=True)
@@ -288,8 +321,7 @@ def choose_double_support(
     next step (``next_reach``, after next_double_support_s + next_single_support_s [s])."""
     omega = math.sqrt(GRAVITY_ACC / com_height)
     xi = np.asarray(xi, float)
-    both = np.vstack([lifting.corners(), stance.corners()])
-    p = hull_nearest(xi, both)
+    p = np.array(_hull_nearest_xy(float(xi[0]), float(xi[1]), lifting.corners_xy() + stance.corners_xy()))
 
     def deficit(t_lift: float, ss: float) -> float:
         xi_l = p + (xi - p) * math.exp(omega * t_lift)
