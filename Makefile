@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: demo demo-centroidal demo-quadruped demo-schedule test bench sweep clean
+.PHONY: demo demo-centroidal demo-quadruped demo-schedule test bench bench-wbc sweep clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -40,6 +40,10 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) solvers/bench_tick.py
+
+# the PyBullet whole-body QP's call by parts (solve, kinematics, assembly), on calls recorded from short runs
+bench-wbc: $(VENV)/.installed
+	$(PY) solvers/bench_wbc.py
 
 clean:
 	rm -rf out .pytest_cache

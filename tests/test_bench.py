@@ -317,6 +317,26 @@ def test_bench_tick_writes_its_table_and_profiles_the_tick(tmp_path, capsys) -> 
     assert any("piqp" in ln and "solve" in ln for ln in lines)  # the solver's own call is among them
 
 
+def test_bench_wbc_replays_the_loop_exactly_and_splits_the_call(tmp_path) -> None:
+    """`solvers/bench_wbc.py` on a short stand: the recorded calls replay to the loop's torques bit for bit, and a
+    call's time splits into the solve, the kinematics and the assembly (each > 0)."""
+    pytest.importorskip("pybullet")
+    import json
+
+    from acmpc_solvers.bench_wbc import main as bench_wbc
+
+    out = tmp_path / "wbc.json"
+    assert bench_wbc(["--config", str(ROOT / "configs" / "pybullet" / "stand.toml"), "--set", "duration_s=0.3",
+                      "--calls", "40", "--passes", "2", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["partial"] is False and data["passes"] == 2
+    row = data["rows"][0]
+    assert row["calls"] == 40 and not row["fell"]
+    assert row["replay_max_dtau_Nm"] == 0.0
+    assert row["solve_us"] > 0 and row["kinematics_us"] > 0 and row["assembly_us"] > 0
+    assert row["total_us"] == pytest.approx(row["solve_us"] + row["kinematics_us"] + row["assembly_us"])
+
+
 @pytest.mark.parametrize("flags,needle", [
     (["--eps", "-1"], "--eps"), (["--horizons", "10,x"], "--horizons"), (["--horizons", "0"], "--horizons"),
     (["--limit", "0"], "--limit"), (["--time-limit", "-1"], "--time-limit"), (["--nlp-stride", "0"], "--nlp-stride"),

@@ -26,6 +26,8 @@ CASES = [
     ("acmpc_sims.wbc_replay", ["configs/pybullet/walk_push.toml", "--axis", "5"], "--axis"),
     ("acmpc_solvers.bench_tick", ["--solvers", "bogus"], "--solvers"),
     ("acmpc_solvers.bench_tick", ["--profile", "-1"], "--profile"),
+    ("acmpc_solvers.bench_wbc", ["--calls", "0"], "--calls"),
+    ("acmpc_solvers.bench_wbc", ["--passes", "x"], "--passes"),
     ("acmpc_solvers.nlp_reference", ["--stride", "0"], "--stride"),
     ("acmpc_solvers.nlp_reference", ["--eps", "-1"], "--eps"),
     ("acmpc_solvers.wrench_timing", ["--stride", "0"], "--stride"),
