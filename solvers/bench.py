@@ -1211,7 +1211,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--run-timeout", type=float, default=900.0, help="closed-loop and scaling runs: kill a run after this many seconds")
     ap.add_argument("--scaling-duration", type=float, default=4.0)
     ap.add_argument("--scaling-budget-ms", type=float, default=250.0)
-    ap.add_argument("--nlp-stride", type=int, default=10)
+    ap.add_argument("--nlp-stride", type=int, default=7)  # coprime with the 5 MPC ticks per knot: every phase of the knot cycle
     ap.add_argument("--nlp-backend", default=None, help="QP backend for the nlp source (default: fastest warm on the recorded QPs)")
     return ap
 

@@ -432,7 +432,7 @@ def _solve_qp(backend: QPBackend, qp: MpcQP, tick: TickInput, lin: Linearization
 
 def compare_recorded(
     sets: dict[str, tuple[Path, Path]] | None = None,
-    stride: int = 10,
+    stride: int = 7,
     backend: str = "piqp",
     eps: float = 1e-6,
     sqp_max: int = 3,
@@ -577,7 +577,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="NLP (CasADi/IPOPT) reference vs the MPC's QP on recorded ticks")
     from acmpc.validation import cli_number
 
-    ap.add_argument("--stride", type=cli_number(lo=1, integer=True), default=10, help="every N-th recorded tick gets an IPOPT solve")
+    ap.add_argument("--stride", type=cli_number(lo=1, integer=True), default=7,
+                    help="every N-th recorded tick gets an IPOPT solve (keep it coprime with the MPC ticks per knot, 5 at 50 Hz "
+                         "and 0.1 s knots: a multiple of 5 samples one phase of the knot cycle only, and the ticks where "
+                         "the horizon's contact schedule moves are the hardest)")
     ap.add_argument("--backend", default="piqp")
     ap.add_argument("--eps", type=cli_number(lo=0.0, strict=True), default=1e-6)
     ap.add_argument("--max-ticks", type=cli_number(lo=1, integer=True), default=None, help="per recording")

@@ -66,6 +66,7 @@ def test_overrides_reach_the_dataclasses() -> None:
         ({"mpc": {"limb_torque_knots": 0}}, "mpc.limb_torque_knots"),
         ({"mpc": {"limb_torque_knots": 2.5}}, "mpc.limb_torque_knots"),
         ({"mpc": {"eta_tangent": "previous"}}, "mpc.eta_tangent"),
+        ({"mpc": {"force_linearization": "exact"}}, "mpc.force_linearization"),
         ({"controller": {"payload_mount": [0.0, 0.0, "high"]}}, "controller.payload_mount"),
         ({"wbc": {"w_loop": -1.0}}, "wbc.w_loop"),
         ({"wbc": {"hand_loop": "both"}}, "wbc.hand_loop"),

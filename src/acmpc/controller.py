@@ -21,7 +21,7 @@ from .adaptation import AdaptiveGains, DeficitFilter, ThetaEstimator, lyapunov_r
 from .attitude import AttitudeGains, MomentEstimator, attitude_error, attitude_momentum
 from .contacts import ContactSet
 from .exceptions import ConfigError
-from .model import cross, rot_z
+from .model import GRAVITY, cross, rot_z
 from .mpc import HorizonContacts, LimbTorque, Linearization, MpcQP, MpcSettings, QPSolutionView, TickInput, force_cap_bound
 from .planning import (GRAVITY_ACC, ComReference, ContactPlan, FeetGeometry, Footstep, TrotGeometry, WalkCommand, replan_trot,
                        replan_walk, retime_walk)
@@ -1021,6 +1021,25 @@ class AdaptiveMpcController:
         out[..., 2] = fz[:, None] * act
         return out
 
+    def _momentum_forces(self, forces: np.ndarray, act: np.ndarray, h_lin: np.ndarray, tick: TickInput) -> np.ndarray:
+        """``forces`` (N, P, 3) [N] with each knot's sum over the active corners set to what the linear momentum
+        ``h_lin`` (N + 1, 3) [kg m/s] of the shifted plan needs, sum f = dh/dt - m g - theta (theta_hat if the MPC
+        predicts with it); the difference is spread over the active corners as their normal forces are.
+
+        The bilinear torque's linearisation couples the CoM to the forces' sum and each footstep's adjustment to
+        its own forces' sum.  A contact that enters a knot (the schedule moves with the horizon) gets the weight
+        spread evenly while the other foot keeps its share (`_nominal_forces`), so that knot's sum was up to half
+        the weight too large (`mpc.force_linearization`)."""
+        s = self.settings
+        theta = tick.theta_hat if s.predict_with_theta_hat else np.zeros(3)
+        need = (h_lin[1:] - h_lin[:-1]) / s.dt - self.mass * GRAVITY - theta  # (N, 3)
+        need[-1] = need[-2]  # the shift holds the plan's last state: the last knot keeps the one before's rate
+        f = forces * act[:, :, None]
+        w = np.where(act, np.maximum(f[..., 2], 1e-9), 0.0)
+        total = w.sum(axis=1, keepdims=True)
+        w = np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+        return f + w[:, :, None] * (need - f.sum(axis=1))[:, None, :]
+
     def _shifted_linearization(self, t: float, tick: TickInput) -> Linearization:
         """The previous solution shifted to the knots of this tick (the reference on the first tick)."""
         s = self.settings
@@ -1050,7 +1069,12 @@ class AdaptiveMpcController:
             h_ang = states[:, 6:9]
             h_ang[0] = tick.x0[6:9]
             idx = np.minimum(np.floor(np.arange(N) + tau + 1e-9).astype(int), N - 1)
-            forces = prev.forces[idx].copy()
+            if s.force_linearization == "interpolated":  # the previous forces over this tick's knot intervals
+                nxt = np.minimum(idx + 1, N - 1)
+                frac = np.clip(np.arange(N) + tau - idx, 0.0, 1.0)[:, None, None]
+                forces = (1.0 - frac) * prev.forces[idx] + frac * prev.forces[nxt]
+            else:
+                forces = prev.forces[idx].copy()
             act = tick.contacts.active
             missing = act & (forces[..., 2] <= 1e-6)
             forces[missing] = nominal[missing]
@@ -1060,6 +1084,8 @@ class AdaptiveMpcController:
                 if fidx >= 0 and int(fidx) in self.step_adjustments:
                     delta[sidx] = self.step_adjustments[int(fidx)]
             states[0] = tick.x0
+            if s.force_linearization != "shifted":
+                forces = self._momentum_forces(forces, act, states[:, 3:6], tick)
             if self._wants_initvals():
                 self._warm = self.qp.pack(
                     QPSolutionView(

@@ -39,6 +39,7 @@ from .validation import is_number, vector
 
 ETA_REFERENCES = ("turn", "zero")
 ETA_TANGENTS = ("predicted", "measured")
+FORCE_LINEARIZATIONS = ("shifted", "momentum", "interpolated")  # `MpcSettings.force_linearization`
 INF = np.inf
 
 
@@ -107,6 +108,11 @@ class MpcSettings:
     # where the linearised form's tangent plane of ||eta(1)|| <= r touches the ball: along the previous
     # solution's eta(1) ("predicted", the real-time iteration's point) or along the measured eta(0) ("measured")
     eta_tangent: str = "predicted"
+    # the forces the bilinear torque is linearised at: the previous solution's, shifted to this tick's knots, with the
+    # weight spread evenly over a corner it had no force on ("shifted"); or those with each knot's sum set to the
+    # shifted plan's linear-momentum rate ("momentum": a contact that enters a knot does not add to the weight); or
+    # the previous forces averaged over this tick's knot intervals, then with those sums ("interpolated")
+    force_linearization: str = "shifted"
     alpha_bar: float = 0.3
     eta_reference: str = "turn"  # "turn": eta = h_w - (0, 0, I_zz heading_rate) (the commanded turn); "zero": eta = h_w
     # (x, y) [m]: y for the left foot (- = inwards), mirrored for the right; no inward adjustment by default: a foot
@@ -154,6 +160,8 @@ class MpcSettings:
             raise ConfigError("eta_reference", f"got {self.eta_reference!r}, allowed: {', '.join(ETA_REFERENCES)}")
         if self.eta_tangent not in ETA_TANGENTS:
             raise ConfigError("eta_tangent", f"got {self.eta_tangent!r}, allowed: {', '.join(ETA_TANGENTS)}")
+        if self.force_linearization not in FORCE_LINEARIZATIONS:
+            raise ConfigError("force_linearization", f"got {self.force_linearization!r}, allowed: {', '.join(FORCE_LINEARIZATIONS)}")
         if not isinstance(self.sqp_iterations, int) or self.sqp_iterations < 1:
             raise ConfigError("sqp_iterations", f"must be an integer >= 1, got {self.sqp_iterations!r}")
         for name in ("limb_torque_knots", "limb_torque_joints"):
