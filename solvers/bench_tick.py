@@ -23,6 +23,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -37,10 +38,24 @@ from acmpc.validation import cli_number  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _rel(path: str) -> str:
+def repo_relative(path: str) -> str:
     """``path`` relative to the repository when inside it."""
     p = Path(path).resolve()
     return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
+
+
+def write_bench_json(out: str | Path, rows: list[dict], partial: bool, **fields: Any) -> Path:
+    """``fields``, the machine, ``rows`` and ``partial`` (a run stopped before its end) as JSON at ``out``."""
+    result = dict(
+        **fields,
+        machine=dict(platform=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(), python=sys.version.split()[0]),
+        rows=rows,
+        partial=partial,
+    )
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    return path
 
 
 def _run_rows(configs: list[str], names: list[str], overrides: list[str], rows: list[dict]) -> None:
@@ -53,7 +68,7 @@ def _run_rows(configs: list[str], names: list[str], overrides: list[str], rows: 
             s = run_centroidal(setup)
             rows.append(
                 dict(
-                    config=_rel(config),
+                    config=repo_relative(config),
                     solver=name,
                     tick_median_ms=s["mpc_tick_ms"]["median"],
                     tick_p99_ms=s["mpc_tick_ms"]["p99"],
@@ -79,22 +94,12 @@ def _run_rows(configs: list[str], names: list[str], overrides: list[str], rows: 
 def _write(args: argparse.Namespace, configs: list[str], rows: list[dict], partial: bool) -> Path:
     """The rows with their ratio to the fastest backend of each scenario, written to ``args.out``."""
     for config in configs:  # ratios within one scenario
-        mine = [r for r in rows if r["config"] == _rel(config)]
+        mine = [r for r in rows if r["config"] == repo_relative(config)]
         ok = [r for r in mine if r["qp_failures"] == 0 and not r["fell"]]
         best = min(ok, key=lambda r: r["tick_median_ms"]) if ok else None
         for r in mine:
             r["median_ratio_to_fastest"] = r["tick_median_ms"] / best["tick_median_ms"] if best else None
-    result = dict(
-        configs=[_rel(c) for c in configs],
-        overrides=args.overrides,
-        machine=dict(platform=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(), python=sys.version.split()[0]),
-        rows=rows,
-        partial=partial,
-    )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    return out
+    return write_bench_json(args.out, rows, partial, configs=[repo_relative(c) for c in configs], overrides=args.overrides)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -174,7 +179,7 @@ def profile_tick(config: str, solver: str, overrides: list[str], top: int) -> No
     print("| function | own [us / tick] | share | calls / tick |")
     print("|---|---|---|---|")
     for (file, line, func), (_, ncalls, tottime, _, _) in rows:
-        where = f"{_rel(file)}:{line}" if file != "~" else "built-in"
+        where = f"{repo_relative(file)}:{line}" if file != "~" else "built-in"
         print(f"| `{func}` ({where}) | {1e6 * tottime / ticks:.1f} | {100 * tottime / total:.0f} % | {ncalls / ticks:.1f} |")
 
 

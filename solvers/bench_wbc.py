@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -35,6 +33,7 @@ import numpy as np  # noqa: E402
 from acmpc.config import load_scenario  # noqa: E402
 from acmpc.exceptions import interrupt_status, stop_on_sigterm  # noqa: E402
 from acmpc.validation import cli_number  # noqa: E402
+from acmpc_solvers.bench_tick import repo_relative, write_bench_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,12 +43,6 @@ DEFAULT_SCENARIOS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("a1_trot_payload", "configs/pybullet/a1_trot_payload.toml", ("walk.n_steps=8",)),
     ("talos_box_in_both_hands", "configs/pybullet/walk_carry.toml", ("wbc.hand_loop=true", "duration_s=6")),
 )
-
-
-def _rel(path: str) -> str:
-    """``path`` relative to the repository when inside it."""
-    p = Path(path).resolve()
-    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
 
 
 def record_calls(config: str, overrides: list[str], max_calls: int) -> tuple[Any, list[tuple], dict[str, Any]]:
@@ -82,23 +75,17 @@ def replay(wbc: Any, calls: list[tuple], passes: int) -> dict[str, Any]:
     """Time each recorded call alone, ``passes`` times: per call [us], the best pass's mean of the total, the solve,
     the kinematics and the rest (the assembly); the first pass's largest torque difference from the loop."""
     timers = {"solve": 0.0, "kinematics": 0.0}
-    solve, kinematics = wbc._solve, wbc._kinematics
 
-    def timed_solve(*a):
-        t = time.perf_counter()
-        try:
-            return solve(*a)
-        finally:
-            timers["solve"] += time.perf_counter() - t
+    def timed(key: str, fn):
+        def call(*a):
+            t = time.perf_counter()
+            try:
+                return fn(*a)
+            finally:
+                timers[key] += time.perf_counter() - t
+        return call
 
-    def timed_kinematics(*a):
-        t = time.perf_counter()
-        try:
-            return kinematics(*a)
-        finally:
-            timers["kinematics"] += time.perf_counter() - t
-
-    wbc._solve, wbc._kinematics = timed_solve, timed_kinematics
+    wbc._solve, wbc._kinematics = timed("solve", wbc._solve), timed("kinematics", wbc._kinematics)
     best: dict[str, Any] | None = None
     max_dtau = 0.0
     try:
@@ -130,17 +117,7 @@ def replay(wbc: Any, calls: list[tuple], passes: int) -> dict[str, Any]:
 
 
 def _write(args: argparse.Namespace, rows: list[dict], partial: bool) -> Path:
-    result = dict(
-        passes=args.passes,
-        max_calls=args.calls,
-        machine=dict(platform=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(), python=sys.version.split()[0]),
-        rows=rows,
-        partial=partial,
-    )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    return out
+    return write_bench_json(args.out, rows, partial, passes=args.passes, max_calls=args.calls)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -160,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for name, config, overrides in scenarios:
             wbc, calls, summary = record_calls(config, list(overrides), args.calls)
-            row = dict(scenario=name, config=_rel(config), overrides=list(overrides), calls=len(calls), nv=int(wbc.nv),
+            row = dict(scenario=name, config=repo_relative(config), overrides=list(overrides), calls=len(calls), nv=int(wbc.nv),
                        fell=bool(summary.get("fell")), **replay(wbc, calls, args.passes))
             rows.append(row)
             print(f"{name:26s} {row['calls']:5d} calls  {row['total_us']:7.1f} us/call  (solve {row['solve_us']:6.1f}, "

@@ -673,8 +673,7 @@ class _Layout:
     slot_of_point: np.ndarray  # (P,) which stance surface (position in stance_feet) each point is on
     corners: np.ndarray  # (P, 3) [m] the points in their foot frames (a sole's corners, a point foot's sphere centre)
     drop: np.ndarray  # (P,) [m] how far below its point (world z) each point's contact is: a point foot's sphere radius, else 0
-    point_foot_slot: np.ndarray  # (S,) bool
-    point_foot_slots: np.ndarray  # its indices
+    point_foot_slots: np.ndarray  # which stance surfaces (positions in stance_feet) are point feet
     eq_start: tuple[int, ...]  # first no-slip row of each stance surface
     eq_rows: tuple[int, ...]  # 6 (sole) or 3 (point foot)
     n_eq: int
@@ -718,7 +717,7 @@ class _Layout:
         diag[wbc.nv + 3 * P :] += wbc.settings.w_loop
         return _Layout(
             stance_feet=feet, nf=3 * P, n=n, points=points, slot_of_point=slot, corners=corners,
-            point_foot_slot=pf_slot, point_foot_slots=np.flatnonzero(pf_slot),
+            point_foot_slots=np.flatnonzero(pf_slot),
             drop=np.array([wbc.radii[f] for f in feet for _ in groups[f]], float),
             eq_start=starts, eq_rows=rows, n_eq=n_eq, n_fixed=n_eq + 5 * P, A0=A0,
             skew_rows=np.array([3 * pt + e[0] for pt in range(P) for e in sk], int),
