@@ -35,6 +35,7 @@ ticks; `acmpc_solvers.bench` calls the same code for its ``nlp`` source.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import glob
 import json
 import os
@@ -42,7 +43,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -103,18 +104,21 @@ def load_tick(path: str | Path) -> tuple[TickInput, Linearization, dict[str, Any
     return tick, lin, meta
 
 
-def mpc_for_config(config: str | Path) -> MpcQP:
-    """The `MpcQP` a scenario's controller uses (settings, gains, robot mass)."""
+def mpc_for_config(config: str | Path, overrides: Sequence[str] = ()) -> MpcQP:
+    """The `MpcQP` a scenario's controller uses (settings, gains, robot mass); ``overrides`` as `--set` takes them
+    (give the ones the recording was made with when they change the QP, e.g. ``mpc.eta_memory=6``)."""
     from acmpc.centroidal_sim import build_setup
     from acmpc.config import load_scenario
 
-    setup = build_setup(load_scenario(str(config), ["output.plots=false", "output.progress=false"]))
+    setup = build_setup(load_scenario(str(config), ["output.plots=false", "output.progress=false", *overrides]))
     return setup.controller.qp
 
 
-def linearization_from(qp: MpcQP, z: np.ndarray, tick: TickInput) -> Linearization:
-    """Re-linearisation at a full-layout iterate (what the controller does between SQP iterations)."""
-    return Linearization.at(qp.unpack(z, tick.x0))
+def linearization_from(qp: MpcQP, z: np.ndarray, tick: TickInput, like: Linearization | None = None) -> Linearization:
+    """Re-linearisation at a full-layout iterate (what the controller does between SQP iterations: the remembered
+    eta planes of ``like``, the tick's first linearisation, stay)."""
+    lin = Linearization.at(qp.unpack(z, tick.x0))
+    return lin if like is None else dataclasses.replace(lin, eta_planes=like.eta_planes)
 
 
 def pack_linearization(qp: MpcQP, tick: TickInput, lin: Linearization) -> np.ndarray:
@@ -439,6 +443,7 @@ def compare_recorded(
     max_ticks: int | None = None,
     init: str = "lin",
     progress: bool = False,
+    overrides: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """One row per sampled tick: NLP optimum vs the 1-QP (and 2-, 3-QP SQP) solutions.
 
@@ -453,7 +458,7 @@ def compare_recorded(
         files = sorted(glob.glob(str(Path(directory) / "*.npz")))
         if not files:
             continue
-        qp = mpc_for_config(config)
+        qp = mpc_for_config(config, overrides)
         settings = QPSettings(eps_abs=eps, warm_start=True, kkt_solver="sparse_multistage")  # as the controller runs piqp
         main_backend = make_backend(backend, settings)
         sqp_backend = make_backend(backend, settings)
@@ -489,7 +494,7 @@ def compare_recorded(
                 if k > 1:
                     if z_k is None:
                         break
-                    lin_k = linearization_from(qp, z_k, tick)
+                    lin_k = linearization_from(qp, z_k, tick, like=lin)
                     z_k, b2, su2, so2, _ = _solve_qp(sqp_backend, qp, tick, lin_k, z_k)
                     cum_ms += 1e3 * (b2 + su2 + so2)
                 if z_k is None:
@@ -586,11 +591,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-ticks", type=cli_number(lo=1, integer=True), default=None, help="per recording")
     ap.add_argument("--init", choices=["lin", "qp"], default="lin", help="IPOPT initial point: the tick's linearisation point or the QP solution")
     ap.add_argument("--out", default=None, help="write rows and summary as JSON here")
+    ap.add_argument("--recorded", action="append", default=None, metavar="NAME=DIR=CONFIG",
+                    help="a recording and the scenario that made it (repeatable; default: out/qps/centroidal and out/qps/pybullet)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="the overrides the recordings were made with, where they change the QP (e.g. mpc.eta_memory=6)")
     args = ap.parse_args(argv)
     if not casadi_available():
         print("casadi is not installed: pip install 'casadi>=3.6'", file=sys.stderr)
         return 2
-    rows = compare_recorded(stride=args.stride, backend=args.backend, eps=args.eps, max_ticks=args.max_ticks, init=args.init, progress=True)
+    sets = None
+    if args.recorded:
+        sets = {}
+        for item in args.recorded:
+            parts = item.split("=")
+            if len(parts) != 3 or not all(parts):
+                ap.error(f"--recorded: expected NAME=DIR=CONFIG, got {item!r}")
+            sets[parts[0]] = (Path(parts[1]), Path(parts[2]))
+    rows = compare_recorded(sets=sets, stride=args.stride, backend=args.backend, eps=args.eps, max_ticks=args.max_ticks,
+                            init=args.init, progress=True, overrides=args.overrides)
     summ = summarize(rows)
     print(json.dumps(summ, indent=1))
     if args.out:

@@ -222,6 +222,7 @@ class AdaptiveMpcController:
         self._prev: QPSolutionView | None = None
         self._prev_t: float | None = None
         self._warm: np.ndarray | None = None
+        self._eta_planes = np.zeros((0, 3))  # the last `eta_memory` ticks' planned eta(1) directions, newest last
         self._f_applied = np.zeros((contacts.n_points, 3))
         self.period = 1.0 / settings.rate_hz
         self.failures = 0
@@ -862,7 +863,7 @@ class AdaptiveMpcController:
             t_part = clock()
             z_good = reduced.expand(result.x)
             view = self.qp.unpack(z_good, tick.x0)
-            lin = Linearization.at(view)
+            lin = dataclasses.replace(Linearization.at(view), eta_planes=lin.eta_planes)
             unpack_s += clock() - t_part
             initvals = z_good
         if view is not None and s.time_budget_ms > 0 and build_ms + solve_ms > s.time_budget_ms:
@@ -883,6 +884,11 @@ class AdaptiveMpcController:
         u_s = forces.sum(axis=0) - u_t
         href = tick.eta_ref()
         eta0 = x[6:9] - href[0]
+        if view is not None and s.eta_memory:
+            eta1 = view.states[1, 6:9] - href[1]
+            n1 = float(np.linalg.norm(eta1))
+            if n1 > 1e-9:
+                self._eta_planes = np.vstack([self._eta_planes, eta1 / n1])[-s.eta_memory :]
         if view is not None:
             eta_margin = max(float(np.linalg.norm(eta0)), s.alpha_bar) - float(np.linalg.norm(view.states[1, 6:9] - href[1]))
             ls = float(view.slack_lyapunov.max()) if view.slack_lyapunov.size else 0.0
@@ -1097,7 +1103,7 @@ class AdaptiveMpcController:
                         slack_eta=np.zeros(self.qp.layout.n_eta_slack),
                     )
                 )
-        return Linearization(com=com, forces=forces, delta=delta, h_ang=h_ang, h_lin=h_lin, u_s=u_s)
+        return Linearization(com=com, forces=forces, delta=delta, h_ang=h_ang, h_lin=h_lin, u_s=u_s, eta_planes=self._eta_planes)
 
     def _fallback_forces(self, t: float, u_t: np.ndarray, active: np.ndarray, cap: np.ndarray | None = None) -> np.ndarray:
         """Forces when the QP gave nothing usable (world, (P, 3) [N]).

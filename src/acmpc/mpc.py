@@ -26,7 +26,7 @@ differences and by the controller to report true margins.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import qpsolvers
@@ -108,6 +108,10 @@ class MpcSettings:
     # where the linearised form's tangent plane of ||eta(1)|| <= r touches the ball: along the previous
     # solution's eta(1) ("predicted", the real-time iteration's point) or along the measured eta(0) ("measured")
     eta_tangent: str = "predicted"
+    # extra tangent planes of the same ball along the directions of the last ``eta_memory`` ticks' planned eta(1)
+    # (`Linearization.eta_planes`): each is an outer bound of the ball as valid as the first, and together they keep
+    # eta(1) from turning across the single plane (0: the single plane; the linearised form only)
+    eta_memory: int = 0
     # the forces the bilinear torque is linearised at: the previous solution's, shifted to this tick's knots, with the
     # weight spread evenly over a corner it had no force on ("shifted"); or those with each knot's sum set to the
     # shifted plan's linear-momentum rate ("momentum": a contact that enters a knot does not add to the weight); or
@@ -162,6 +166,8 @@ class MpcSettings:
             raise ConfigError("eta_tangent", f"got {self.eta_tangent!r}, allowed: {', '.join(ETA_TANGENTS)}")
         if self.force_linearization not in FORCE_LINEARIZATIONS:
             raise ConfigError("force_linearization", f"got {self.force_linearization!r}, allowed: {', '.join(FORCE_LINEARIZATIONS)}")
+        if isinstance(self.eta_memory, bool) or not isinstance(self.eta_memory, int) or not 0 <= self.eta_memory <= 32:
+            raise ConfigError("eta_memory", f"must be an integer in 0..32 (tangent planes kept from past ticks), got {self.eta_memory!r}")
         if not isinstance(self.sqp_iterations, int) or self.sqp_iterations < 1:
             raise ConfigError("sqp_iterations", f"must be an integer >= 1, got {self.sqp_iterations!r}")
         for name in ("limb_torque_knots", "limb_torque_joints"):
@@ -280,6 +286,9 @@ class Linearization:
     h_ang: np.ndarray
     h_lin: np.ndarray
     u_s: np.ndarray
+    # (M, 3) unit directions, newest last, of further tangent planes d' eta(1) <= r of the eta ball
+    # (`MpcSettings.eta_memory`): the directions of past ticks' planned eta(1); any unit direction bounds the ball
+    eta_planes: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @classmethod
     def at(cls, view: "QPSolutionView") -> "Linearization":
@@ -466,7 +475,7 @@ class MpcQP:
         et = settings.eta_scope
         n_lyap = {ConstraintScope.OFF: 0, ConstraintScope.FIRST: 1, ConstraintScope.HORIZON: N}[ly]
         n_eta = {ConstraintScope.OFF: 0, ConstraintScope.FIRST: 1, ConstraintScope.HORIZON: N}[et]
-        eta_rows_first = 6 if settings.eta_form_enum is EtaForm.POLYHEDRAL else 1
+        eta_rows_first = self._eta_first_rows(settings)
         n_eta_rows = 0 if n_eta == 0 else eta_rows_first + (N - 1 if et is ConstraintScope.HORIZON else 0)
         self.limb_rows = R = settings.limb_torque_joints
         self.limb_knots = settings.limb_torque_knots if R else 0
@@ -571,7 +580,7 @@ class MpcQP:
                 G.add("lyap_hl", rows, L.x(k_pos[:, None], 3 + a3))
                 G.add("lyap_u", rows, L.u(k_pos[:, None], a3))
         if L.n_eta_rows:
-            first_rows = 6 if self.settings.eta_form_enum is EtaForm.POLYHEDRAL else 1
+            first_rows = self._eta_first_rows(self.settings)
             r_first = L.off_eta_row + np.arange(first_rows)
             G.add("eta_first", r_first[:, None], L.x(1, 6 + a3)[None, :])
             G.add("eta_first_slack", r_first, L.off_se)
@@ -594,6 +603,11 @@ class MpcQP:
             if L.n_eta_slack > 1:
                 G.set("eta_slack", -1.0)
         self._G = G
+
+    @staticmethod
+    def _eta_first_rows(settings: MpcSettings) -> int:
+        """Rows of the first knot's eta constraint: the inscribed box's 6, or the tangent plane and its remembered ones."""
+        return 6 if settings.eta_form_enum is EtaForm.POLYHEDRAL else 1 + settings.eta_memory
 
     def _hessian_pattern(self) -> None:
         """P of 1/2 z'Pz: weights, corner symmetry and the force-rate coupling.
@@ -858,9 +872,17 @@ class MpcQP:
                 first_rows = 6
             else:
                 d1 = _direction(eta0, eta_lin[1]) if self._tangent_measured else _direction(eta_lin[1], eta0)
-                G.set("eta_first", d1)
-                h[L.off_eta_row] = r0 + d1 @ href[1]
-                first_rows = 1
+                first_rows = 1 + s.eta_memory
+                if first_rows == 1:
+                    G.set("eta_first", d1)
+                else:  # the remembered directions, newest last; the plane along d1 fills the rows not yet remembered
+                    dirs = np.repeat(d1[None, :], first_rows, axis=0)
+                    kept = lin.eta_planes[-s.eta_memory :]
+                    if len(kept):
+                        dirs[first_rows - len(kept) :] = kept
+                    G.set("eta_first", dirs)
+                    d1 = dirs
+                h[L.off_eta_row : L.off_eta_row + first_rows] = r0 + d1 @ href[1]
             if L.n_eta_slack > 1:
                 nxt = np.array([_direction(eta_lin[k + 1], eta_lin[k]) for k in range(1, N)])
                 norms = np.linalg.norm(eta_lin[1:N], axis=1)

@@ -14,6 +14,7 @@ from .controller import TickOutput
 from .model import rot_z
 
 SLACK_TOL = 1e-6  # a slack above this counts as used [same units as the constraint]
+ETA_VIOLATION_TOL = 1e-3  # [kg m^2/s] a planned eta(1) this far outside the exact ball counts (summary `eta_violation_ticks`)
 
 
 #: Where an MPC tick's time goes (`TickInfo.parts_ms`): the reference and payload arm, the adaptive
@@ -132,6 +133,10 @@ class RunLog:
             eta_slack_ticks=int(np.sum(a["eta_slack"] > SLACK_TOL)) if n else 0,
             lyapunov_slack_max=float(np.max(a["lyapunov_slack"])) if n else 0.0,
             eta_slack_max=float(np.max(a["eta_slack"])) if n else 0.0,
+            # the plan's own eta(1) outside the exact ball max(|eta0|, alpha_bar) [kg m^2/s]: what the linearised
+            # plane(s) let through (`mpc.eta_memory`); NaN margins (fallback ticks) do not count
+            eta_violation_ticks=int(np.sum(np.nan_to_num(a["eta_margin"], nan=0.0) < -ETA_VIOLATION_TOL)) if n else 0,
+            eta_violation_max=float(max(0.0, -np.nanmin(a["eta_margin"]))) if n and np.any(np.isfinite(a["eta_margin"])) else 0.0,
             lyapunov_rate_max=float(np.max(a["lyapunov_rate"])) if n else None,
             qp_failures=int(np.sum(a["fallback"])) if n else 0,
             fallback_by_status=(
