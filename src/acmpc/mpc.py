@@ -873,16 +873,14 @@ class MpcQP:
             else:
                 d1 = _direction(eta0, eta_lin[1]) if self._tangent_measured else _direction(eta_lin[1], eta0)
                 first_rows = 1 + s.eta_memory
-                if first_rows == 1:
-                    G.set("eta_first", d1)
-                else:  # the remembered directions, newest last; the plane along d1 fills the rows not yet remembered
-                    dirs = np.repeat(d1[None, :], first_rows, axis=0)
+                planes = d1
+                if first_rows > 1:  # the remembered directions, newest last; the plane along d1 fills the rows not yet remembered
+                    planes = np.repeat(d1[None, :], first_rows, axis=0)
                     kept = lin.eta_planes[-s.eta_memory :]
                     if len(kept):
-                        dirs[first_rows - len(kept) :] = kept
-                    G.set("eta_first", dirs)
-                    d1 = dirs
-                h[L.off_eta_row : L.off_eta_row + first_rows] = r0 + d1 @ href[1]
+                        planes[first_rows - len(kept) :] = kept
+                G.set("eta_first", planes)
+                h[L.off_eta_row : L.off_eta_row + first_rows] = r0 + planes @ href[1]
             if L.n_eta_slack > 1:
                 nxt = np.array([_direction(eta_lin[k + 1], eta_lin[k]) for k in range(1, N)])
                 norms = np.linalg.norm(eta_lin[1:N], axis=1)
