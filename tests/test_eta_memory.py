@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import qpsolvers
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -162,3 +163,36 @@ def test_remembered_planes_close_the_gap_to_the_nlp() -> None:
     within_0, within_6 = float(np.mean(single <= 0.01)), float(np.mean(kept <= 0.01))
     assert within_6 >= within_0 + 0.08, (within_0, within_6)
     assert np.percentile(kept, 90) <= 0.3 * np.percentile(single, 90), (np.percentile(single, 90), np.percentile(kept, 90))
+
+
+def test_the_nlp_comparison_names_a_bad_recording_argument(capsys) -> None:
+    """`python -m solvers.nlp_reference --recorded` wants NAME=DIR=CONFIG and says so."""
+    nr = pytest.importorskip("acmpc_solvers.nlp_reference")
+    if not nr.casadi_available():
+        pytest.skip("casadi not installed")
+    with pytest.raises(SystemExit) as info:
+        nr.main(["--recorded", "centroidal=out/qps"])
+    assert info.value.code == 2
+    assert "--recorded: expected NAME=DIR=CONFIG" in capsys.readouterr().err
+
+
+def test_recorded_planes_survive_the_recording(tmp_path) -> None:
+    """A recorded tick keeps its linearisation's planes, so the NLP comparison rebuilds the QP the loop solved."""
+    from acmpc.record import QPRecorder
+
+    nr = pytest.importorskip("acmpc_solvers.nlp_reference")
+    setup = _setup(6, 0.5)
+    setup.controller.recorder = QPRecorder(tmp_path)
+    run_centroidal(setup)
+    files = sorted(tmp_path.glob("*.npz"))
+    assert len(files) >= 20
+    tick, lin, _ = nr.load_tick(files[15])
+    assert lin.eta_planes.shape == (6, 3)
+    qp = nr.mpc_for_config(ROOT / "configs" / "walk_payload.toml", ["mpc.eta_memory=6"])
+    stored = qpsolvers.Problem.load(str(files[15]))
+    red = qp.build(tick, lin)
+    np.testing.assert_allclose(red.problem.h, stored.h, rtol=0, atol=1e-9)
+    G_stored = stored.G.toarray() if hasattr(stored.G, "toarray") else np.asarray(stored.G)
+    np.testing.assert_allclose(red.problem.G.toarray(), G_stored, rtol=0, atol=1e-12)
+    without = nr.mpc_for_config(ROOT / "configs" / "walk_payload.toml").build(tick, lin)
+    assert without.problem.G.shape[0] == red.problem.G.shape[0] - 6  # the recording needs its override
