@@ -30,7 +30,7 @@ from acmpc.qp import QPSettings, make_backend  # noqa: E402
 def _setup(memory: int, duration: float, *extra: str):
     sc = load_scenario(str(ROOT / "configs" / "walk_payload.toml"),
                        ["output.plots=false", "output.progress=false", f"duration_s={duration}", "solver.name=piqp",
-                        f"mpc.eta_memory={memory}", *extra])
+                        f"mpc.eta_memory={memory}", "mpc.force_linearization=shifted", *extra])
     return build_setup(sc)
 
 
@@ -194,5 +194,23 @@ def test_recorded_planes_survive_the_recording(tmp_path) -> None:
     np.testing.assert_allclose(red.problem.h, stored.h, rtol=0, atol=1e-9)
     G_stored = stored.G.toarray() if hasattr(stored.G, "toarray") else np.asarray(stored.G)
     np.testing.assert_allclose(red.problem.G.toarray(), G_stored, rtol=0, atol=1e-12)
-    without = nr.mpc_for_config(ROOT / "configs" / "walk_payload.toml").build(tick, lin)
+    without = nr.mpc_for_config(ROOT / "configs" / "walk_payload.toml", ["mpc.eta_memory=0"]).build(tick, lin)
     assert without.problem.G.shape[0] == red.problem.G.shape[0] - 6  # the recording needs its override
+
+
+@pytest.mark.slow
+def test_the_exact_contraction_is_not_free_for_g1(tmp_path) -> None:
+    """Why `eta_memory` is not the default, not even for the humanoids: G1 on Talos's walk config (its own config's
+    tuning left out, 4 steps) walks with the single plane, whose plan leaves the exact eta ball by up to 1.5 kg m^2/s;
+    with 6 planes the plan stays within 0.01 of it, no slack used, and G1 falls at 4.3 s (measured 2026-12-25)."""
+    pytest.importorskip("pybullet")
+    from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
+
+    runs = {}
+    for M in (0, 6):
+        sc = load_scenario(str(ROOT / "configs" / "pybullet" / "walk.toml"),
+                           ["robot.name=g1", "walk.n_steps=4", "walk.final_stand_s=1.0", "output.plots=false",
+                            f"mpc.eta_memory={M}"])
+        runs[M] = run_pybullet(build_pybullet(sc), tmp_path / str(M), video=False)
+    assert not runs[0]["fell"] and runs[0]["eta_violation_max"] > 0.5, runs[0]
+    assert runs[6]["fell"] and runs[6]["eta_violation_max"] < 0.05 and runs[6]["eta_slack_ticks"] == 0, runs[6]

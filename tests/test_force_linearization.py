@@ -27,7 +27,7 @@ from acmpc.mpc import FORCE_LINEARIZATIONS, MpcSettings  # noqa: E402
 def _setup(mode: str, duration: float):
     sc = load_scenario(str(ROOT / "configs" / "walk_payload.toml"),
                        ["output.plots=false", "output.progress=false", f"duration_s={duration}", "solver.name=piqp",
-                        f"mpc.force_linearization={mode}"])
+                        f"mpc.force_linearization={mode}", "mpc.eta_memory=0"])
     return build_setup(sc)
 
 
