@@ -72,3 +72,36 @@ def test_a_terminated_campaign_keeps_its_trials_and_resumes(tmp_path: Path) -> N
     allrec = [json.loads(line) for line in jsonl.read_text().splitlines() if line.strip()]
     keys = {(r["trial"], r["fraction"]) for r in allrec}
     assert len(allrec) == 8 and len(keys) == 8
+
+
+def test_a_run_stopped_inside_a_tick_record_keeps_whole_ticks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A signal can land between two of a tick record's appends (CI saw it: 'status' one row longer than the rest,
+    and the partial summary failed).  Stopped there on purpose: the run still writes its log and summary, with the
+    half-written tick dropped and every tick array of one length."""
+    from acmpc.centroidal_sim import build_setup, run_centroidal
+    from acmpc.config import load_scenario
+    from acmpc.runlog import RunLog
+
+    sc = load_scenario(str(ROOT / "configs" / "walk_payload.toml"), ["output.plots=false", "output.progress=false", "duration_s=2.0"])
+    setup = build_setup(sc)
+    plain = RunLog.record
+    calls = {"ticks": 0}
+
+    def record(self, **values):
+        if "eta_form" not in values:
+            return plain(self, **values)
+        calls["ticks"] += 1
+        if calls["ticks"] < 30:
+            return plain(self, **values)
+        keys = list(values)
+        plain(self, **{k: values[k] for k in keys[:12]})  # half the tick, then the "signal"
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(RunLog, "record", record)
+    with pytest.raises(KeyboardInterrupt):
+        run_centroidal(setup, tmp_path)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["partial"] and summary["mpc_ticks"] == 29 and "KeyboardInterrupt" in summary["error"]
+    log = np.load(tmp_path / "log.npz")
+    for key in ("t", "com", "status", "eta_form", "eta_margin", "tick_ms"):
+        assert len(log[key]) == 29, (key, len(log[key]))

@@ -43,6 +43,9 @@ class RunLog:
 
     meta: dict[str, Any]
     rows: dict[str, list] = field(default_factory=dict)
+    # the keys one `record_tick` writes: a signal can stop a run between two of its appends, so `arrays` cuts them to
+    # their common length (the last tick is then dropped whole rather than half written)
+    _tick_keys: tuple[str, ...] = field(default=(), repr=False)
 
     def record(self, **values: Any) -> None:
         for key, v in values.items():
@@ -51,7 +54,7 @@ class RunLog:
     def record_tick(self, out: TickOutput, x: np.ndarray, com_plan: np.ndarray, theta_true: np.ndarray, friction_viol: float) -> None:
         """One MPC tick; ``com_plan`` is the planner's CoM reference (the tracked one, with the payload shift, is in ``out``)."""
         i = out.info
-        self.record(
+        values = dict(
             t=i.t,
             com=x[0:3],
             h_lin=x[3:6],
@@ -82,13 +85,20 @@ class RunLog:
             friction_violation=friction_viol,
             adapted=float(i.adapted),
             **{f"tick_{k}_ms": i.parts_ms.get(k, float("nan")) for k in TICK_PARTS},
+            status=i.status,
+            eta_form=i.eta_form,
         )
-        self.rows.setdefault("status", []).append(i.status)
-        self.rows.setdefault("eta_form", []).append(i.eta_form)
+        if not self._tick_keys:
+            self._tick_keys = tuple(values)
+        self.record(**values)
 
     def arrays(self) -> dict[str, np.ndarray]:
+        rows = self.rows
+        if self._tick_keys:
+            n = min(len(rows.get(k, ())) for k in self._tick_keys)
+            rows = {k: (v[:n] if k in self._tick_keys else v) for k, v in rows.items()}
         out = {}
-        for key, vals in self.rows.items():
+        for key, vals in rows.items():
             if vals and isinstance(vals[0], str):
                 out[key] = np.array(vals, dtype=str)
             else:
