@@ -105,3 +105,35 @@ def test_a_run_stopped_inside_a_tick_record_keeps_whole_ticks(tmp_path: Path, mo
     log = np.load(tmp_path / "log.npz")
     for key in ("t", "com", "status", "eta_form", "eta_margin", "tick_ms"):
         assert len(log[key]) == 29, (key, len(log[key]))
+
+
+def test_a_plant_that_fails_to_finish_still_leaves_the_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The plant's last figures (video, its summary fields) come after the loop; if they fail, the run's log and
+    summary are written anyway, with the error named, and the run still fails."""
+    from acmpc import centroidal_sim
+    from acmpc.config import load_scenario
+
+    def broken(self, summary, wall_s, out_dir):
+        raise RuntimeError("no video today")
+
+    monkeypatch.setattr(centroidal_sim.CentroidalPlant, "finish", broken)
+    sc = load_scenario(str(ROOT / "configs" / "walk_payload.toml"), ["output.plots=false", "output.progress=false", "duration_s=0.5"])
+    with pytest.raises(RuntimeError, match="no video today"):
+        centroidal_sim.run_centroidal(centroidal_sim.build_setup(sc), tmp_path)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["finish_error"] == "RuntimeError: no video today" and summary["mpc_ticks"] == 25
+    assert (tmp_path / "log.npz").exists()
+
+
+def test_saturation_counts_survive_a_half_written_tick() -> None:
+    """The PyBullet plant's saturation count reads two per-tick lists; a run stopped between their appends leaves one
+    longer, and the count uses the ticks both have."""
+    pytest.importorskip("pybullet")
+    from acmpc.runlog import RunLog
+    from acmpc_sims.pybullet_loop import _saturation
+
+    log = RunLog(meta={})
+    for r, j in ((0.99, 1), (0.5, 0), (0.98, 1)):
+        log.record(torque_ratio_max=r, torque_ratio_argmax=j)
+    log.record(torque_ratio_max=0.99)  # the tick the signal cut
+    assert _saturation(log, ["hip", "knee"]) == {"knee": 2}

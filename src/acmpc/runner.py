@@ -155,9 +155,16 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
         if ctrl.step_timing.enabled:
             summary["step_retimes"] = ctrl.retimes  # every step-timing change: time, foot, touchdown old -> new, deficits
         try:
-            plant.finish(summary, wall, out_dir)
+            finish_exc: BaseException | None = None
+            try:
+                plant.finish(summary, wall, out_dir)
+            except BaseException as exc:  # noqa: BLE001 - the plant's last figures must not cost the log
+                summary["finish_error"] = f"{type(exc).__name__}: {exc}"
+                finish_exc = exc
             if out_dir is not None:
                 log.save_with_plots(out_dir, summary, sc.output.plots)
+            if finish_exc is not None and error is None:  # a run that failed already raises its own error
+                raise finish_exc
         finally:
             plant.close()
     return summary
