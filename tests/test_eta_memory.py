@@ -25,6 +25,7 @@ from acmpc.config import load_scenario  # noqa: E402
 from acmpc.exceptions import ConfigError  # noqa: E402
 from acmpc.mpc import Linearization, MpcSettings  # noqa: E402
 from acmpc.qp import QPSettings, make_backend  # noqa: E402
+from nlp_gaps import one_qp_gaps  # noqa: E402
 
 
 def _setup(memory: int, duration: float, *extra: str):
@@ -125,27 +126,7 @@ def test_the_planes_keep_the_walks_plan_near_the_ball() -> None:
 def _gaps(memory: int) -> np.ndarray:
     """The relative cost gap of one QP (made exactly feasible) to the NLP optimum on every 3rd tick of 1-5 s of
     the centroidal payload walk, with the interpolated forces."""
-    nr = pytest.importorskip("acmpc_solvers.nlp_reference")
-    setup = _setup(memory, 5.0, "mpc.force_linearization=interpolated")
-    seen = []
-    setup.controller.recorder = lambda t, tick, lin, problem, x, status, ms: seen.append((t, tick, lin))
-    summary = run_centroidal(setup)
-    assert not summary["fell"] and summary["qp_failures"] == 0
-    qp = setup.controller.qp
-    backend = make_backend("piqp", QPSettings(eps_abs=1e-6))
-    gaps = []
-    for i, (t, tick, lin) in enumerate(seen):
-        if not 1.0 <= t < 5.0 or i % 3:
-            continue
-        nlp = nr.TickNlp(qp, tick, lin)
-        res = nlp.solve(nr.pack_linearization(qp, tick, lin))
-        assert res.success, res.status
-        red = qp.build(tick, lin)
-        r = backend.solve(red.problem)
-        assert r.ok
-        z = nr.exact_rollout(qp, tick, red.expand(r.x))
-        gaps.append((nr.true_cost(qp, tick, z, nlp.full) - res.cost) / abs(res.cost))
-    return np.array(gaps)
+    return one_qp_gaps(_setup(memory, 5.0, "mpc.force_linearization=interpolated"), every=3)
 
 
 @pytest.mark.slow

@@ -17,11 +17,12 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from acmpc.centroidal_sim import build_setup, run_centroidal  # noqa: E402
+from acmpc.centroidal_sim import build_setup  # noqa: E402
 from acmpc.config import load_scenario  # noqa: E402
 from acmpc.exceptions import ConfigError  # noqa: E402
 from acmpc.model import GRAVITY  # noqa: E402
 from acmpc.mpc import FORCE_LINEARIZATIONS, MpcSettings  # noqa: E402
+from nlp_gaps import one_qp_gaps  # noqa: E402
 
 
 def _setup(mode: str, duration: float):
@@ -69,29 +70,7 @@ def test_momentum_forces_sum_to_the_plans_momentum_rate() -> None:
 def _gaps_at_schedule_shifts(mode: str) -> np.ndarray:
     """The relative cost gap of one QP (made exactly feasible) to the NLP optimum, on the walking ticks of 1-5 s
     where a knot boundary passes (every 5th tick at 50 Hz with 0.1 s knots: the horizon's contact schedule moves)."""
-    from acmpc.qp import QPSettings, make_backend
-
-    nr = pytest.importorskip("acmpc_solvers.nlp_reference")
-    setup = _setup(mode, 5.0)
-    seen = []
-    setup.controller.recorder = lambda t, tick, lin, problem, x, status, ms: seen.append((t, tick, lin))
-    summary = run_centroidal(setup)
-    assert not summary["fell"] and summary["qp_failures"] == 0
-    qp = setup.controller.qp
-    backend = make_backend("piqp", QPSettings(eps_abs=1e-6))
-    gaps = []
-    for i, (t, tick, lin) in enumerate(seen):
-        if not 1.0 <= t < 5.0 or i % 5:
-            continue
-        nlp = nr.TickNlp(qp, tick, lin)
-        res = nlp.solve(nr.pack_linearization(qp, tick, lin))
-        assert res.success, res.status
-        red = qp.build(tick, lin)
-        r = backend.solve(red.problem)
-        assert r.ok
-        z = nr.exact_rollout(qp, tick, red.expand(r.x))
-        gaps.append((nr.true_cost(qp, tick, z, nlp.full) - res.cost) / abs(res.cost))
-    return np.array(gaps)
+    return one_qp_gaps(_setup(mode, 5.0), every=5)
 
 
 @pytest.mark.slow

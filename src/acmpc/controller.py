@@ -884,13 +884,12 @@ class AdaptiveMpcController:
         u_s = forces.sum(axis=0) - u_t
         href = tick.eta_ref()
         eta0 = x[6:9] - href[0]
-        if view is not None and s.eta_memory:
-            eta1 = view.states[1, 6:9] - href[1]
-            n1 = float(np.linalg.norm(eta1))
-            if n1 > 1e-9:
-                self._eta_planes = np.vstack([self._eta_planes, eta1 / n1])[-s.eta_memory :]
         if view is not None:
-            eta_margin = max(float(np.linalg.norm(eta0)), s.alpha_bar) - float(np.linalg.norm(view.states[1, 6:9] - href[1]))
+            eta1 = view.states[1, 6:9] - href[1]  # the plan's eta(1)
+            n1 = float(np.linalg.norm(eta1))
+            if s.eta_memory and n1 > 1e-9:
+                self._eta_planes = np.vstack([self._eta_planes, eta1 / n1])[-s.eta_memory :]
+            eta_margin = max(float(np.linalg.norm(eta0)), s.alpha_bar) - n1
             ls = float(view.slack_lyapunov.max()) if view.slack_lyapunov.size else 0.0
             es = float(view.slack_eta.max()) if view.slack_eta.size else 0.0
         else:
