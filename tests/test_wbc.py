@@ -328,3 +328,19 @@ def test_torso_feedforward_lets_a_trot_stance_take_a_sideways_force() -> None:
         realised[ff] = out.forces.sum(0)[1]
     # standing still, force weight 10: 10.5 N of 20 without, 16.2 N with (the legs' own inertia takes the rest)
     assert realised[False] < 12.0 and realised[True] > 15.0, realised
+
+
+def test_daqp_and_quadprog_give_the_same_torques(talos) -> None:
+    """``wbc.solver = "daqp"`` (a dual active set on the dense arrays) solves the same whole-body QP as quadprog:
+    a standing stance under a payload, from perturbed states, with the torque rows pruned by the last torques."""
+    spec, model, robot = talos
+    for seed in range(4):
+        q, v = perturbed_state(model, robot, seed)
+        cmd = standing_command(robot, extra_mass=10.0 * seed)
+        cmd.com = np.asarray(pin.centerOfMass(model, model.createData(), q)) + np.array([0.01 * seed, -0.005, 0.0])
+        a, b = make(talos, solver="quadprog"), make(talos, solver="daqp")
+        for _ in range(2):
+            oa, ob = a.compute(q, v, cmd), b.compute(q, v, cmd)
+        assert oa.status == ob.status == "solved"
+        np.testing.assert_allclose(ob.tau, oa.tau, atol=1e-6 * max(1.0, float(np.abs(oa.tau).max())))
+        np.testing.assert_allclose(ob.forces, oa.forces, atol=1e-6 * robot.mass * 9.81)

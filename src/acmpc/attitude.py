@@ -26,6 +26,7 @@ the one of docs/method.md (sections 1-3).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pinocchio as pin
@@ -59,9 +60,12 @@ class AttitudeGains:
         if not isinstance(self.moment_max, (int, float)) or not np.isfinite(self.moment_max) or self.moment_max < 0:
             raise ConfigError("attitude.moment_max", f"must be a number >= 0 [N m], got {self.moment_max!r}")
 
-    @property
+    @cached_property
     def kp_vec(self) -> np.ndarray:
-        return _vec3(self.kp, "attitude.kp")
+        """kp as a read-only (3,) array [1/s] (read every MPC tick: made once; the gains are frozen)."""
+        v = _vec3(self.kp, "attitude.kp")
+        v.setflags(write=False)
+        return v
 
     @property
     def gamma_vec(self) -> np.ndarray:

@@ -55,7 +55,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .planning import GRAVITY_ACC
+from .planning import GRAVITY_ACC, MAX_FORWARD_SPEED, MAX_LATERAL_SPEED
 from .validation import cli_numbers, is_number
 
 CONTROLLERS: dict[str, list[str]] = {
@@ -89,6 +89,8 @@ FRONT_OFFSET = (0.35, 0.0, 0.0)
 QUIET = ["output.plots=false", "output.progress=false", "output.video=false"]
 PUSH_DURATION_S = 0.2
 SPEED_RANGE = (0.1, 0.3)  # [m/s] the paper's protocol: forward speed U(0.1, 0.3)
+SPEED_MAX = MAX_FORWARD_SPEED  # [m/s] the largest speed a trial may draw (the walk command's limit)
+FRACTION_MAX = 5.0  # the heaviest payload cell, times the body mass
 SUMMARY_KEYS = ("fell", "com_height_err_final_m", "com_err_rms_m", "com_err_max_m", "distance_m", "theta_rel_err", "theta_err_N", "qp_failures", "duration_s", "wall_time_s",
                 "adaptation_held_ticks", "wbc_failures", "wbc_limits_relaxed", "wbc_torque_limits_dropped", "leg_clearance_min_m", "leg_penetration_ticks",
                 "start_delay_s")
@@ -120,6 +122,17 @@ class CampaignSpec:
         """Raise ValueError naming the command-line flag of a bad value."""
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
             raise ValueError(f"--trials: must be an integer >= 1, got {self.trials!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"--seed: must be an integer >= 0, got {self.seed!r}")
+        for flag, names in (("--kinds", self.kinds), ("--controllers", self.controllers)):
+            names = tuple(n.strip() for n in names)
+            if not names or not all(names):
+                raise ValueError(f"{flag}: expected comma-separated names, got {','.join(names)!r}")
+            dup = sorted({n for n in names if names.count(n) > 1})
+            if dup:
+                raise ValueError(f"{flag}: {', '.join(dup)} given twice (each cell runs once)")
+        if any(is_number(v) and v > FRACTION_MAX for v in self.fractions):
+            raise ValueError(f"--fractions: payload masses are fractions of the body mass, at most {FRACTION_MAX:g}, got {list(self.fractions)!r}")
         for flag, values in (("--fractions", self.fractions), ("--push-levels", self.push_levels)):
             if not values or not all(is_number(v) and v >= 0 for v in values):
                 raise ValueError(f"{flag}: must be numbers >= 0, got {list(values)!r}")
@@ -129,8 +142,10 @@ class CampaignSpec:
         lo_hi = tuple(self.speed_range)
         if len(lo_hi) != 2 or not all(is_number(v) for v in lo_hi) or lo_hi[0] > lo_hi[1]:
             raise ValueError(f"--speed-range: expected lo,hi [m/s] with lo <= hi, got {list(lo_hi)!r}")
-        if not is_number(self.lateral_max) or self.lateral_max < 0:
-            raise ValueError(f"--lateral-max: must be a number >= 0 [m/s], got {self.lateral_max!r}")
+        if max(abs(lo_hi[0]), abs(lo_hi[1])) > SPEED_MAX:
+            raise ValueError(f"--speed-range: |lo|, |hi| must be <= {SPEED_MAX:g} m/s (the walk's forward speed limit), got {list(lo_hi)!r}")
+        if not is_number(self.lateral_max) or not 0 <= self.lateral_max <= MAX_LATERAL_SPEED:
+            raise ValueError(f"--lateral-max: must be a number in [0, {MAX_LATERAL_SPEED:g}] [m/s] (the walk's lateral speed limit), got {self.lateral_max!r}")
         if self.timeout_s is not None and (not is_number(self.timeout_s) or self.timeout_s <= 0):
             raise ValueError(f"--trial-timeout: must be a number > 0 [s] (0 on the command line: none), got {self.timeout_s!r}")
 
@@ -718,7 +733,7 @@ def main(args: argparse.Namespace) -> int:
         write_tables(recs, out, None, args.max_h_err)
         print((out / "table.md").read_text())
         return 0
-    ctls = args.controllers or ("placo,nominal,adaptive" if sim == "pybullet" else "nominal,adaptive")
+    ctls = ("placo,nominal,adaptive" if sim == "pybullet" else "nominal,adaptive") if args.controllers is None else args.controllers
     try:
         if args.workers < 1:
             raise ValueError(f"--workers: must be an integer >= 1, got {args.workers}")

@@ -43,6 +43,8 @@ class CentroidalPlant:
         self._terms: tuple | None = None  # (moments, theta, offset, `held_rate_terms`): the rate held over plant steps
         self._ramp: float | None = None  # the payload fraction `_theta` was computed for
         self._heading: tuple | None = None  # (heading [rad], body-frame offset) `_offset_w` was computed for
+        self._next_reach_t = 0.0  # [s] when the reach test (`_reach_due`) runs next
+        self.fall_reason: str | None = None  # why the plant called a fall: height, rise, reach, non_finite
         self._pushes = bool(np.any(sc.push.force)) and sc.push.duration_s > 0
 
     def meta(self) -> dict[str, Any]:
@@ -102,14 +104,33 @@ class CentroidalPlant:
                                         held_rate_terms(setup.robot.mass, held[3], Disturbance(self._theta, x[0:3] + self._offset_w),
                                                         disturbance_offset=self._offset_w))
             terms = cached[3]
-        self.x = rk4_affine(x, self.dt, terms)
-        return bool(not np.isfinite(self.x).all() or self.x[2] < sc.plant.fall_height_ratio * setup.robot.com_height)
+        self.x = x = rk4_affine(x, self.dt, terms)
+        z0 = setup.robot.com_height
+        if not np.isfinite(x).all():
+            self.fall_reason = "non_finite"
+        elif x[2] < sc.plant.fall_height_ratio * z0:
+            self.fall_reason = "height"
+        elif x[2] > (2.0 - sc.plant.fall_height_ratio) * z0:
+            self.fall_reason = "rise"
+        elif self._reach_due(t) and active.any() and \
+                float(np.min(np.hypot(points[active, 0] - x[0], points[active, 1] - x[1]))) > sc.plant.fall_reach_ratio * z0:
+            self.fall_reason = "reach"
+        else:
+            return False
+        return True
+
+    def _reach_due(self, t: float) -> bool:
+        """Whether the reach test runs at this step: once per MPC period (the contacts change no faster)."""
+        if t + 1e-12 < self._next_reach_t:
+            return False
+        self._next_reach_t = t + 1.0 / self.setup.controller.settings.rate_hz
+        return True
 
     def elapsed(self) -> float:
         return (self.t + self.dt) if self.n_steps else 0.0
 
     def finish(self, summary: dict[str, Any], wall_s: float, out_dir: Path | None) -> None:
-        pass
+        summary["fall_reason"] = self.fall_reason  # None, or height, rise, reach, non_finite (`PlantConfig`)
 
     def close(self) -> None:
         pass

@@ -27,6 +27,8 @@ from .validation import is_number, vector
 from .wbc import WbcSettings
 
 SIM_KINDS = ("centroidal", "pybullet")
+PYBULLET_STEP_HZ = 1000.0  # PyBullet's physics step (1 ms): the pybullet sim's plant rate
+TERRAIN_BLOCK_MIN_M = 0.01  # [m] the smallest cell of the block terrain
 PAYLOAD_KINDS = ("point", "box")
 OFFSET_FRAMES = ("heading", "link")
 DEFICIT_SOURCES = ("wbc", "measured", "measured_vertical")
@@ -34,15 +36,23 @@ DEFICIT_SOURCES = ("wbc", "measured", "measured_vertical")
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """The simulated plant: integration rate [Hz]; fall when the CoM drops below ``fall_height_ratio`` of its nominal height."""
+    """The simulated plant: integration rate [Hz]; when the centroidal plant calls a fall.
+
+    A fall (the centroidal plant; PyBullet's robot falls for itself): the CoM drops below ``fall_height_ratio`` of
+    its nominal height, or rises above ``2 - fall_height_ratio`` of it (no leg lifts the body that far), or, checked
+    at every MPC tick, lies horizontally further than ``fall_reach_ratio`` times its nominal height from every contact
+    point in use (no leg reaches that far: the plant, a point mass with inertia, would go on without legs)."""
 
     rate_hz: float = 1000.0
     fall_height_ratio: float = 0.7
+    fall_reach_ratio: float = 1.5
 
     def __post_init__(self) -> None:
         _positive("rate_hz", self.rate_hz)
-        if not 0.0 < self.fall_height_ratio < 1.0:
-            raise ConfigError("fall_height_ratio", f"must be in (0, 1), got {self.fall_height_ratio!r}")
+        if not is_number(self.fall_height_ratio) or not 0.0 < self.fall_height_ratio < 1.0:
+            raise ConfigError("fall_height_ratio", f"must be a number in (0, 1), got {self.fall_height_ratio!r}")
+        if not is_number(self.fall_reach_ratio) or self.fall_reach_ratio <= 0:
+            raise ConfigError("fall_reach_ratio", f"must be a number > 0 (times the nominal CoM height), got {self.fall_reach_ratio!r}")
 
 
 @dataclass(frozen=True)
@@ -349,7 +359,9 @@ class PybulletConfig:
         if self.terrain not in ("flat", "blocks"):
             raise ConfigError("terrain", f"got {self.terrain!r}, allowed: flat, blocks")
         _positive("terrain_height_m", self.terrain_height_m)
-        _positive("terrain_block_m", self.terrain_block_m)
+        if not is_number(self.terrain_block_m) or self.terrain_block_m < TERRAIN_BLOCK_MIN_M:
+            raise ConfigError("terrain_block_m", f"must be a number >= {TERRAIN_BLOCK_MIN_M:g} [m] (the blocks' cell width; "
+                                                 f"smaller cells are finer than a foot resolves), got {self.terrain_block_m!r}")
         if not is_number(self.touchdown_height_m) or self.touchdown_height_m < 0:
             raise ConfigError("touchdown_height_m", f"must be a number >= 0 [m] (0: off), got {self.touchdown_height_m!r}")
         _positive("hold_adaptation_torque_ratio", self.hold_adaptation_torque_ratio)
@@ -494,6 +506,28 @@ class Scenario:
             raise ConfigError("sim", f"got {self.sim!r}, allowed: {', '.join(SIM_KINDS)}")
         if not is_number(self.duration_s) or self.duration_s < 0:
             raise ConfigError("duration_s", f"must be a number >= 0 [s], got {self.duration_s!r}")
+        self._check_rates()
+
+    def _check_rates(self) -> None:
+        """The MPC (and in PyBullet the whole-body QP) runs every k-th plant step, k a whole number: a rate that
+        does not divide the plant's would be rounded to one that does, while the adaptive law integrates with
+        the configured period."""
+        if self.sim == "pybullet":
+            if self.plant.rate_hz != PYBULLET_STEP_HZ:
+                raise ConfigError("plant.rate_hz", f"PyBullet steps at {PYBULLET_STEP_HZ:g} Hz; leave plant.rate_hz at that, got {self.plant.rate_hz!r}")
+            pairs = [("mpc.rate_hz", self.mpc.rate_hz, PYBULLET_STEP_HZ, f"PyBullet's {PYBULLET_STEP_HZ:g} Hz step"),
+                     ("pybullet.wbc_rate_hz", self.pybullet.wbc_rate_hz, PYBULLET_STEP_HZ, f"PyBullet's {PYBULLET_STEP_HZ:g} Hz step"),
+                     ("pybullet.wbc_rate_hz", self.pybullet.wbc_rate_hz, self.mpc.rate_hz, f"a whole multiple of mpc.rate_hz = {self.mpc.rate_hz:g} Hz")]
+        else:
+            pairs = [("mpc.rate_hz", self.mpc.rate_hz, self.plant.rate_hz, f"plant.rate_hz = {self.plant.rate_hz:g} Hz")]
+        for name, rate, over, what in pairs:
+            ratio = over / rate
+            if name == "pybullet.wbc_rate_hz" and over == self.mpc.rate_hz:  # the whole-body rate is the faster one
+                ratio = rate / over
+            if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-9 * max(ratio, 1.0):
+                if name == "pybullet.wbc_rate_hz" and over == self.mpc.rate_hz:
+                    raise ConfigError(name, f"must be {what} (the MPC's forces are held over whole whole-body ticks), got {rate:g} Hz")
+                raise ConfigError(name, f"must divide {what} (a tick every whole number of plant steps) and not exceed it, got {rate:g} Hz")
 
     def effective_mpc(self) -> MpcSettings:
         """MPC settings with the stability constraints switched off when the controller says so."""
@@ -634,8 +668,11 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         raise ConfigError(text, "an override must look like section.key=value")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
+    except tomllib.TOMLDecodeError as exc:
         value = raw.strip()
+        if value[:1] in "[{\"'":  # meant as a TOML list, table or string: a bare string would hide the error
+            raise ConfigError(key, f"the value {value!r} is not valid TOML ({exc}); strings inside lists and tables "
+                                   f"need quotes, e.g. [{{t = 1, gait = \"pace\"}}]") from None
     return key.split("."), value
 
 
@@ -678,7 +715,9 @@ def read_scenario_toml(path: str | Path) -> dict:
 
 def _read_with_base(p: Path, chain: tuple[Path, ...]) -> dict:
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError("base" if chain else "config", f"{p} is not a UTF-8 text (TOML) file") from None
     except OSError as exc:
         where = f" (base of {chain[-1]})" if chain else ""
         raise ConfigError("base" if chain else "config", f"cannot read {p}{where}: {exc.strerror}") from None

@@ -29,6 +29,20 @@ from .qp import QPBackend, QPStatus
 from .step_timing import Region, StepTimingSettings, choose_double_support, choose_group_touchdown, choose_single_support
 from .validation import is_number
 
+def _check_time(name: str, t) -> None:
+    """ValueError naming ``name`` unless t is a finite time >= 0 [s]."""
+    try:
+        tf = float(t)
+    except (TypeError, ValueError):
+        tf = math.nan
+    if isinstance(t, bool) or not math.isfinite(tf) or tf < 0:
+        raise ValueError(f"{name}: expected a finite time >= 0 [s], got {t!r}")
+
+
+_ALL_AXES = np.ones(3, bool)  # the adaptation mask of a tick where every world axis adapts
+TIME_PAST_PLAN_MAX_S = 3600.0  # [s] how far past the plan's end a tick or a replan may be (the plan holds its last stance)
+_ALL_AXES.setflags(write=False)
+
 
 @dataclass
 class Footholds:
@@ -397,8 +411,20 @@ class AdaptiveMpcController:
         """
         if not self.can_replan():
             raise RuntimeError("replanning needs the controller's FeetGeometry (two feet: feet=...) or TrotGeometry (trot=...)")
+        _check_time("t", t)
+        self._check_near_plan("t", t)
+        if not isinstance(command, WalkCommand):
+            raise ValueError(f"command: expected a WalkCommand (e.g. dataclasses.replace(controller.command, ...)), got {command!r}")
+        if first_foot is not None and (isinstance(first_foot, bool) or first_foot not in range(self.plan.n_feet)):
+            raise ValueError(f"first_foot: expected None or a foot index 0..{self.plan.n_feet - 1}, got {first_foot!r}")
         if com_state is not None:
-            com_state = (np.asarray(com_state[0], float) - self.com_shift, np.asarray(com_state[1], float))
+            try:
+                pos, vel = (np.asarray(a, float) for a in com_state)
+            except (TypeError, ValueError):
+                pos = vel = np.zeros(0)
+            if pos.shape != (3,) or vel.shape != (3,) or not (np.isfinite(pos).all() and np.isfinite(vel).all()):
+                raise ValueError(f"com_state: expected (position [m], velocity [m/s]), two sets of 3 finite numbers (world), got {com_state!r}")
+            com_state = (pos - self.com_shift, vel)
         # what replan_walk keeps: the footsteps started by t and a swing in progress (a prefix of the plan)
         n_kept = sum(1 for f in self.plan.footsteps if f.t_start <= t + 1e-9) + \
             sum(1 for ft in range(self.plan.n_feet) if self.plan.contact(ft, t + 1e-9) is None and self.plan.next_footstep(ft, t + 1e-9) is not None)
@@ -710,9 +736,9 @@ class AdaptiveMpcController:
         heading, rate = self._headings(times) if headings is None else headings
         hw_ref = self.angular_momentum_reference(times, rate)
         kp = self.attitude.kp_vec
-        if hw_ref is None and (self.moments.enabled or (rotation is not None and np.any(kp > 0))):
+        if hw_ref is None and (self.moments.enabled or (rotation is not None and (kp > 0).any())):
             hw_ref = np.zeros((len(times), 3))  # the moment estimate and the attitude feedback need a reference
-        if rotation is None or not np.any(kp > 0):
+        if rotation is None or not (kp > 0).any():
             return hw_ref, np.zeros(3)
         err = attitude_error(rotation, float(heading[0]))
         return hw_ref - attitude_momentum(err, kp, times - t, self.inertia, heading), err
@@ -761,6 +787,7 @@ class AdaptiveMpcController:
         ``limb_torque``: the stance limbs' joint-torque bounds on their forces (`acmpc.mpc.LimbTorque`,
         used when ``mpc.limb_torque_joints`` > 0); a QP they make infeasible is solved again without
         them (counted in ``limb_rows_dropped``)."""
+        x, payload_point, force_deficit = self._checked_tick_inputs(t, x, payload_point, adapt, force_deficit)
         cap = None
         if force_cap is not None:
             cap = np.asarray(force_cap, dtype=float)
@@ -783,7 +810,7 @@ class AdaptiveMpcController:
         t_part = clock()
         com_ref, vel_ref, acc_ref = self.reference.sample(times)
         ref_s = clock() - t_part
-        if not x_finite or (payload_point is not None and not np.all(np.isfinite(payload_point))):
+        if not x_finite or (payload_point is not None and not np.isfinite(payload_point).all()):
             return self._invalid_state(t, t_tick, com_ref[0])
         t_part = clock()
         headings = self._headings(times)
@@ -792,11 +819,12 @@ class AdaptiveMpcController:
         ref_s += clock() - t_part
         t_part = clock()
         z1, z2 = tracking_errors(x[0:3], x[3:6], m, com_ref[0], vel_ref[0], k1)
-        mask = np.broadcast_to(np.asarray(adapt, dtype=bool), (3,))
+        adapt_all = adapt is True  # the usual tick: every axis adapts (np.where with an all-true mask is the identity)
+        mask = _ALL_AXES if adapt_all else np.broadcast_to(np.asarray(adapt, dtype=bool), (3,))
         if force_deficit is not None:
-            self.deficit.update(np.where(mask, force_deficit, 0.0), self.period)
+            self.deficit.update(np.asarray(force_deficit, float) if adapt_all else np.where(mask, force_deficit, 0.0), self.period)
         z2_def = self.deficit.state.copy()
-        theta_hat = self.estimator.update(np.where(mask, z2 - z2_def, 0.0), self.period).copy()
+        theta_hat = self.estimator.update(z2 - z2_def if adapt_all else np.where(mask, z2 - z2_def, 0.0), self.period).copy()
         if self.shift_com:
             self.com_shift = payload_com_shift(theta_hat, arm[0], m)
             self.weight_shift = payload_com_shift(np.array([0.0, 0.0, theta_hat[2]]), arm[0], m)
@@ -806,7 +834,8 @@ class AdaptiveMpcController:
         hw_ref, att_err = self._attitude_reference(t, times, rotation, headings)
         tau_hat = self.moments.tau_hat.copy()
         if self.moments.enabled and self.estimator.enabled and hw_ref is not None:
-            tau_hat = self.moments.update(np.where(mask, x[6:9] - hw_ref[0], 0.0), self.period, float(headings[0][0]))
+            tau_hat = self.moments.update(x[6:9] - hw_ref[0] if adapt_all else np.where(mask, x[6:9] - hw_ref[0], 0.0),
+                                          self.period, float(headings[0][0]))
         adapt_s += clock() - t_part
         t_part = clock()
         contacts = self.horizon_contacts(t)
@@ -863,7 +892,8 @@ class AdaptiveMpcController:
             t_part = clock()
             z_good = reduced.expand(result.x)
             view = self.qp.unpack(z_good, tick.x0)
-            lin = dataclasses.replace(Linearization.at(view), eta_planes=lin.eta_planes)
+            if iterations < s.sqp_iterations:  # the next SQP iteration re-linearises at this solution
+                lin = dataclasses.replace(Linearization.at(view), eta_planes=lin.eta_planes)
             unpack_s += clock() - t_part
             initvals = z_good
         if view is not None and s.time_budget_ms > 0 and build_ms + solve_ms > s.time_budget_ms:
@@ -928,6 +958,48 @@ class AdaptiveMpcController:
         )
         return TickOutput(forces=forces, active=active0.copy(), points=contacts.points[0].copy(), info=info, yaw=contacts.yaw[0].copy())
 
+    def _check_near_plan(self, name: str, t: float) -> None:
+        """ValueError unless t [s] is at most `TIME_PAST_PLAN_MAX_S` past the plan's end."""
+        if t > self.plan.duration + TIME_PAST_PLAN_MAX_S:
+            raise ValueError(f"{name}: {t!r} s is more than {TIME_PAST_PLAN_MAX_S:g} s past the plan's end ({self.plan.duration:g} s); "
+                             "replan (from a time inside it) to walk on")
+
+    def _checked_tick_inputs(self, t: float, x, payload_point, adapt, force_deficit):
+        """``step``'s inputs checked (ValueError naming the argument): t a finite time [s], not before the last
+        solved tick and at most `TIME_PAST_PLAN_MAX_S` past the plan's end; x 9 numbers; payload_point 3 numbers;
+        adapt a bool or 3 bools; force_deficit 3 finite numbers [N].  Non-finite x or payload_point are allowed
+        (the tick then applies the shifted previous plan).  -> (x, payload_point, force_deficit) as arrays."""
+        _check_time("t", t)
+        if self._prev_t is not None and t < self._prev_t - 1e-9:
+            raise ValueError(f"t: the ticks must go forwards in time; got t = {t!r} s after a tick at {self._prev_t!r} s "
+                             "(a new run needs a new controller)")
+        self._check_near_plan("t", t)
+        try:
+            x = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"x: expected 9 numbers (c [m], h_l [kg m/s], h_w [kg m^2/s], world), got {x!r}") from None
+        if x.shape != (9,):
+            raise ValueError(f"x: expected 9 numbers (c [m], h_l [kg m/s], h_w [kg m^2/s], world), got shape {x.shape}")
+        if payload_point is not None:
+            try:
+                payload_point = np.asarray(payload_point, dtype=float)
+            except (TypeError, ValueError):
+                payload_point = np.zeros(0)
+            if payload_point.shape != (3,):
+                raise ValueError(f"payload_point: expected 3 numbers [m] (world) or None, got {payload_point!r}")
+        if not (adapt is True or adapt is False):
+            a = np.asarray(adapt)
+            if a.dtype != bool or a.shape not in ((), (3,)):
+                raise ValueError(f"adapt: expected true / false or 3 booleans (one per world axis), got {adapt!r}")
+        if force_deficit is not None:
+            try:
+                force_deficit = np.asarray(force_deficit, dtype=float)
+            except (TypeError, ValueError):
+                force_deficit = np.zeros(0)
+            if force_deficit.shape != (3,) or not np.isfinite(force_deficit).all():
+                raise ValueError(f"force_deficit: expected 3 finite numbers [N] (world) or None, got {force_deficit!r}")
+        return x, payload_point, force_deficit
+
     def prepare_patterns(self, t0: float = 0.0, t1: float | None = None) -> int:
         """Set the backend's solvers up ahead, for every contact schedule the plan visits on the MPC ticks in
         [t0, t1] [s] (default: to the plan's end), so that the ticks where a schedule first appears (a walk's
@@ -940,6 +1012,10 @@ class AdaptiveMpcController:
         or a measured early / late touchdown makes schedules the plan did not have; they are set up on their
         first use, as without this.  Returns the number of solvers set up (0 for a backend that does not
         prepare)."""
+        _check_time("t0", t0)
+        if t1 is not None:
+            _check_time("t1", t1)
+            self._check_near_plan("t1", t1)
         if not getattr(self.backend, "prepares", False):
             return 0
         s = self.settings

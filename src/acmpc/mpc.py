@@ -25,6 +25,7 @@ differences and by the controller to report true margins.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass, field
 
@@ -38,6 +39,7 @@ from .sparse import SparsePattern
 from .validation import is_number, vector
 
 ETA_REFERENCES = ("turn", "zero")
+MU_MAX = 10.0  # the largest friction coefficient a config may give (real ground-foot pairs: about 0.3-1.2)
 ETA_TANGENTS = ("predicted", "measured")
 FORCE_LINEARIZATIONS = ("shifted", "momentum", "interpolated")  # `MpcSettings.force_linearization`
 INF = np.inf
@@ -134,28 +136,36 @@ class MpcSettings:
     limb_torque_joints: int = 0
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            if isinstance(f.default, bool) and not isinstance(getattr(self, f.name), bool):
+                raise ConfigError(f.name, f"expected true or false, got {getattr(self, f.name)!r}")
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 2:
             raise ConfigError("horizon", f"must be an integer >= 2, got {self.horizon!r}")
         for name in ("dt", "rate_hz", "mu", "f_max", "hessian_floor", "w_slack_lyapunov", "w_slack_eta"):
             v = getattr(self, name)
             if not is_number(v) or v <= 0:
                 raise ConfigError(name, f"must be a number > 0, got {v!r}")
-        if not 0.0 <= self.f_min < self.f_max:
-            raise ConfigError("f_min", f"must satisfy 0 <= f_min < f_max, got {self.f_min!r}")
-        if not isinstance(self.time_budget_ms, (int, float)) or self.time_budget_ms < 0:
+        if self.mu > MU_MAX:
+            raise ConfigError("mu", f"must be in (0, {MU_MAX:g}] (a friction coefficient), got {self.mu!r}")
+        if not is_number(self.f_min) or not 0.0 <= self.f_min < self.f_max:
+            raise ConfigError("f_min", f"must be a number with 0 <= f_min < f_max = {self.f_max!r} [N], got {self.f_min!r}")
+        if not is_number(self.time_budget_ms) or self.time_budget_ms < 0:
             raise ConfigError("time_budget_ms", f"must be a number >= 0 [ms] (0: no budget), got {self.time_budget_ms!r}")
-        if self.alpha_bar < 0:
-            raise ConfigError("alpha_bar", f"must be >= 0, got {self.alpha_bar!r}")
-        if self.w_force_rate < 0:
-            raise ConfigError("w_force_rate", f"must be >= 0, got {self.w_force_rate!r}")
+        if not is_number(self.alpha_bar) or self.alpha_bar < 0:
+            raise ConfigError("alpha_bar", f"must be a number >= 0 [kg m^2/s], got {self.alpha_bar!r}")
+        if not is_number(self.w_force_rate) or self.w_force_rate < 0:
+            raise ConfigError("w_force_rate", f"must be a number >= 0, got {self.w_force_rate!r}")
         _pos_vec(self.w_z1, 3, "w_z1")
         _pos_vec(self.w_eta, 3, "w_eta")
         _pos_vec(self.w_step, 2, "w_step")
         _pos_vec(self.w_symmetry, 3, "w_symmetry")
         _pos_vec(self.w_us, 3, "w_us")
-        lo = np.asarray(self.step_lower, float)
-        hi = np.asarray(self.step_upper, float)
-        if lo.shape != (2,) or hi.shape != (2,) or np.any(lo > 0) or np.any(hi < 0):
+        try:
+            lo = np.asarray(self.step_lower, float)
+            hi = np.asarray(self.step_upper, float)
+        except (TypeError, ValueError):
+            lo = hi = np.full(1, np.nan)
+        if lo.shape != (2,) or hi.shape != (2,) or not (np.isfinite(lo).all() and np.isfinite(hi).all()) or np.any(lo > 0) or np.any(hi < 0):
             raise ConfigError("step_lower", f"need step_lower <= 0 <= step_upper (2 values each), got {self.step_lower!r}, {self.step_upper!r}")
         _enum(ConstraintScope, self.lyapunov, "lyapunov")
         _enum(ConstraintScope, self.eta, "eta")
@@ -168,14 +178,14 @@ class MpcSettings:
             raise ConfigError("force_linearization", f"got {self.force_linearization!r}, allowed: {', '.join(FORCE_LINEARIZATIONS)}")
         if isinstance(self.eta_memory, bool) or not isinstance(self.eta_memory, int) or not 0 <= self.eta_memory <= 32:
             raise ConfigError("eta_memory", f"must be an integer in 0..32 (tangent planes kept from past ticks), got {self.eta_memory!r}")
-        if not isinstance(self.sqp_iterations, int) or self.sqp_iterations < 1:
+        if isinstance(self.sqp_iterations, bool) or not isinstance(self.sqp_iterations, int) or self.sqp_iterations < 1:
             raise ConfigError("sqp_iterations", f"must be an integer >= 1, got {self.sqp_iterations!r}")
         for name in ("limb_torque_knots", "limb_torque_joints"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0 or (name == "limb_torque_knots" and not 1 <= v <= self.horizon):
                 allowed = f"1..{self.horizon} (the horizon)" if name == "limb_torque_knots" else ">= 0"
                 raise ConfigError(name, f"must be an integer in {allowed}, got {v!r}")
-        if not isinstance(self.step_slots, int) or self.step_slots < 1:
+        if isinstance(self.step_slots, bool) or not isinstance(self.step_slots, int) or self.step_slots < 1:
             raise ConfigError("step_slots", f"must be an integer >= 1, got {self.step_slots!r}")
         if 1.0 / self.rate_hz > self.dt + 1e-12:
             raise ConfigError("rate_hz", f"the MPC period 1/rate_hz must not exceed the knot step dt={self.dt}, got rate {self.rate_hz}")
@@ -853,7 +863,7 @@ class MpcQP:
         z2_0 = k1 * z1_0 + hl0 / m - tick.vel_ref[0]
         if L.n_lyap:
             G.set("lyap_u0", self.beta * z2_0 / m)
-            h[L.off_lyap_row] = np.sum(k1 * z1_0**2) - np.sum(z1_0 * z2_0) + np.sum(self.beta * k2 * z2_0**2)
+            h[L.off_lyap_row] = (k1 * z1_0**2).sum() - (z1_0 * z2_0).sum() + (self.beta * k2 * z2_0**2).sum()
             if L.n_lyap > 1:
                 gc, ghl, gu, const = self._lyapunov_linear(tick, lin)
                 G.set("lyap_c", gc)
@@ -888,7 +898,7 @@ class MpcQP:
                 prev = np.array([_direction(eta_lin[k], eta_lin[k]) for k in range(1, N)]) * outside[:, None]
                 G.set("eta_next", nxt)
                 G.set("eta_prev", -prev)
-                rhs = np.where(outside, 0.0, s.alpha_bar) + np.sum(nxt * href[2 : N + 1], 1) - np.sum(prev * href[1:N], 1)
+                rhs = np.where(outside, 0.0, s.alpha_bar) + (nxt * href[2 : N + 1]).sum(1) - (prev * href[1:N]).sum(1)
                 h[L.off_eta_row + first_rows : L.off_eta_row + first_rows + N - 1] = rhs
 
         # linear cost
@@ -976,13 +986,13 @@ class MpcQP:
         us = lin.u_s[1:N]
         z1 = c - tick.com_ref[1:N]
         z2 = k1 * z1 + hl / m - tick.vel_ref[1:N]
-        g = -np.sum(k1 * z1 * z1, 1) + np.sum(z1 * z2, 1) - np.sum(beta * k2 * z2 * z2, 1) + np.sum(beta * z2 * us, 1) / m
+        g = -(k1 * z1 * z1).sum(1) + (z1 * z2).sum(1) - (beta * k2 * z2 * z2).sum(1) + (beta * z2 * us).sum(1) / m
         dg_dz1 = -2.0 * k1 * z1 + z2
         dg_dz2 = z1 - 2.0 * beta * k2 * z2 + beta * us / m
         gc = dg_dz1 + k1 * dg_dz2
         ghl = dg_dz2 / m
         gu = beta * z2 / m
-        const = np.sum(gc * c, 1) + np.sum(ghl * hl, 1) + np.sum(gu * us, 1) - g
+        const = (gc * c).sum(1) + (ghl * hl).sum(1) + (gu * us).sum(1) - g
         return gc, ghl, gu, const
 
     # ------------------------------------------------------------------ helpers

@@ -217,6 +217,8 @@ def resolve_robot_path(path: str, field: str = "robot.urdf") -> str:
     p = Path(path)
     if not p.is_absolute():
         p = robots_dir() / p
+    if p.is_dir():
+        raise ConfigError(field, f"{str(p)!r} is a directory, not a file (from {path!r})")
     if not p.is_file():
         raise ConfigError(field, f"file not found: {str(p)!r} (from {path!r})")
     return str(p)
@@ -224,7 +226,11 @@ def resolve_robot_path(path: str, field: str = "robot.urdf") -> str:
 
 def load_pinocchio_model(spec: RobotSpec) -> pin.Model:
     """Pinocchio model of ``spec.urdf`` with a free-flyer root joint (no caching)."""
-    return pin.buildModelFromUrdf(resolve_robot_path(spec.urdf), pin.JointModelFreeFlyer())
+    path = resolve_robot_path(spec.urdf)
+    try:
+        return pin.buildModelFromUrdf(path, pin.JointModelFreeFlyer())
+    except (ValueError, RuntimeError) as exc:  # pinocchio: not a URDF, or one it cannot parse
+        raise ConfigError("robot.urdf", f"{path} is not a URDF model Pinocchio can read ({exc})") from None
 
 
 def _load_collision_model(urdf: str, model: pin.Model) -> pin.GeometryModel:
@@ -310,7 +316,13 @@ def _srdf_configuration(model: pin.Model, srdf: str | None, name: str | None) ->
         if name is not None:
             raise ConfigError("robot.reference_configuration", f"{name!r} given but robot.srdf is None")
         return pin.neutral(model)
-    pin.loadReferenceConfigurations(model, resolve_robot_path(srdf, "robot.srdf"), False)
+    path = resolve_robot_path(srdf, "robot.srdf")
+    if not path.endswith(".srdf"):
+        raise ConfigError("robot.srdf", f"expected an .srdf file (the robot's semantic description), got {path}")
+    try:
+        pin.loadReferenceConfigurations(model, path, False)
+    except (ValueError, RuntimeError) as exc:
+        raise ConfigError("robot.srdf", f"{path} is not an SRDF Pinocchio can read ({exc})") from None
     names = [entry.key() for entry in model.referenceConfigurations]
     if name is None:
         raise ConfigError("robot.reference_configuration",

@@ -57,16 +57,24 @@ import numpy as np
 import pinocchio as pin
 import qpsolvers
 
-try:  # the dense inverse-dynamics QP is small: quadprog's Goldfarb-Idnani is the fastest here
+try:  # the dense inverse-dynamics QP is small: a dense active-set solver called directly is the fastest here
     import quadprog as _quadprog
 except ImportError:  # pragma: no cover - then the backend layer's solver is used
     _quadprog = None
+try:
+    import daqp as _daqp
+except ImportError:  # pragma: no cover - then the backend layer's solver is used
+    _daqp = None
+
+#: the whole-body QP's solvers called directly on its dense arrays (any other name goes through `acmpc.qp`)
+DIRECT_SOLVERS = ("quadprog", "daqp")
+_DAQP_INF = 1e30  # daqp's "no bound"
 
 from .contacts import ContactSet
 from .exceptions import ConfigError
 from .model import cross, rot_z
 from .mpc import skew
-from .qp import QPBackend, QPSettings, QPStatus, make_backend
+from .qp import QPBackend, QPSettings, QPStatus, available_backends, make_backend
 from .robot import frame_id
 from .validation import is_number
 
@@ -121,6 +129,12 @@ class WbcSettings:
     solver: str = "quadprog"
 
     def __post_init__(self) -> None:
+        if not isinstance(self.solver, str) or not self.solver.strip():
+            raise ConfigError("wbc.solver", f"expected a solver name ({', '.join(DIRECT_SOLVERS)}, or a QP backend's), got {self.solver!r}")
+        known = set(DIRECT_SOLVERS) | set(available_backends())
+        name = self.solver.strip().lower()
+        if name.split(":", 1)[-1] not in known:
+            raise ConfigError("wbc.solver", f"unknown or not installed: {self.solver!r}; allowed: {', '.join(sorted(known))}")
         for name in ("limit_horizon_s", "velocity_horizon_s", "limit_rows_below", "mu"):
             v = getattr(self, name)
             if not is_number(v) or v <= 0:
@@ -249,7 +263,7 @@ class WholeBodyController:
         self.tau_max = settings.torque_margin * np.asarray(model.effortLimit[6:], float)
         damping = np.asarray(model.damping[6:], float)  # [N m s/rad] per actuated velocity; None: not in the dynamics
         self.damping = damping if settings.joint_damping and np.any(damping) else None
-        fallback = "clarabel" if settings.solver == "quadprog" else settings.solver  # bounded IPM (proxqp stalled here)
+        fallback = "clarabel" if settings.solver in DIRECT_SOLVERS else settings.solver  # bounded IPM (proxqp stalled here)
         # bounded: a whole-body solve that does not converge must not stall the 500 Hz loop (campaign: a hung fallback)
         self.backend = backend or make_backend(fallback, QPSettings(eps_abs=1e-8, dense=True, max_iter=1000, time_limit_s=0.01))
         self.mu_bar = settings.mu / np.sqrt(2.0)
@@ -628,10 +642,20 @@ class WholeBodyController:
         return np.linalg.solve(composite_inertia(M, d.oMi[1].rotation), moment)
 
     def _solve(self, H: np.ndarray, g: np.ndarray, C: np.ndarray, c: np.ndarray, n_eq: int) -> tuple[np.ndarray | None, str, float]:
-        """``min 1/2 x'Hx + g'x  s.t.  C[:n_eq] x = c[:n_eq], C[n_eq:] x >= c[n_eq:]``: quadprog called
-        directly (the small dense case it is fastest at), else the backend layer."""
+        """``min 1/2 x'Hx + g'x  s.t.  C[:n_eq] x = c[:n_eq], C[n_eq:] x >= c[n_eq:]``: daqp or quadprog called
+        directly on the dense arrays (the small dense case they are fastest at; ``wbc.solver``), else, and when
+        that solver fails, the backend layer."""
         t0 = time.perf_counter()
-        if self.settings.solver == "quadprog" and _quadprog is not None:
+        if self.settings.solver == "daqp" and _daqp is not None:
+            m = C.shape[0]
+            upper = np.full(m, _DAQP_INF)
+            upper[:n_eq] = c[:n_eq]
+            sense = np.zeros(m, dtype=np.int32)
+            sense[:n_eq] = 5  # daqp: active and immutable, i.e. an equality (lower = upper)
+            x, _, flag, _ = _daqp.solve(np.ascontiguousarray(H), g, np.ascontiguousarray(C), upper, c, sense)
+            if flag == 1 and np.all(np.isfinite(x)):
+                return np.asarray(x, float), "solved", 1e3 * (time.perf_counter() - t0)
+        elif self.settings.solver == "quadprog" and _quadprog is not None:
             try:
                 x = _quadprog.solve_qp(H, -g, C.T, c, n_eq)[0]
                 if np.all(np.isfinite(x)):

@@ -70,7 +70,14 @@ class _Canon:
             h = np.asarray(h, dtype=float).reshape(-1)
             self.G = _csc(G, (h.size, n), "G")
             self.h = h
-            self.zero_rows = np.flatnonzero(np.bincount(self.G.indices[self.G.data != 0], minlength=h.size) == 0)
+            # only a zero row with h < 0 matters (rounding noise to clear, or infeasible): look for zero rows
+            # among those rows only, and not at all when every h >= 0 (most MPC ticks)
+            neg = np.flatnonzero(h < 0)
+            if neg.size:
+                nnz = np.bincount(self.G.indices[self.G.data != 0], minlength=h.size)
+                self.zero_rows = neg[nnz[neg] == 0]
+            else:
+                self.zero_rows = neg
             if self.zero_rows.size:
                 hz = h[self.zero_rows]
                 tol = self.ZERO_ROW_TOL * max(1.0, float(np.max(np.abs(h[np.isfinite(h)]), initial=0.0)))
@@ -93,10 +100,17 @@ class _Canon:
         self.ub = np.full(n, np.inf) if ub is None else _vec(ub, n, "ub")
         self.has_lb = lb is not None and bool(np.isfinite(self.lb).any())
         self.has_ub = ub is not None and bool(np.isfinite(self.ub).any())
-        self.box_idx = np.flatnonzero(np.isfinite(self.lb) | np.isfinite(self.ub))
         self.m_in = self.h.size
         self.m_eq = self.b.size
         self.pattern: bytes | None = None  # the caller's pattern token (`QPBackend.solve`), if any
+
+    @property
+    def box_idx(self) -> np.ndarray:
+        """Indices of the variables with a finite bound (computed on first use: only some backends ask)."""
+        idx = self.__dict__.get("_box_idx")
+        if idx is None:
+            idx = self._box_idx = np.flatnonzero(np.isfinite(self.lb) | np.isfinite(self.ub))
+        return idx
 
     # -- checks ------------------------------------------------------------
     def data_error(self) -> str | None:

@@ -121,7 +121,7 @@ class _PIQPBackend(_PersistentBackend):
         else:  # dual infeasible (unbounded), numerics, unsolved, invalid settings
             status = QPStatus.FAILED
         r = self._solver.result
-        y = np.array(r.y) if canon.m_eq else None
+        y = r.y if canon.m_eq else None  # `_finish` copies x and the duals out of the solver's result
         z = None
         if canon.m_in:
             z = np.zeros(canon.m_in)
@@ -132,4 +132,4 @@ class _PIQPBackend(_PersistentBackend):
             zb += np.asarray(r.z_bu, dtype=float).reshape(-1)
         if canon.has_lb:
             zb -= np.asarray(r.z_bl, dtype=float).reshape(-1)
-        return status, np.array(r.x), (y, z, zb), None, r.info.iter, st.name, dt
+        return status, r.x, (y, z, zb), None, r.info.iter, st.name, dt
