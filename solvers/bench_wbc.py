@@ -12,13 +12,14 @@ box in both hands as a closed loop (`wbc.hand_loop`, 6 s).  Every scenario runs 
 figures compare as ratios; the machines here are shared and noisy, so read the best pass, not single calls.
 
     python solvers/bench_wbc.py [--config CFG ...] [--set key=value ...] [--calls N] [--passes K]
-        [--out solvers/results/wbc_bench.json]
+        [--solvers quadprog,daqp] [--out solvers/results/wbc_bench.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import os
 import sys
 import time
@@ -31,8 +32,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from acmpc.config import load_scenario  # noqa: E402
-from acmpc.exceptions import interrupt_status, stop_on_sigterm  # noqa: E402
+from acmpc.exceptions import ConfigError, interrupt_status, stop_on_sigterm  # noqa: E402
 from acmpc.validation import cli_number  # noqa: E402
+from acmpc.wbc import WbcSettings  # noqa: E402
 from acmpc_solvers.bench_tick import repo_relative, write_bench_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -127,8 +129,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override a.b=value (every scenario)")
     ap.add_argument("--calls", type=cli_number(lo=1, integer=True), default=3000, help="whole-body calls recorded per scenario")
     ap.add_argument("--passes", type=cli_number(lo=1, integer=True), default=3, help="replays of the recorded calls (the best counts)")
+    ap.add_argument("--solvers", default=None,
+                    help="comma-separated wbc.solver names to replay the same recorded calls with, alternating pass by pass "
+                         "(e.g. quadprog,daqp; default: the config's); the calls are recorded with the config's")
     ap.add_argument("--out", default=str(ROOT / "solvers" / "results" / "wbc_bench.json"))
     args = ap.parse_args(argv)
+    solvers = [x.strip() for x in args.solvers.split(",") if x.strip()] if args.solvers else [None]
+    for name in solvers:
+        if name is not None:
+            try:
+                WbcSettings(solver=name)
+            except ConfigError as exc:
+                ap.error(f"--solvers: {exc}")
     if args.config:
         scenarios = [(Path(c).stem, c, tuple(args.overrides)) for c in args.config]
     else:
@@ -137,24 +149,39 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for name, config, overrides in scenarios:
             wbc, calls, summary = record_calls(config, list(overrides), args.calls)
-            row = dict(scenario=name, config=repo_relative(config), overrides=list(overrides), calls=len(calls), nv=int(wbc.nv),
-                       fell=bool(summary.get("fell")), **replay(wbc, calls, args.passes))
-            rows.append(row)
-            print(f"{name:26s} {row['calls']:5d} calls  {row['total_us']:7.1f} us/call  (solve {row['solve_us']:6.1f}, "
-                  f"kinematics {row['kinematics_us']:5.1f}, assembly {row['assembly_us']:6.1f})  replay max |dtau| "
-                  f"{row['replay_max_dtau_Nm']:.1e} N m", flush=True)
+            recorded_with = wbc.settings.solver
+            best: dict[str | None, dict] = {}
+            dtau: dict[str | None, float] = {}
+            for _ in range(args.passes):  # the solvers alternate pass by pass: host drift hits them alike
+                for solver in solvers:
+                    if solver is not None:
+                        wbc.settings = dataclasses.replace(wbc.settings, solver=solver)
+                    r = replay(wbc, calls, 1)
+                    dtau[solver] = max(dtau.get(solver, 0.0), r["replay_max_dtau_Nm"])
+                    if solver not in best or r["total_us"] < best[solver]["total_us"]:
+                        best[solver] = r
+            for solver in solvers:
+                best[solver]["replay_max_dtau_Nm"] = dtau[solver]
+            wbc.settings = dataclasses.replace(wbc.settings, solver=recorded_with)
+            for solver in solvers:
+                row = dict(scenario=name, config=repo_relative(config), overrides=list(overrides), calls=len(calls), nv=int(wbc.nv),
+                           fell=bool(summary.get("fell")), solver=solver or recorded_with, recorded_with=recorded_with, **best[solver])
+                rows.append(row)
+                print(f"{name:26s} {row['solver']:9s} {row['calls']:5d} calls  {row['total_us']:7.1f} us/call  (solve {row['solve_us']:6.1f}, "
+                      f"kinematics {row['kinematics_us']:5.1f}, assembly {row['assembly_us']:6.1f})  replay max |dtau| "
+                      f"{row['replay_max_dtau_Nm']:.1e} N m", flush=True)
     except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: keep the rows measured so far
         _write(args, rows, partial=True)
         print(f"bench_wbc: stopped after {len(rows)} of {len(scenarios)} scenarios; those are in {args.out} (\"partial\": true)",
               file=sys.stderr)
         return interrupt_status(exc)
     out = _write(args, rows, partial=False)
-    print("\n| scenario | calls | per call [us] | solve | Pinocchio kinematics | assembly | call median / p99 [us] |")
-    print("|---|---|---|---|---|---|---|")
+    print("\n| scenario | solver | calls | per call [us] | solve | Pinocchio kinematics | assembly | call median / p99 [us] |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['scenario']} | {r['calls']} | {r['total_us']:.0f} | {r['solve_us']:.0f} | {r['kinematics_us']:.0f} | "
+        print(f"| {r['scenario']} | {r['solver']} | {r['calls']} | {r['total_us']:.0f} | {r['solve_us']:.0f} | {r['kinematics_us']:.0f} | "
               f"{r['assembly_us']:.0f} | {r['call_median_us']:.0f} / {r['call_p99_us']:.0f} |")
-    inexact = [r["scenario"] for r in rows if r["replay_max_dtau_Nm"] != 0.0]
+    inexact = [f"{r['scenario']} ({r['solver']})" for r in rows if r["replay_max_dtau_Nm"] != 0.0 and r["solver"] == r["recorded_with"]]
     if inexact:
         print(f"\nnote: the replay of {', '.join(inexact)} did not reproduce the loop's torques bit for bit "
               "(see replay_max_dtau_Nm): its timings are of slightly different calls")

@@ -382,3 +382,22 @@ def test_a_stopped_tick_bench_writes_the_rows_it_has(tmp_path, monkeypatch):
     assert bench_tick.main(["--solvers", "piqp", "--out", str(out)]) == 143
     data = json.loads(out.read_text())
     assert data["partial"] is True and [r["solver"] for r in data["rows"]] == ["piqp"]
+
+
+def test_bench_wbc_replays_the_same_calls_with_each_solver(tmp_path) -> None:
+    """``--solvers quadprog,daqp``: one row per solver on the same recorded calls; the recording solver's replay
+    is exact, the other's torques agree to the solvers' tolerance; a bad name is refused before any run."""
+    pytest.importorskip("pybullet")
+    import json
+
+    from acmpc_solvers.bench_wbc import main as bench_wbc
+
+    out = tmp_path / "wbc.json"
+    assert bench_wbc(["--config", str(ROOT / "configs" / "pybullet" / "stand.toml"), "--set", "duration_s=0.3",
+                      "--calls", "30", "--passes", "2", "--solvers", "quadprog,daqp", "--out", str(out)]) == 0
+    rows = {r["solver"]: r for r in json.loads(out.read_text())["rows"]}
+    assert set(rows) == {"quadprog", "daqp"} and all(r["recorded_with"] == "quadprog" for r in rows.values())
+    assert rows["quadprog"]["replay_max_dtau_Nm"] == 0.0
+    assert rows["daqp"]["replay_max_dtau_Nm"] < 1e-5
+    with pytest.raises(SystemExit):
+        bench_wbc(["--solvers", "foo", "--out", str(out)])

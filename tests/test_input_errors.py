@@ -180,3 +180,27 @@ def test_a_walk_that_stands_has_no_fall_reason() -> None:
 
     s = run_centroidal(build_setup(load_scenario(WALK, ["walk.n_steps=2", "output.plots=false"])))
     assert not s["fell"] and s["fall_reason"] is None
+
+
+@pytest.mark.parametrize("cls, kw, field", [
+    ("PayloadConfig", dict(offset=(1, 2)), "offset"), ("PayloadConfig", dict(offset=(float("nan"), 0, 0)), "offset"),
+    ("PayloadConfig", dict(force=(float("nan"), 0, 0)), "force"), ("PayloadConfig", dict(box_size=5), "box_size"),
+    ("PayloadConfig", dict(profile=((1,),)), "profile"), ("PushConfig", dict(force=(float("nan"), 0, 0), duration_s=1), "force"),
+])
+def test_config_sections_built_in_python_check_their_vectors(cls, kw, field) -> None:
+    import acmpc.config as config
+
+    with pytest.raises(ConfigError) as info:
+        getattr(config, cls)(**kw)
+    assert info.value.field == field
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["walk.double_support_s=1e-6"], "walk.double_support_s"),  # named plan.dt, a key no config has, before
+    (["robot.sole_half_extents=[1e3,1e3]"], "robot.sole_half_extents"),  # named feet.foot_spacing before
+    (["robot.sole_offset=[0,0,5]"], "robot.sole_offset"),  # named feet.com_height before
+])
+def test_a_derived_value_names_the_keys_it_comes_from(overrides, message) -> None:
+    with pytest.raises(ConfigError) as info:
+        build_setup(load_scenario(WALK, overrides))
+    assert message in str(info.value) and "np.float64" not in str(info.value)

@@ -154,8 +154,13 @@ class PayloadConfig:
             raise ConfigError("ramp_s", f"must be a number >= 0 [s], got {self.ramp_s!r}")
         if not is_number(self.start_s) or self.start_s < 0:
             raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
-        if not all(is_number(v) and v > 0 for v in self.box_size):
-            raise ConfigError("box_size", f"must be 3 numbers > 0 [m] (the box's edges), got {list(self.box_size)!r}")
+        _three("offset", self.offset, "[m]")
+        _three("force", self.force, "[N] (world)")
+        if not isinstance(self.box_size, (tuple, list)) or len(self.box_size) != 3 or not all(is_number(v) and v > 0 for v in self.box_size):
+            raise ConfigError("box_size", f"must be 3 numbers > 0 [m] (the box's edges), got {self.box_size!r}")
+        if not isinstance(self.profile, (tuple, list)) or not all(
+                isinstance(p, (tuple, list)) and len(p) == 2 and all(is_number(v) for v in p) for p in self.profile):
+            raise ConfigError("profile", f"expected [[t_s, fraction], ...] (pairs of numbers), got {self.profile!r}")
         if self.profile:
             if self.start_s != 0 or self.ramp_s != 0:
                 raise ConfigError("profile", "give either profile or start_s / ramp_s, not both "
@@ -397,6 +402,7 @@ class PushConfig:
     walk_phase: float = -1.0  # < 0: use start_s; in [0, 1]: fraction of the stepping part of the walk
 
     def __post_init__(self) -> None:
+        _three("force", self.force, "[N] (world)")
         if not is_number(self.start_s) or self.start_s < 0:
             raise ConfigError("start_s", f"must be a number >= 0 [s], got {self.start_s!r}")
         if not is_number(self.duration_s) or self.duration_s < 0:
@@ -539,6 +545,13 @@ class Scenario:
         return dataclasses.replace(self.adaptation, enabled=self.controller.adaptive)
 
 
+
+
+def _three(name: str, v: Any, unit: str) -> None:
+    """ConfigError naming ``name`` unless v is 3 finite numbers (a dataclass built in Python skips `_coerce`)."""
+    if not isinstance(v, (tuple, list, np.ndarray)) or len(v) != 3 or not all(
+            isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and np.isfinite(x) for x in v):
+        raise ConfigError(name, f"expected 3 finite numbers {unit}, got {v!r}")
 
 
 def _positive(name: str, v: Any) -> None:

@@ -259,7 +259,7 @@ class FeetGeometry:
             raise ConfigError(
                 "feet.foot_spacing",
                 f"got {self.foot_spacing!r}; expected >= 2 * sole half width "
-                f"= {2.0 * half[1]!r} m (soles must not overlap)",
+                f"= {float(2.0 * half[1]):g} m (soles must not overlap)",
             )
         _positive("feet.com_height", self.com_height)
         off = _vec2("feet.com_offset", self.com_offset)
@@ -744,9 +744,10 @@ def plan_walk(
     start = _vec2("plan.start_xy", start_xy)
     yaw0 = _real("plan.start_yaw", start_yaw)
     dt = _positive("plan.dt", dt)
-    dt_max = min(MAX_DT, float(cmd.double_support_s))
-    if dt > dt_max:
-        raise ConfigError("plan.dt", f"got {dt!r}; expected 0 < dt <= {dt_max!r} s")
+    if dt > MAX_DT:
+        raise ConfigError("plan.dt", f"got {dt!r}; expected 0 < dt <= {MAX_DT!r} s")
+    if dt > float(cmd.double_support_s):
+        raise ConfigError("walk.double_support_s", f"must be at least the plan's sampling step {dt!r} s, got {cmd.double_support_s!r}")
     preview_s = _real("plan.preview_s", preview_s)
     if preview_s < PREVIEW_S:
         raise ConfigError("plan.preview_s", f"got {preview_s!r}; expected >= {PREVIEW_S} s")

@@ -71,6 +71,17 @@ class Plant(Protocol):
     def close(self) -> None: ...
 
 
+def theta_at_bound_ticks(log: RunLog, ctrl: Any) -> int:
+    """MPC ticks whose theta_hat sat on its box (`adaptation.theta_min` / `theta_max`, some axis): the estimate
+    could not follow further, so a load beyond the box is underestimated without any other sign."""
+    th = log.arrays().get("theta_hat")
+    est = getattr(ctrl, "estimator", None)
+    if th is None or not len(th) or est is None or not est.enabled:
+        return 0
+    lo, hi = np.asarray(est.lower, float), np.asarray(est.upper, float)
+    return int(np.any((th <= lo + 1e-9) | (th >= hi - 1e-9), axis=1).sum())
+
+
 def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, progress: bool = False) -> dict[str, Any]:
     """Run ``plant`` under ``setup.controller``; write log.npz, summary.json (and plots) to out_dir; return the summary."""
     sc, ctrl = setup.scenario, setup.controller
@@ -145,6 +156,7 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
         wall = time.perf_counter() - wall0
         summary = log.summary(fell=fell, wall_time_s=wall, duration_s=plant.elapsed(), partial=partial, error=error)
         summary["wall_s_per_sim_s"] = wall_split(wall, plant.elapsed(), mpc_s, plant.wall_parts())
+        summary["theta_at_bound_ticks"] = theta_at_bound_ticks(log, ctrl)
         summary["solver_prepared"] = prepared  # solvers set up before the loop (`solver.prepare`), and the time [s]
         summary["solver_prepare_s"] = prepare_s
         if ctrl.start.enabled:  # `StartSettings`: when the estimate settled and how much later the walk started

@@ -44,6 +44,15 @@ def robot_contacts(robot: RobotParams) -> ContactSet:
     return ContactSet(tuple(surfaces))
 
 
+#: where each `FeetGeometry` field of a biped comes from (its error names these robot.* keys)
+_FEET_SOURCES = {
+    "feet.foot_spacing": "feet (the sole frames' distance; robot.sole_half_extents, robot.foot_frames)",
+    "feet.sole_half_extents": "soles (robot.sole_half_extents)",
+    "feet.com_height": "CoM height above the soles (robot.sole_offset, robot.joint_overrides, the URDF)",
+    "feet.com_offset": "CoM offset from the feet's centre (robot.joint_overrides, the URDF)",
+}
+
+
 def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
     """Robot, plan, backend and controller for a scenario (the simulator is separate).
 
@@ -62,12 +71,16 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
             validate_two_foot_command(change.applied_to(sc.walk))
         robot = load_robot(robot_spec(sc.robot))
         contacts = robot_contacts(robot)
-        feet = FeetGeometry(
-            foot_spacing=robot.foot_spacing,
-            sole_half_extents=tuple(robot.left.half_extents),
-            com_height=robot.com_height,
-            com_offset=tuple(robot.com_offset),
-        )
+        try:
+            feet = FeetGeometry(
+                foot_spacing=robot.foot_spacing,
+                sole_half_extents=tuple(robot.left.half_extents),
+                com_height=robot.com_height,
+                com_offset=tuple(robot.com_offset),
+            )
+        except ConfigError as exc:  # the geometry comes from the robot's model and its robot.* fields: name those
+            raise ConfigError(f"robot ({exc.field})", f"the robot's {_FEET_SOURCES.get(exc.field, 'geometry')} "
+                              f"does not make a walkable stance: {str(exc).split(': ', 1)[-1]}") from None
         plan, reference = plan_walk(sc.walk, feet)
     sc = with_default_links(sc, robot)
     try:
