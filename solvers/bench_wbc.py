@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
                          "(e.g. quadprog,daqp; default: the config's); the calls are recorded with the config's")
     ap.add_argument("--out", default=str(ROOT / "solvers" / "results" / "wbc_bench.json"))
     args = ap.parse_args(argv)
-    solvers = [x.strip() for x in args.solvers.split(",") if x.strip()] if args.solvers else [None]
+    solvers = list(dict.fromkeys(x.strip() for x in args.solvers.split(",") if x.strip())) if args.solvers else [None]
     for name in solvers:
         if name is not None:
             try:

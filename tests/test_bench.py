@@ -394,7 +394,8 @@ def test_bench_wbc_replays_the_same_calls_with_each_solver(tmp_path) -> None:
 
     out = tmp_path / "wbc.json"
     assert bench_wbc(["--config", str(ROOT / "configs" / "pybullet" / "stand.toml"), "--set", "duration_s=0.3",
-                      "--calls", "30", "--passes", "2", "--solvers", "quadprog,daqp", "--out", str(out)]) == 0
+                      "--set", "wbc.solver=quadprog", "--calls", "30", "--passes", "2", "--solvers", "quadprog,daqp",
+                      "--out", str(out)]) == 0
     rows = {r["solver"]: r for r in json.loads(out.read_text())["rows"]}
     assert set(rows) == {"quadprog", "daqp"} and all(r["recorded_with"] == "quadprog" for r in rows.values())
     assert rows["quadprog"]["replay_max_dtau_Nm"] == 0.0

@@ -503,13 +503,18 @@ def test_go2_box_height_is_known_through_its_mount(tmp_path: Path) -> None:
     late = np.degrees(log["base_rpy"][log["t"] > 6.0, :2])
     assert np.abs(late).max() < 4.0, np.abs(late).max(axis=0)
     assert s["com_height_err_final_m"] < 0.005
-    # without the mount it falls with the 5 cm footstep bounds of its config until 2026-12-25 and no step timing of
-    # four-foot gaits; with today's 15 cm, or with `controller.step_timing_groups` following the whole DCM error, the
-    # feet catch the roll and that run stands too (measured), so the mount's effect is pinned as it was measured
+    # without the mount, with the 5 cm footstep bounds of its config until 2026-12-25 and no step timing of four-foot
+    # gaits (with today's 15 cm, or with `controller.step_timing_groups` following the whole DCM error, the feet catch
+    # the roll), the trunk does not level: measured, it fell at 3.2 s with quadprog in the whole-body QP, and with
+    # daqp (the default since 2026-12-25; the same torques to 8e-11 N m per call) it stands rolling 26-42 deg to the
+    # end (theta_rel_err 0.11, CoM rms 79 mm, against 0.055 and 15 mm with the mount)
     off = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot_payload.toml",
                         [*base, "controller.payload_mount=[0, 0, 0]", "mpc.step_lower=[-0.05, -0.05]", "mpc.step_upper=[0.05, 0.05]",
                          "controller.step_timing_groups=false"])
-    assert run_pybullet(build_pybullet(off), None, video=False)["fell"]
+    s_off = run_pybullet(build_pybullet(off), tmp_path / "off", video=False)
+    if not s_off["fell"]:
+        log_off = np.load(tmp_path / "off" / "log.npz")
+        assert np.degrees(np.abs(log_off["base_rpy"][log_off["t"] > 6.0, 0])).max() > 10.0
 
 
 @pytest.mark.slow

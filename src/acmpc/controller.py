@@ -29,6 +29,11 @@ from .qp import QPBackend, QPStatus
 from .step_timing import Region, StepTimingSettings, choose_double_support, choose_group_touchdown, choose_single_support
 from .validation import is_number
 
+_ALL_AXES = np.ones(3, bool)  # the adaptation mask of a tick where every world axis adapts
+_ALL_AXES.setflags(write=False)
+TIME_PAST_PLAN_MAX_S = 3600.0  # [s] how far past the plan's end a tick or a replan may be (the plan holds its last stance)
+
+
 def _check_time(name: str, t) -> None:
     """ValueError naming ``name`` unless t is a finite time >= 0 [s]."""
     try:
@@ -37,11 +42,6 @@ def _check_time(name: str, t) -> None:
         tf = math.nan
     if isinstance(t, bool) or not math.isfinite(tf) or tf < 0:
         raise ValueError(f"{name}: expected a finite time >= 0 [s], got {t!r}")
-
-
-_ALL_AXES = np.ones(3, bool)  # the adaptation mask of a tick where every world axis adapts
-TIME_PAST_PLAN_MAX_S = 3600.0  # [s] how far past the plan's end a tick or a replan may be (the plan holds its last stance)
-_ALL_AXES.setflags(write=False)
 
 
 @dataclass

@@ -126,7 +126,10 @@ class WbcSettings:
     # about the CoM (with the payload estimate's) gives the robot's composite inertia, legs locked: the tasks then
     # let the body take the moment the MPC plans instead of fighting its forces (off: they hold the trunk still)
     torso_feedforward: bool = False
-    solver: str = "quadprog"
+    # the QP's solver: "daqp" (dual active set) or "quadprog" (Goldfarb-Idnani) called directly on the dense arrays,
+    # or any backend of `acmpc.qp`; if the direct one fails, clarabel (bounded) tries.  daqp since 2026-12-25: the
+    # same torques to 8e-11 N m and 0.4-0.6x quadprog's solve (solvers/README.md, seventh round)
+    solver: str = "daqp"
 
     def __post_init__(self) -> None:
         if not isinstance(self.solver, str) or not self.solver.strip():
@@ -402,7 +405,7 @@ class WholeBodyController:
     def compute(self, q: np.ndarray, v: np.ndarray, cmd: WbcCommand) -> WbcOutput:
         """Joint torques for the command at state (q, v) (Pinocchio convention).
 
-        The QP goes to quadprog as ``min 1/2 x'Hx + g'x  s.t.  C x >= c`` (the first ``n_eq`` rows
+        The QP goes to its solver (``wbc.solver``) as ``min 1/2 x'Hx + g'x  s.t.  C x >= c`` (the first ``n_eq`` rows
         equalities): the rows are assembled once per tick in one array, from which each attempt
         (pruned torque and joint-limit rows, all rows, no joint-limit rows) takes its rows.
         """
