@@ -204,3 +204,10 @@ def test_a_derived_value_names_the_keys_it_comes_from(overrides, message) -> Non
     with pytest.raises(ConfigError) as info:
         build_setup(load_scenario(WALK, overrides))
     assert message in str(info.value) and "np.float64" not in str(info.value)
+
+
+def test_solver_max_iter_reaches_the_backend_and_is_checked() -> None:
+    setup = build_setup(load_scenario(WALK, ["walk.n_steps=1", "solver.max_iter=50"]))
+    assert setup.controller.backend.settings.max_iter == 50
+    assert build_setup(load_scenario(WALK, ["walk.n_steps=1"])).controller.backend.settings.max_iter is None
+    assert _field_of(WALK, ["solver.max_iter=-1"]) == "solver.max_iter"

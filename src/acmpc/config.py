@@ -277,9 +277,15 @@ class SolverConfig:
     # before the loop starts, set up a solver for every contact schedule the plan visits (piqp; the
     # ticks where a schedule first appears then skip the set-up): `AdaptiveMpcController.prepare_patterns`
     prepare: bool = True
+    # the MPC solver's iteration limit (0: the backend's own); a bound for the backends that take no time limit
+    # (proxqp, piqp: `mpc.time_budget_ms` reaches osqp, clarabel, daqp and highs as one): a solve that runs out
+    # is a failed tick, which applies the shifted previous plan
+    max_iter: int = 0
 
     def __post_init__(self) -> None:
         _positive("eps_abs", self.eps_abs)
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 0:
+            raise ConfigError("solver.max_iter", f"must be an integer >= 0 (0: the backend's own limit), got {self.max_iter!r}")
         if not isinstance(self.prepare, bool):
             raise ConfigError("solver.prepare", f"must be true or false, got {self.prepare!r}")
         if isinstance(self.pattern_pool, bool) or not isinstance(self.pattern_pool, int) or self.pattern_pool < 1:

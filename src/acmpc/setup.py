@@ -92,6 +92,7 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
                 dense=sc.solver.dense,
                 kkt_solver=sc.solver.kkt_solver,
                 pattern_pool=sc.solver.pattern_pool,
+                max_iter=sc.solver.max_iter or None,
                 time_limit_s=1e-3 * sc.mpc.time_budget_ms if sc.mpc.time_budget_ms > 0 else None,
             ),
         )
