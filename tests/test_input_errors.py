@@ -211,3 +211,18 @@ def test_solver_max_iter_reaches_the_backend_and_is_checked() -> None:
     assert setup.controller.backend.settings.max_iter == 50
     assert build_setup(load_scenario(WALK, ["walk.n_steps=1"])).controller.backend.settings.max_iter is None
     assert _field_of(WALK, ["solver.max_iter=-1"]) == "solver.max_iter"
+
+
+@pytest.mark.parametrize("overrides, needle", [
+    (["payload.start_s=1e9"], "payload.start_s"),
+    (["push.force=[0,50,0]", "push.duration_s=0.2", "push.start_s=1e9"], "push:"),
+    (["duration_s=0.001"], "duration_s"),
+])
+def test_events_after_the_runs_end_are_warned_of(overrides, needle) -> None:
+    setup = build_setup(load_scenario(WALK, ["walk.n_steps=1", *overrides]))
+    assert any(w.startswith(needle) for w in setup.warnings), setup.warnings
+    assert not build_setup(load_scenario(WALK, ["walk.n_steps=1"])).warnings
+
+
+def test_a_theta_box_without_zero_is_refused() -> None:
+    assert _field_of(WALK, ["adaptation.theta_min=[10,10,10]"]) == "adaptation.theta_min"

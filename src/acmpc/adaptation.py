@@ -84,6 +84,9 @@ class AdaptiveGains:
         lo, hi = _vec3(self.theta_min, "theta_min"), _vec3(self.theta_max, "theta_max")
         if np.any(lo > hi):
             raise ConfigError("theta_min", f"must be <= theta_max per axis, got {lo.tolist()} > {hi.tolist()}")
+        if np.any(lo > 0) or np.any(hi < 0):
+            raise ConfigError("theta_min", f"the box theta_min <= theta_hat <= theta_max [N] must hold 0 on every axis (the "
+                                           f"estimate starts at 0, and no load must stay a value it can take), got {lo.tolist()}, {hi.tolist()}")
 
     @property
     def k1_vec(self) -> np.ndarray:

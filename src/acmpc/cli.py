@@ -120,6 +120,8 @@ def _run(args: argparse.Namespace) -> int:
     except (ConfigError, SolverUnavailableError) as exc:
         print(f"acmpc: error: {exc}", file=sys.stderr)
         return 2
+    for text in (built.setup if sc.sim == "pybullet" else setup).warnings:
+        print(f"acmpc: warning: {text}", file=sys.stderr)
     try:
         summary = runner(out, sc.output.progress and sys.stderr.isatty())
     except KeyboardInterrupt as exc:

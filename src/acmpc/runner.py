@@ -157,6 +157,7 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
         summary = log.summary(fell=fell, wall_time_s=wall, duration_s=plant.elapsed(), partial=partial, error=error)
         summary["wall_s_per_sim_s"] = wall_split(wall, plant.elapsed(), mpc_s, plant.wall_parts())
         summary["theta_at_bound_ticks"] = theta_at_bound_ticks(log, ctrl)
+        summary["warnings"] = list(setup.warnings)  # what the scenario asked for that the run did not do
         summary["solver_prepared"] = prepared  # solvers set up before the loop (`solver.prepare`), and the time [s]
         summary["solver_prepare_s"] = prepare_s
         if ctrl.start.enabled:  # `StartSettings`: when the estimate settled and how much later the walk started

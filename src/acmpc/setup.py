@@ -33,6 +33,25 @@ class Setup:
     duration_s: float
     x0: np.ndarray
     push_start_s: float = 0.0  # [s] when the scenario's push starts on this plan's clock
+    warnings: tuple[str, ...] = ()  # what the scenario asks for that this run will not do (`scenario_warnings`)
+
+
+def scenario_warnings(sc: Scenario, duration_s: float, push_start_s: float) -> tuple[str, ...]:
+    """Events a run of ``duration_s`` [s] would drop without a word: a payload, push or [[schedule]] entry that
+    starts at or after the run's end, or a run shorter than one MPC period (one tick)."""
+    out = []
+    if duration_s < 1.0 / sc.mpc.rate_hz:
+        out.append(f"duration_s: the run ({duration_s:g} s) is shorter than one MPC period (1 / mpc.rate_hz = {1.0 / sc.mpc.rate_hz:g} s): "
+                   "only the tick at t = 0 runs")
+    p = sc.payload
+    if (p.mass > 0 or any(p.force)) and not p.profile and p.start_s >= duration_s:
+        out.append(f"payload.start_s = {p.start_s:g} s is at or after the run's end ({duration_s:g} s): the payload never acts")
+    if any(sc.push.force) and sc.push.duration_s > 0 and push_start_s >= duration_s:
+        out.append(f"push: it starts at {push_start_s:g} s, at or after the run's end ({duration_s:g} s): no push")
+    for i, change in enumerate(sc.schedule):
+        if change.t >= duration_s:
+            out.append(f"schedule[{i}].t = {change.t:g} s is at or after the run's end ({duration_s:g} s): never applied")
+    return tuple(out)
 
 
 def robot_contacts(robot: RobotParams) -> ContactSet:
@@ -124,8 +143,9 @@ def build_setup(sc: Scenario, solver: str | None = None) -> Setup:
     duration = sc.duration_s if sc.duration_s > 0 else plan.duration
     c0, _, _ = reference.sample(0.0)
     x0 = np.concatenate([c0, np.zeros(6)])
+    push_start_s = sc.push.start_time(plan.stepping_interval())
     return Setup(scenario=sc, robot=robot, controller=controller, duration_s=float(duration), x0=x0,
-                 push_start_s=sc.push.start_time(plan.stepping_interval()))
+                 push_start_s=push_start_s, warnings=scenario_warnings(sc, float(duration), push_start_s))
 
 
 def with_default_links(sc: Scenario, robot: RobotParams | QuadrupedParams) -> Scenario:
