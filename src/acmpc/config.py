@@ -538,7 +538,7 @@ class Scenario:
                 ratio = rate / over
             if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-9 * max(ratio, 1.0):
                 if name == "pybullet.wbc_rate_hz" and over == self.mpc.rate_hz:
-                    raise ConfigError(name, f"must be {what} (the MPC's forces are held over whole whole-body ticks), got {rate:g} Hz")
+                    raise ConfigError(name, f"must be {what} (each MPC tick holds for a whole number of whole-body ticks), got {rate:g} Hz")
                 raise ConfigError(name, f"must divide {what} (a tick every whole number of plant steps) and not exceed it, got {rate:g} Hz")
 
     def effective_mpc(self) -> MpcSettings:

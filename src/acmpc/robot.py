@@ -226,7 +226,13 @@ def resolve_robot_path(path: str, field: str = "robot.urdf") -> str:
 
 def load_pinocchio_model(spec: RobotSpec) -> pin.Model:
     """Pinocchio model of ``spec.urdf`` with a free-flyer root joint (no caching)."""
-    path = resolve_robot_path(spec.urdf)
+    return _free_flyer_model(spec.urdf)
+
+
+def _free_flyer_model(urdf: str) -> pin.Model:
+    """Pinocchio model of ``urdf`` (`resolve_robot_path`) with a free-flyer root; ConfigError naming robot.urdf if it
+    is not a URDF Pinocchio reads."""
+    path = resolve_robot_path(urdf)
     try:
         return pin.buildModelFromUrdf(path, pin.JointModelFreeFlyer())
     except (ValueError, RuntimeError) as exc:  # pinocchio: not a URDF, or one it cannot parse
@@ -599,7 +605,7 @@ def quadruped_spec(cfg) -> QuadrupedSpec:
     if not cfg.urdf:
         raise ConfigError("robot.urdf", f"{cfg.name!r} is not a preset (quadrupeds: {', '.join(_QUADRUPEDS)}): "
                                         "a point-foot robot of your own needs its URDF")
-    model = pin.buildModelFromUrdf(resolve_robot_path(cfg.urdf), pin.JointModelFreeFlyer())
+    model = _free_flyer_model(cfg.urdf)
     for f in cfg.foot_frames:
         _frame_id(model, f, "robot.foot_frames")
     trunk = cfg.trunk_frame or model.frames[_root_body_frame(model)].name
@@ -700,7 +706,7 @@ class QuadrupedParams:
 
 def load_quadruped(spec: QuadrupedSpec) -> QuadrupedParams:
     """`QuadrupedParams` of ``spec`` (Pinocchio): the standing configuration with the feet on z = 0."""
-    model = pin.buildModelFromUrdf(resolve_robot_path(spec.urdf), pin.JointModelFreeFlyer())
+    model = _free_flyer_model(spec.urdf)
     data = model.createData()
     fids = [_frame_id(model, f, "robot.foot_frames") for f in spec.foot_frames]
     q = _stance_q(model, spec)
