@@ -41,9 +41,10 @@ test: $(VENV)/.installed
 bench: $(VENV)/.installed
 	$(PY) solvers/bench_tick.py
 
-# the PyBullet whole-body QP's call by parts (solve, kinematics, assembly), on calls recorded from short runs
+# the PyBullet whole-body QP's call by parts (solve, kinematics, assembly), on calls recorded from short runs,
+# replayed with daqp (the default) and quadprog
 bench-wbc: $(VENV)/.installed
-	$(PY) solvers/bench_wbc.py
+	$(PY) solvers/bench_wbc.py --solvers daqp,quadprog
 
 clean:
 	rm -rf out .pytest_cache

@@ -226,3 +226,14 @@ def test_events_after_the_runs_end_are_warned_of(overrides, needle) -> None:
 
 def test_a_theta_box_without_zero_is_refused() -> None:
     assert _field_of(WALK, ["adaptation.theta_min=[10,10,10]"]) == "adaptation.theta_min"
+
+
+def test_a_run_that_mostly_fell_back_says_so() -> None:
+    from acmpc.centroidal_sim import run_centroidal
+
+    # a time budget no solve meets: every tick applies the shifted previous plan (the run goes on)
+    s = run_centroidal(build_setup(load_scenario(WALK, ["walk.n_steps=1", "output.plots=false", "mpc.time_budget_ms=0.001"])))
+    assert s["qp_failures"] == s["mpc_ticks"] > 0
+    assert any(w.startswith("qp_failures:") for w in s["warnings"]), s["warnings"]
+    s = run_centroidal(build_setup(load_scenario(WALK, ["walk.n_steps=1", "output.plots=false"])))
+    assert s["qp_failures"] == 0 and not s["warnings"]

@@ -136,6 +136,10 @@ def _run(args: argparse.Namespace) -> int:
         "mpc_tick_ms", "real_time_factor", "real_time_factor_without_video", "wbc_failures", "stance_force_err_N",
     ]
     print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
+    before = set((built.setup if sc.sim == "pybullet" else setup).warnings)
+    for text in summary.get("warnings", []):
+        if text not in before:  # what the run itself found (those of the scenario were printed before it)
+            print(f"acmpc: warning: {text}", file=sys.stderr)
     if summary.get("video"):
         print(f"video: {summary['video']}")
     print(f"summary, log and plots in {out}/")

@@ -71,6 +71,9 @@ class Plant(Protocol):
     def close(self) -> None: ...
 
 
+FAILED_TICKS_WARN_RATIO = 0.1  # a run whose MPC fell back on more than this share of its ticks gets a warning
+
+
 def theta_at_bound_ticks(log: RunLog, ctrl: Any) -> int:
     """MPC ticks whose theta_hat sat on its box (`adaptation.theta_min` / `theta_max`, some axis): the estimate
     could not follow further, so a load beyond the box is underestimated without any other sign."""
@@ -158,6 +161,10 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
         summary["wall_s_per_sim_s"] = wall_split(wall, plant.elapsed(), mpc_s, plant.wall_parts())
         summary["theta_at_bound_ticks"] = theta_at_bound_ticks(log, ctrl)
         summary["warnings"] = list(setup.warnings)  # what the scenario asked for that the run did not do
+        n_ticks, n_failed = int(summary.get("mpc_ticks") or 0), int(summary.get("qp_failures") or 0)
+        if n_ticks and n_failed > FAILED_TICKS_WARN_RATIO * n_ticks:  # the run went on, but mostly on shifted plans
+            summary["warnings"].append(f"qp_failures: {n_failed} of {n_ticks} MPC ticks fell back to the shifted previous plan "
+                                       "(the QP failed or ran out of time): the run says little about the controller")
         summary["solver_prepared"] = prepared  # solvers set up before the loop (`solver.prepare`), and the time [s]
         summary["solver_prepare_s"] = prepare_s
         if ctrl.start.enabled:  # `StartSettings`: when the estimate settled and how much later the walk started
