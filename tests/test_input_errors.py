@@ -237,3 +237,12 @@ def test_a_run_that_mostly_fell_back_says_so() -> None:
     assert any(w.startswith("qp_failures:") for w in s["warnings"]), s["warnings"]
     s = run_centroidal(build_setup(load_scenario(WALK, ["walk.n_steps=1", "output.plots=false"])))
     assert s["qp_failures"] == 0 and not s["warnings"]
+
+
+@pytest.mark.parametrize("flag", ["--out", "--solver", "--record-qps"])
+def test_an_empty_cli_value_is_an_error_not_the_default(flag, tmp_path) -> None:
+    args = ["run", str(WALK), "--no-video", "--no-plots", "--no-progress", flag, ""]
+    if flag != "--out":
+        args += ["--out", str(tmp_path / "out")]
+    r = _cli(*args)
+    assert r.returncode == 2 and f"{flag}: an empty value" in r.stderr, r.stderr[-300:]

@@ -82,6 +82,10 @@ def _run(args: argparse.Namespace) -> int:
     from .config import load_scenario
 
     overrides = list(args.overrides)
+    for flag, value in (("--out", args.out), ("--solver", args.solver), ("--record-qps", args.record_qps)):
+        if value is not None and not value.strip():
+            print(f"acmpc: error: {flag}: an empty value (leave the flag out for its default)", file=sys.stderr)
+            return 2
     if args.solver:
         overrides.append(f"solver.name={args.solver}")
     if args.no_plots:
