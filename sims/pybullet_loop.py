@@ -358,8 +358,7 @@ class PybulletPlant:
         self.dt = env.dt
         self.mpc_every = max(1, int(round(1.0 / (ctrl.settings.rate_hz * self.dt))))
         self.wbc_every = max(1, int(round(1.0 / (sc.pybullet.wbc_rate_hz * self.dt))))
-        if self.mpc_every % self.wbc_every:
-            raise ConfigError("pybullet.wbc_rate_hz", f"must be a multiple of mpc.rate_hz ({ctrl.settings.rate_hz:g} Hz), got {sc.pybullet.wbc_rate_hz:g} Hz")
+        # both are whole numbers of 1 ms steps, the MPC's a multiple of the whole-body QP's (`Scenario._check_rates`)
         self.n_steps = int(round(setup.duration_s / self.dt))
         q, v = env.state()
         pin.framesForwardKinematics(model, data, q)

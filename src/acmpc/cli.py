@@ -109,7 +109,8 @@ def _run(args: argparse.Namespace) -> int:
             from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet  # imports pybullet
 
             built = build_pybullet(sc)
-            controller = built.setup.controller
+            setup = built.setup
+            controller = setup.controller
             runner = lambda out, progress: run_pybullet(built, out, progress=progress, video=sc.output.video)  # noqa: E731
         else:
             from .centroidal_sim import build_setup, run_centroidal
@@ -124,7 +125,7 @@ def _run(args: argparse.Namespace) -> int:
     except (ConfigError, SolverUnavailableError) as exc:
         print(f"acmpc: error: {exc}", file=sys.stderr)
         return 2
-    for text in (built.setup if sc.sim == "pybullet" else setup).warnings:
+    for text in setup.warnings:
         print(f"acmpc: warning: {text}", file=sys.stderr)
     try:
         summary = runner(out, sc.output.progress and sys.stderr.isatty())
@@ -140,9 +141,8 @@ def _run(args: argparse.Namespace) -> int:
         "mpc_tick_ms", "real_time_factor", "real_time_factor_without_video", "wbc_failures", "stance_force_err_N",
     ]
     print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
-    before = set((built.setup if sc.sim == "pybullet" else setup).warnings)
     for text in summary.get("warnings", []):
-        if text not in before:  # what the run itself found (those of the scenario were printed before it)
+        if text not in setup.warnings:  # what the run itself found (those of the scenario were printed before it)
             print(f"acmpc: warning: {text}", file=sys.stderr)
     if summary.get("video"):
         print(f"video: {summary['video']}")

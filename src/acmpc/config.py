@@ -524,22 +524,25 @@ class Scenario:
         """The MPC (and in PyBullet the whole-body QP) runs every k-th plant step, k a whole number: a rate that
         does not divide the plant's would be rounded to one that does, while the adaptive law integrates with
         the configured period."""
-        if self.sim == "pybullet":
-            if self.plant.rate_hz != PYBULLET_STEP_HZ:
-                raise ConfigError("plant.rate_hz", f"PyBullet steps at {PYBULLET_STEP_HZ:g} Hz; leave plant.rate_hz at that, got {self.plant.rate_hz!r}")
-            pairs = [("mpc.rate_hz", self.mpc.rate_hz, PYBULLET_STEP_HZ, f"PyBullet's {PYBULLET_STEP_HZ:g} Hz step"),
-                     ("pybullet.wbc_rate_hz", self.pybullet.wbc_rate_hz, PYBULLET_STEP_HZ, f"PyBullet's {PYBULLET_STEP_HZ:g} Hz step"),
-                     ("pybullet.wbc_rate_hz", self.pybullet.wbc_rate_hz, self.mpc.rate_hz, f"a whole multiple of mpc.rate_hz = {self.mpc.rate_hz:g} Hz")]
-        else:
-            pairs = [("mpc.rate_hz", self.mpc.rate_hz, self.plant.rate_hz, f"plant.rate_hz = {self.plant.rate_hz:g} Hz")]
-        for name, rate, over, what in pairs:
-            ratio = over / rate
-            if name == "pybullet.wbc_rate_hz" and over == self.mpc.rate_hz:  # the whole-body rate is the faster one
-                ratio = rate / over
-            if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-9 * max(ratio, 1.0):
-                if name == "pybullet.wbc_rate_hz" and over == self.mpc.rate_hz:
-                    raise ConfigError(name, f"must be {what} (each MPC tick holds for a whole number of whole-body ticks), got {rate:g} Hz")
+
+        def whole(ratio: float) -> bool:
+            return ratio >= 1.0 - 1e-9 and abs(ratio - round(ratio)) <= 1e-9 * max(ratio, 1.0)
+
+        def divides(name: str, rate: float, plant_hz: float, what: str) -> None:
+            if not whole(plant_hz / rate):
                 raise ConfigError(name, f"must divide {what} (a tick every whole number of plant steps) and not exceed it, got {rate:g} Hz")
+
+        if self.sim != "pybullet":
+            divides("mpc.rate_hz", self.mpc.rate_hz, self.plant.rate_hz, f"plant.rate_hz = {self.plant.rate_hz:g} Hz")
+            return
+        if self.plant.rate_hz != PYBULLET_STEP_HZ:
+            raise ConfigError("plant.rate_hz", f"PyBullet steps at {PYBULLET_STEP_HZ:g} Hz; leave plant.rate_hz at that, got {self.plant.rate_hz!r}")
+        step = f"PyBullet's {PYBULLET_STEP_HZ:g} Hz step"
+        divides("mpc.rate_hz", self.mpc.rate_hz, PYBULLET_STEP_HZ, step)
+        divides("pybullet.wbc_rate_hz", self.pybullet.wbc_rate_hz, PYBULLET_STEP_HZ, step)
+        if not whole(self.pybullet.wbc_rate_hz / self.mpc.rate_hz):
+            raise ConfigError("pybullet.wbc_rate_hz", f"must be a whole multiple of mpc.rate_hz = {self.mpc.rate_hz:g} Hz (each MPC "
+                                                      f"tick holds for a whole number of whole-body ticks), got {self.pybullet.wbc_rate_hz:g} Hz")
 
     def effective_mpc(self) -> MpcSettings:
         """MPC settings with the stability constraints switched off when the controller says so."""

@@ -34,6 +34,17 @@ _ALL_AXES.setflags(write=False)
 TIME_PAST_PLAN_MAX_S = 3600.0  # [s] how far past the plan's end a tick or a replan may be (the plan holds its last stance)
 
 
+def _array_arg(name: str, value, n: int, what: str, finite: bool = False) -> np.ndarray:
+    """``value`` as an (n,) float array, or ValueError naming the argument ``name`` (``what``: its units and frame)."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
+    if arr.shape != (n,) or (finite and not np.isfinite(arr).all()):
+        raise ValueError(f"{name}: expected {n} {'finite ' if finite else ''}numbers {what}, got {value!r}")
+    return arr
+
+
 def _check_time(name: str, t) -> None:
     """ValueError naming ``name`` unless t is a finite time >= 0 [s]."""
     try:
@@ -418,12 +429,10 @@ class AdaptiveMpcController:
         if first_foot is not None and (isinstance(first_foot, bool) or first_foot not in range(self.plan.n_feet)):
             raise ValueError(f"first_foot: expected None or a foot index 0..{self.plan.n_feet - 1}, got {first_foot!r}")
         if com_state is not None:
-            try:
-                pos, vel = (np.asarray(a, float) for a in com_state)
-            except (TypeError, ValueError):
-                pos = vel = np.zeros(0)
-            if pos.shape != (3,) or vel.shape != (3,) or not (np.isfinite(pos).all() and np.isfinite(vel).all()):
-                raise ValueError(f"com_state: expected (position [m], velocity [m/s]), two sets of 3 finite numbers (world), got {com_state!r}")
+            if not isinstance(com_state, (tuple, list)) or len(com_state) != 2:
+                raise ValueError(f"com_state: expected (position [m], velocity [m/s]) (world), got {com_state!r}")
+            pos = _array_arg("com_state", com_state[0], 3, "(the position [m], world)", finite=True)
+            vel = _array_arg("com_state", com_state[1], 3, "(the velocity [m/s], world)", finite=True)
             com_state = (pos - self.com_shift, vel)
         # what replan_walk keeps: the footsteps started by t and a swing in progress (a prefix of the plan)
         n_kept = sum(1 for f in self.plan.footsteps if f.t_start <= t + 1e-9) + \
@@ -974,30 +983,15 @@ class AdaptiveMpcController:
             raise ValueError(f"t: the ticks must go forwards in time; got t = {t!r} s after a tick at {self._prev_t!r} s "
                              "(a new run needs a new controller)")
         self._check_near_plan("t", t)
-        try:
-            x = np.asarray(x, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"x: expected 9 numbers (c [m], h_l [kg m/s], h_w [kg m^2/s], world), got {x!r}") from None
-        if x.shape != (9,):
-            raise ValueError(f"x: expected 9 numbers (c [m], h_l [kg m/s], h_w [kg m^2/s], world), got shape {x.shape}")
+        x = _array_arg("x", x, 9, "(c [m], h_l [kg m/s], h_w [kg m^2/s], world)")
         if payload_point is not None:
-            try:
-                payload_point = np.asarray(payload_point, dtype=float)
-            except (TypeError, ValueError):
-                payload_point = np.zeros(0)
-            if payload_point.shape != (3,):
-                raise ValueError(f"payload_point: expected 3 numbers [m] (world) or None, got {payload_point!r}")
+            payload_point = _array_arg("payload_point", payload_point, 3, "[m] (world) or None")
         if not (adapt is True or adapt is False):
             a = np.asarray(adapt)
             if a.dtype != bool or a.shape not in ((), (3,)):
                 raise ValueError(f"adapt: expected true / false or 3 booleans (one per world axis), got {adapt!r}")
         if force_deficit is not None:
-            try:
-                force_deficit = np.asarray(force_deficit, dtype=float)
-            except (TypeError, ValueError):
-                force_deficit = np.zeros(0)
-            if force_deficit.shape != (3,) or not np.isfinite(force_deficit).all():
-                raise ValueError(f"force_deficit: expected 3 finite numbers [N] (world) or None, got {force_deficit!r}")
+            force_deficit = _array_arg("force_deficit", force_deficit, 3, "[N] (world) or None", finite=True)
         return x, payload_point, force_deficit
 
     def prepare_patterns(self, t0: float = 0.0, t1: float | None = None) -> int:

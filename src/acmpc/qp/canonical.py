@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -104,13 +105,10 @@ class _Canon:
         self.m_eq = self.b.size
         self.pattern: bytes | None = None  # the caller's pattern token (`QPBackend.solve`), if any
 
-    @property
+    @cached_property
     def box_idx(self) -> np.ndarray:
         """Indices of the variables with a finite bound (computed on first use: only some backends ask)."""
-        idx = self.__dict__.get("_box_idx")
-        if idx is None:
-            idx = self._box_idx = np.flatnonzero(np.isfinite(self.lb) | np.isfinite(self.ub))
-        return idx
+        return np.flatnonzero(np.isfinite(self.lb) | np.isfinite(self.ub))
 
     # -- checks ------------------------------------------------------------
     def data_error(self) -> str | None:
