@@ -134,13 +134,14 @@ def main(argv: list[str] | None = None) -> int:
                          "(e.g. quadprog,daqp; default: the config's); the calls are recorded with the config's")
     ap.add_argument("--out", default=str(ROOT / "solvers" / "results" / "wbc_bench.json"))
     args = ap.parse_args(argv)
-    solvers = list(dict.fromkeys(x.strip() for x in args.solvers.split(",") if x.strip())) if args.solvers else [None]
-    for name in solvers:
-        if name is not None:
-            try:
-                WbcSettings(solver=name)
-            except ConfigError as exc:
-                ap.error(f"--solvers: {exc}")
+    solvers: list[str | None] = [None]
+    if args.solvers:
+        try:  # each as `WbcSettings` spells it (so the rows' names compare with the recorded one's)
+            solvers = list(dict.fromkeys(WbcSettings(solver=x).solver for x in args.solvers.split(",") if x.strip()))
+        except ConfigError as exc:
+            ap.error(f"--solvers: {exc}")
+        if not solvers:
+            ap.error(f"--solvers: expected comma-separated wbc.solver names, got {args.solvers!r}")
     if args.config:
         scenarios = [(Path(c).stem, c, tuple(args.overrides)) for c in args.config]
     else:

@@ -77,6 +77,13 @@ def test_wbc_solver_names_the_field() -> None:
         WbcSettings(solver="foo")
     assert info.value.field == "wbc.solver" and "daqp" in str(info.value) and "quadprog" in str(info.value)
     assert WbcSettings(solver="daqp").solver == "daqp"
+    # spelled otherwise, the name is the same solver on the same path (daqp called directly), not a generic backend
+    assert WbcSettings(solver=" DAQP ").solver == "daqp"
+    assert WbcSettings(solver="qpsolvers:daqp").solver == "qpsolvers:daqp"
+    for bad in ("foo:daqp", "qpsolvers:quadprogx", "qpsolvers:"):
+        with pytest.raises(ConfigError) as info:
+            WbcSettings(solver=bad)
+        assert info.value.field == "wbc.solver"
 
 
 def test_a_toml_override_that_does_not_parse_is_an_error_not_a_string() -> None:

@@ -135,9 +135,12 @@ class WbcSettings:
         if not isinstance(self.solver, str) or not self.solver.strip():
             raise ConfigError("wbc.solver", f"expected a solver name ({', '.join(DIRECT_SOLVERS)}, or a QP backend's), got {self.solver!r}")
         known = set(DIRECT_SOLVERS) | set(available_backends())
-        name = self.solver.strip().lower()
-        if name.split(":", 1)[-1] not in known:
-            raise ConfigError("wbc.solver", f"unknown or not installed: {self.solver!r}; allowed: {', '.join(sorted(known))}")
+        key = self.solver.strip().lower()  # spelled as `make_backend` reads it, so `_solve` sees the same name
+        generic = key.startswith("qpsolvers:")  # `make_backend`'s generic (rebuild every call) form of a backend
+        if (key.split(":", 1)[1] not in available_backends()) if generic else (key not in known):
+            raise ConfigError("wbc.solver", f"unknown or not installed: {self.solver!r}; allowed: {', '.join(sorted(known))} "
+                                            "(or qpsolvers:<backend>)")
+        object.__setattr__(self, "solver", key)
         for name in ("limit_horizon_s", "velocity_horizon_s", "limit_rows_below", "mu"):
             v = getattr(self, name)
             if not is_number(v) or v <= 0:
