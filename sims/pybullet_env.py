@@ -786,8 +786,11 @@ class HumanoidEnv:
         Created at the midpoint of the links' URDF frames (default: the spec's
         hand frames), axes yawed with the base, moving with the hands, fixed to
         each link by a ``JOINT_FIXED`` constraint (``max_force`` [N]).  The box
-        does not collide with the robot (it does with the ground).
+        does not collide with the robot (it does with the ground).  It weighs at
+        least `BOX_MIN_KG`: PyBullet makes a body of mass 0 static, and a static
+        box welded to the hands would hold the robot in place.
         """
+        mass = max(float(mass), BOX_MIN_KG)
         c = self.client
         links = tuple(self.spec.hand_frames if between is None else between)
         idx = [self.link_index(l) for l in links]
@@ -858,7 +861,9 @@ class HumanoidEnv:
     ) -> BoxPayload:
         """A rigid box (``mass`` [kg], ``size`` full extents [m]) fixed on ``link`` (the base too),
         its centre at ``offset`` [m] in the link's URDF frame, its axes the link's: a load strapped
-        on a quadruped's trunk.  It does not collide with the robot (it does with the ground)."""
+        on a quadruped's trunk.  It does not collide with the robot (it does with the ground).  At least
+        `BOX_MIN_KG`, as in `add_box_payload` (a static box on the trunk would anchor the robot)."""
+        mass = max(float(mass), BOX_MIN_KG)
         c = self.client
         li = self.link_index(link)
         p_in, R_in = self._link_inertial_pose(li)

@@ -408,6 +408,20 @@ def test_box_payload_weight_through_the_arms(talos_params):
         assert env.payloads == []
 
 
+def test_a_massless_box_is_not_static(talos_params):
+    """PyBullet makes a body of mass 0 static: a 0 kg box welded to the hands anchored Talos in place (measured: a
+    walk with `payload.mass=0 payload.force=[0,0,-50]` went 0.15 m in 4 s, theta_hat at its -600 N bound; now
+    1.43 m and -49.7 N).  Boxes weigh at least `BOX_MIN_KG`."""
+    import pybullet as p
+
+    from acmpc_sims.pybullet_env import BOX_MIN_KG
+
+    with HumanoidEnv(robot_preset("talos"), params=talos_params) as env:
+        box = env.add_box_payload(0.0)
+        assert box.mass == BOX_MIN_KG
+        assert p.getDynamicsInfo(box.body, -1, physicsClientId=env.client)[0] == pytest.approx(BOX_MIN_KG)
+
+
 def test_render_and_video(env, tmp_path):
     img = env.render_frame(64, 48)
     assert img.shape == (48, 64, 3) and img.dtype == np.uint8 and img.std() > 1.0

@@ -764,3 +764,21 @@ def test_force_bias_keeps_the_payload_estimate_and_the_height(tmp_path: Path) ->
     assert s1["com_height_err_final_m"] < 0.001, s1
     assert np.all(log0["wbc_force_bias"] == 0.0)
     assert 1.0 < log1["wbc_force_bias"][-1, 2] < 5.0 and np.all(log1["wbc_force_bias"][:, :2] == 0.0)  # [N], vertical only
+
+
+def test_a_force_with_a_massless_box_does_not_anchor_the_robot(tmp_path: Path) -> None:
+    """`go2_trot.toml` carries a box of 0 kg; with `payload.force` set, the box is made (the force acts at its
+    holder) and PyBullet makes a body of mass 0 static.  Welded to the trunk it held the robot in place: measured
+    before the fix, 3 s of trot with a 5 N sideways force went 0.03 m instead of 0.50 m and theta_hat wound up to its
+    -300 N bound.  The box now weighs at least 1 g (`BOX_MIN_KG`), as a box not picked up yet always did."""
+    from acmpc_sims.pybullet_env import BOX_MIN_KG
+
+    sc = load_scenario(ROOT / "configs" / "pybullet" / "go2_trot.toml",
+                       ["payload.force=[0, 5, 0]", "duration_s=3", "output.plots=false", "output.video=false"])
+    assert sc.payload.kind == "box" and sc.payload.mass == 0.0
+    run = build_pybullet(sc)
+    assert [pl.mass for pl in run.env.payloads] == [BOX_MIN_KG]
+    s = run_pybullet(run, None, video=False)
+    assert not s["fell"], s
+    assert s["distance_m"] > 0.3  # the plan's 0.2 m/s from 0.5 s on: about 0.5 m
+    assert abs(s["theta_hat_final"][1] - 5.0) < 3.0 and max(abs(x) for x in s["theta_hat_final"]) < 20.0
