@@ -782,3 +782,20 @@ def test_a_force_with_a_massless_box_does_not_anchor_the_robot(tmp_path: Path) -
     assert not s["fell"], s
     assert s["distance_m"] > 0.3  # the plan's 0.2 m/s from 0.5 s on: about 0.5 m
     assert abs(s["theta_hat_final"][1] - 5.0) < 3.0 and max(abs(x) for x in s["theta_hat_final"]) < 20.0
+
+
+def test_a_robot_held_in_place_is_warned_about(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run that does not fall but does not go where its plan goes says so: the static 0 kg box of the test above
+    (restored by letting boxes weigh 0) anchors Go2, and the summary warns that the CoM ended further from its
+    reference than its own height.  The same run with the 1 g box walks and has no such warning."""
+    import acmpc_sims.pybullet_env as pe
+
+    ov = ["payload.force=[0, 5, 0]", "duration_s=3", "output.plots=false", "output.video=false"]
+    cfg = ROOT / "configs" / "pybullet" / "go2_trot.toml"
+    ok = run_pybullet(build_pybullet(load_scenario(cfg, ov)), None, video=False)
+    assert ok["com_err_final_xy_m"] < 0.1 and not any(w.startswith("com_err_final_xy_m") for w in ok["warnings"])
+    monkeypatch.setattr(pe, "BOX_MIN_KG", 0.0)
+    held = run_pybullet(build_pybullet(load_scenario(cfg, ov)), None, video=False)
+    assert not held["fell"] and held["distance_m"] < 0.1
+    assert held["com_err_final_xy_m"] > 0.3
+    assert any(w.startswith("com_err_final_xy_m: the CoM ended") for w in held["warnings"]), held["warnings"]

@@ -91,7 +91,7 @@ PUSH_DURATION_S = 0.2
 SPEED_RANGE = (0.1, 0.3)  # [m/s] the paper's protocol: forward speed U(0.1, 0.3)
 SPEED_MAX = MAX_FORWARD_SPEED  # [m/s] the largest speed a trial may draw (the walk command's limit)
 FRACTION_MAX = 5.0  # the heaviest payload cell, times the body mass
-SUMMARY_KEYS = ("fell", "com_height_err_final_m", "com_err_rms_m", "com_err_max_m", "distance_m", "theta_rel_err", "theta_err_N", "qp_failures", "duration_s", "wall_time_s",
+SUMMARY_KEYS = ("fell", "com_height_err_final_m", "com_err_final_xy_m", "com_err_rms_m", "com_err_max_m", "distance_m", "theta_rel_err", "theta_err_N", "qp_failures", "duration_s", "wall_time_s",
                 "adaptation_held_ticks", "wbc_failures", "wbc_limits_relaxed", "wbc_torque_limits_dropped", "leg_clearance_min_m", "leg_penetration_ticks",
                 "start_delay_s")
 

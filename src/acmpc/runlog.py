@@ -116,11 +116,13 @@ class RunLog:
             t = a["t"]
             last = t >= t[-1] - 1.0 + 1e-9
             height_err = float(np.mean(np.abs(a["com"][last, 2] - a["com_ref"][last, 2])))
+            lag_xy = float(np.mean(np.linalg.norm(a["com"][last, :2] - a["com_ref"][last, :2], axis=1)))
             tick_ms = a["tick_ms"]
             distance = float(np.linalg.norm(a["com"][-1, :2] - a["com"][0, :2]))
         else:
             err = np.zeros(1)
             height_err = float("nan")
+            lag_xy = float("nan")
             tick_ms = np.zeros(1)
             distance = 0.0
         summary = dict(self.meta)
@@ -138,6 +140,7 @@ class RunLog:
             com_err_rms_m=float(np.sqrt(np.mean(err**2))),
             com_err_max_m=float(np.max(err)),
             com_height_err_final_m=height_err,
+            com_err_final_xy_m=lag_xy,  # [m] horizontal CoM - reference, mean over the last second
             friction_violation_max_N=float(np.max(a["friction_violation"])) if n else 0.0,
             lyapunov_slack_ticks=int(np.sum(a["lyapunov_slack"] > SLACK_TOL)) if n else 0,
             eta_slack_ticks=int(np.sum(a["eta_slack"] > SLACK_TOL)) if n else 0,

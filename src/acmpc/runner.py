@@ -74,6 +74,12 @@ class Plant(Protocol):
 FAILED_TICKS_WARN_RATIO = 0.1  # a run whose MPC fell back on more than this share of its ticks gets a warning
 
 
+def reference_height(log: RunLog) -> float:
+    """[m] the CoM reference's height at the first MPC tick (nan before any tick)."""
+    ref = log.rows.get("com_ref")
+    return float(np.asarray(ref[0], float)[2]) if ref else float("nan")
+
+
 def theta_at_bound_ticks(log: RunLog, ctrl: Any) -> int:
     """MPC ticks whose theta_hat sat on its box (`adaptation.theta_min` / `theta_max`, some axis): the estimate
     could not follow further, so a load beyond the box is underestimated without any other sign."""
@@ -165,6 +171,10 @@ def run_closed_loop(setup: Setup, plant: Plant, out_dir: Path | None = None, pro
         if n_ticks and n_failed > FAILED_TICKS_WARN_RATIO * n_ticks:  # the run went on, but mostly on shifted plans
             summary["warnings"].append(f"qp_failures: {n_failed} of {n_ticks} MPC ticks fell back to the shifted previous plan "
                                        "(the QP failed or ran out of time): the run says little about the controller")
+        lag, height = summary.get("com_err_final_xy_m"), reference_height(log)
+        if not fell and lag is not None and np.isfinite(lag) and lag > height:  # it stood, but not where the plan went
+            summary["warnings"].append(f"com_err_final_xy_m: the CoM ended {lag:.2f} m from its reference, more than its own "
+                                       f"height ({height:.2f} m): the robot did not follow the plan, though it did not fall")
         summary["solver_prepared"] = prepared  # solvers set up before the loop (`solver.prepare`), and the time [s]
         summary["solver_prepare_s"] = prepare_s
         if ctrl.start.enabled:  # `StartSettings`: when the estimate settled and how much later the walk started
