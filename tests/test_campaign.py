@@ -192,6 +192,20 @@ def test_quadruped_cells_put_the_box_on_the_trunk():
     assert seeds == {2000, 2001, 2002}
 
 
+def test_cells_the_robot_cannot_have_are_refused_before_any_trial() -> None:
+    """A trunk box on a two-foot robot (it would be a box in the hands under another name) and placo's biped walk on a
+    point-foot robot (every trial was an error naming the robot "not a preset") are refused, naming the flag."""
+    root = Path(__file__).resolve().parents[1] / "configs" / "pybullet"
+    talos = camp.CampaignSpec(config=str(root / "walk_payload.toml"), trials=1, sim="pybullet", kinds=("trunk",), fractions=(0.1,))
+    with pytest.raises(ValueError, match=r"--kinds: 'trunk' .* 'talos' walks on two feet \(allowed for it: box, front"):
+        camp.trial_specs(talos)
+    laikago = camp.CampaignSpec(config=str(root / "laikago_trot.toml"), trials=1, sim="pybullet", kinds=("trunk",),
+                                fractions=(0.1,), controllers=("adaptive", "placo"))
+    with pytest.raises(ValueError, match=r"--controllers: 'placo' .* 'laikago' has point feet \(allowed for it: nominal, adaptive\)"):
+        camp.trial_specs(laikago)
+    assert camp.trial_specs(dataclasses.replace(laikago, controllers=("adaptive",)))  # the trunk cell itself is fine
+
+
 @pytest.mark.parametrize("config,payload_link,push_link", [
     ("walk.toml", "base_link", "torso_2_link"),          # Talos: as before
     ("g1_walk_payload.toml", "pelvis", "pelvis"),       # G1 has neither base_link nor torso_2_link

@@ -263,6 +263,29 @@ def trial_overrides(spec: dict) -> list[str]:
     return out
 
 
+TRUNK_KINDS = ("trunk", "trunk_uneven")  # a box strapped on a point-foot robot's trunk
+
+
+def _check_robot_kind(c: CampaignSpec) -> None:
+    """Raise ValueError for cells the config's robot cannot have: a box on the trunk is for point-foot robots (a
+    two-foot robot would get the box in its hands, and the cell's name would say otherwise), and placo's baseline
+    walks two-foot robots only."""
+    trunk = [k for k in c.kinds if k in TRUNK_KINDS]
+    placo = [ctl for ctl in c.controllers if ctl.startswith("placo")]
+    if not trunk and not placo:
+        return
+    from .config import load_scenario
+    from .robot import is_quadruped
+
+    robot = load_scenario(c.config, list(c.overrides)).robot
+    if is_quadruped(robot) and placo:
+        raise ValueError(f"--controllers: {placo[0]!r} is placo's LIPM walk for two-foot robots; {robot.name!r} has point feet "
+                         f"(allowed for it: {', '.join(k for k in CONTROLLERS if not k.startswith('placo'))})")
+    if not is_quadruped(robot) and trunk:
+        raise ValueError(f"--kinds: {trunk[0]!r} straps a box on a point-foot robot's trunk; {robot.name!r} walks on two feet "
+                         f"(allowed for it: {', '.join(k for k in [*KINDS, *PUSH_KINDS] if k not in TRUNK_KINDS)}; box: in its hands)")
+
+
 def trial_specs(c: CampaignSpec) -> list[dict]:
     """One dict per trial, ordered trial index first so a campaign cut short stays balanced across cells."""
     if c.sim != "pybullet" and any(ctl.startswith("placo") for ctl in c.controllers):
@@ -273,6 +296,7 @@ def trial_specs(c: CampaignSpec) -> list[dict]:
     for ctl in c.controllers:
         if ctl not in CONTROLLERS:
             raise ValueError(f"unknown controller {ctl!r}, allowed: {', '.join(CONTROLLERS)}")
+    _check_robot_kind(c)
     m_body = c.body_mass_kg if c.body_mass_kg is not None else body_mass(c.config, c.overrides)
     push_max = push_max_newtons(c, m_body)
     specs = []
