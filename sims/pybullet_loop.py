@@ -125,6 +125,9 @@ def build_pybullet(sc: Scenario, solver: str | None = None) -> PybulletRun:
     held = [pl for pl in env.payloads if isinstance(pl, BoxPayload) and len(pl.links) == 2]
     if sc.wbc.hand_loop and held:  # the box in both hands: a closed loop (its mass stays unknown)
         wbc.close_loop(*held[0].links)
+    elif sc.wbc.hand_loop:
+        setup.warnings = (*setup.warnings, "wbc.hand_loop: no box is held in two hands (payload.kind = \"box\" with a "
+                          "mass or force, on a robot with hands), so there is no loop to close")
     limb_cols = None
     if pb.limb_torque_ratio > 0:
         limb_cols = limb_joint_columns(model, wbc.sole_ids)

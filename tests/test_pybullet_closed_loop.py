@@ -799,3 +799,16 @@ def test_a_robot_held_in_place_is_warned_about(monkeypatch: pytest.MonkeyPatch) 
     assert not held["fell"] and held["distance_m"] < 0.1
     assert held["com_err_final_xy_m"] > 0.3
     assert any(w.startswith("com_err_final_xy_m: the CoM ended") for w in held["warnings"]), held["warnings"]
+
+
+def test_a_hand_loop_without_a_box_in_both_hands_is_warned_about() -> None:
+    """`wbc.hand_loop` closes the loop of a box held in both hands; on a quadruped (its box is on the trunk) or with
+    a point load there is none, and the summary says so instead of ignoring the setting."""
+    ov = ["wbc.hand_loop=true", "duration_s=0.3", "output.plots=false", "output.video=false"]
+    for cfg, extra in (("laikago_trot_payload.toml", []), ("walk_payload.toml", ["payload.kind=\"point\""])):
+        run = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / cfg, [*ov, *extra]))
+        assert any(w.startswith("wbc.hand_loop: no box") for w in run.setup.warnings), (cfg, run.setup.warnings)
+        run.env.close()
+    run = build_pybullet(load_scenario(ROOT / "configs" / "pybullet" / "walk_payload.toml", ov))  # the box in Talos's hands
+    assert not any(w.startswith("wbc.hand_loop") for w in run.setup.warnings)
+    run.env.close()
