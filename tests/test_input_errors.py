@@ -253,3 +253,45 @@ def test_an_empty_cli_value_is_an_error_not_the_default(flag, tmp_path) -> None:
         args += ["--out", str(tmp_path / "out")]
     r = _cli(*args)
     assert r.returncode == 2 and f"{flag}: an empty value" in r.stderr, r.stderr[-300:]
+
+
+def _standing_quadruped_tick():
+    """One tick of four point feet standing (the README's standalone example): (qp, tick, lin)."""
+    from acmpc.adaptation import AdaptiveGains
+    from acmpc.mpc import HorizonContacts, Linearization, MpcQP, TickInput
+
+    N, mass = 6, 20.0
+    feet = np.array([[0.2, 0.15, 0.0], [0.2, -0.15, 0.0], [-0.2, 0.15, 0.0], [-0.2, -0.15, 0.0]])
+    qp = MpcQP(MpcSettings(horizon=N), AdaptiveGains(), mass, groups=((0,), (1,), (2,), (3,)))
+    S = qp.settings.step_slots
+    con = HorizonContacts(active=np.ones((N, 4), bool), points=np.repeat(feet[None], N, axis=0), yaw=np.zeros((N, 4)),
+                          slot=np.full((N, 4), -1), slot_yaw=np.zeros(S), slot_used=np.zeros(S, bool), slot_footstep=np.full(S, -1))
+    c = np.array([0.0, 0.0, 0.3])
+    ref, zero = np.tile(c, (N + 1, 1)), np.zeros((N + 1, 3))
+    tick = TickInput(x0=np.concatenate([c, np.zeros(6)]), com_ref=ref, vel_ref=zero, acc_ref=zero, theta_hat=np.zeros(3),
+                     payload_arm=np.zeros((N, 3)), contacts=con, f_prev=np.zeros((4, 3)))
+    f = np.zeros((N, 4, 3))
+    f[..., 2] = mass * 9.81 / 4
+    lin = Linearization(com=ref[:N].copy(), forces=f, delta=np.zeros((S, 2)), h_ang=zero.copy(), h_lin=np.zeros((N, 3)), u_s=np.zeros((N, 3)))
+    return qp, tick, lin
+
+
+@pytest.mark.parametrize("field,change", [
+    ("tick.x0", lambda t, l: (dataclasses.replace(t, x0=t.x0[:6]), l)),
+    ("tick.com_ref", lambda t, l: (dataclasses.replace(t, com_ref=t.com_ref[:-1]), l)),
+    ("tick.f_prev", lambda t, l: (dataclasses.replace(t, f_prev=np.zeros((3, 3))), l)),
+    ("tick.force_cap", lambda t, l: (dataclasses.replace(t, force_cap=np.ones(3)), l)),
+    ("tick.contacts.active", lambda t, l: (dataclasses.replace(t, contacts=dataclasses.replace(t.contacts, active=np.ones((6, 3), bool))), l)),
+    ("tick.contacts.slot_used", lambda t, l: (dataclasses.replace(t, contacts=dataclasses.replace(t.contacts, slot_used=None)), l)),
+    ("lin.forces", lambda t, l: (t, dataclasses.replace(l, forces=l.forces[:, :3]))),
+    ("lin.eta_planes", lambda t, l: (t, dataclasses.replace(l, eta_planes=np.zeros(3)))),
+])
+def test_qp_inputs_of_the_wrong_shape_name_the_field(field, change) -> None:
+    """`MpcQP.build` / `build_full` on inputs of the wrong shape: a ValueError naming the field and the shape it
+    expected (numpy's broadcast errors from deep inside the fill before)."""
+    qp, tick, lin = _standing_quadruped_tick()
+    qp.build(tick, lin)  # the well-shaped tick builds
+    bad_tick, bad_lin = change(tick, lin)
+    for build in (qp.build, qp.build_full):
+        with pytest.raises(ValueError, match=rf"^{field.replace('.', '[.]')}: expected "):
+            build(bad_tick, bad_lin)

@@ -878,7 +878,7 @@ class AdaptiveMpcController:
         for _ in range(s.sqp_iterations):
             for attempt in range(2):  # again without the joint-torque rows if they made the first QP infeasible
                 tb = time.perf_counter()
-                reduced = self.qp.build(tick, lin)
+                reduced = self.qp.build(tick, lin, validate=False)  # inputs made here, shapes known
                 build_ms += 1e3 * (time.perf_counter() - tb)
                 x_init = None if initvals is None else reduced.restrict(initvals)
                 t_part = clock()
@@ -1046,7 +1046,7 @@ class AdaptiveMpcController:
                                  payload_arm=np.zeros((N, 3)), contacts=contacts, f_prev=self._f_applied,
                                  limb_torque=lt)
                 try:
-                    reduced = self.qp.build(tick, self._shifted_linearization(t, tick))
+                    reduced = self.qp.build(tick, self._shifted_linearization(t, tick), validate=False)
                 except (ValueError, FloatingPointError, np.linalg.LinAlgError):
                     continue  # preparing is an optimisation: this schedule is set up at its first tick
                 made += int(self.backend.prepare(reduced.problem, pattern=reduced.pattern))

@@ -466,6 +466,9 @@ class QPSolutionView:
     slack_eta: np.ndarray
 
 
+_OPTIONAL_INPUTS = frozenset({"tick.hw_ref", "tick.moment_hat", "tick.force_cap", "tick.contacts.slot_side"})  # None allowed
+
+
 class MpcQP:
     """Builds the tick's QP with a fixed sparsity pattern (no solver inside)."""
 
@@ -694,15 +697,52 @@ class MpcQP:
         return self._w_rate0
 
     # ------------------------------------------------------------------ build
-    def build(self, tick: TickInput, lin: Linearization) -> "ReducedQP":
+    def check_inputs(self, tick: TickInput, lin: Linearization) -> None:
+        """Raise ValueError naming the first field of ``tick`` or ``lin`` whose shape is not this QP's
+        (N knots, P contact points, S footstep slots; see `TickInput`, `HorizonContacts`, `Linearization`)."""
+        L = self.layout
+        N, P, S = L.N, L.P, L.S
+        con = tick.contacts
+        fields = (
+            ("tick.x0", tick.x0, (9,)), ("tick.com_ref", tick.com_ref, (N + 1, 3)), ("tick.vel_ref", tick.vel_ref, (N + 1, 3)),
+            ("tick.acc_ref", tick.acc_ref, (N + 1, 3)), ("tick.theta_hat", tick.theta_hat, (3,)),
+            ("tick.payload_arm", tick.payload_arm, (N, 3)), ("tick.f_prev", tick.f_prev, (P, 3)),
+            ("tick.hw_ref", tick.hw_ref, (N + 1, 3)), ("tick.moment_hat", tick.moment_hat, (3,)),
+            ("tick.force_cap", tick.force_cap, (P,)),
+            ("tick.contacts.active", con.active, (N, P)), ("tick.contacts.points", con.points, (N, P, 3)),
+            ("tick.contacts.yaw", con.yaw, (N, P)), ("tick.contacts.slot", con.slot, (N, P)),
+            ("tick.contacts.slot_yaw", con.slot_yaw, (S,)), ("tick.contacts.slot_used", con.slot_used, (S,)),
+            ("tick.contacts.slot_footstep", con.slot_footstep, (S,)), ("tick.contacts.slot_side", con.slot_side, (S,)),
+            ("lin.com", lin.com, (N, 3)), ("lin.forces", lin.forces, (N, P, 3)), ("lin.delta", lin.delta, (S, 2)),
+            ("lin.h_ang", lin.h_ang, (N + 1, 3)), ("lin.h_lin", lin.h_lin, (N, 3)), ("lin.u_s", lin.u_s, (N, 3)),
+        )
+        for name, value, shape in fields:
+            if value is None:
+                if name in _OPTIONAL_INPUTS:
+                    continue  # None: its default
+                raise ValueError(f"{name}: expected an array of shape {shape}, got None")
+            got = getattr(value, "shape", None)
+            if got is None:
+                got = np.shape(value)
+            if tuple(got) != shape:
+                raise ValueError(f"{name}: expected shape {shape} (N = {N} knots, P = {P} contact points, S = {S} footstep "
+                                 f"slots), got {tuple(got)}")
+        planes = getattr(lin.eta_planes, "shape", None) or np.shape(lin.eta_planes)
+        if len(planes) != 2 or planes[1] != 3:
+            raise ValueError(f"lin.eta_planes: expected shape (M, 3) (unit directions), got {tuple(planes)}")
+
+    def build(self, tick: TickInput, lin: Linearization, validate: bool = True) -> "ReducedQP":
         """The tick's QP with the inactive corners' forces (and unused footstep slots) removed.
 
         Solvers factor what they are given, explicit zeros included: the
         reduced problem is 2-3x faster to solve than the fixed-layout one.
         The reduced matrices are assembled straight from the value blocks;
         which rows and columns they keep depends only on the contact schedule
-        and is cached on it.
+        and is cached on it.  Inputs of the wrong shape raise ValueError naming the field (`check_inputs`,
+        about 5 us; ``validate=False`` skips it for a caller that makes its inputs itself, as the controller does).
         """
+        if validate:
+            self.check_inputs(tick, lin)
         q, h, b, lb, ub = self._fill(tick, lin)
         key, cols, g_rows, a_rows, drop = self._reduction(tick.contacts, self._limb_keep(tick))
         if self._p_reduced is None or self._p_reduced[0] != (key, self._hessian_active):
@@ -776,6 +816,7 @@ class MpcQP:
 
     def build_full(self, tick: TickInput, lin: Linearization) -> qpsolvers.Problem:
         """The QP on the fixed layout: ``min 1/2 z'Pz + q'z  s.t.  Gz <= h, Az = b, lb <= z <= ub``."""
+        self.check_inputs(tick, lin)
         q, h, b, lb, ub = self._fill(tick, lin)
         return qpsolvers.Problem(self._Ppat.matrix(), q, self._G.matrix(), h, self._A.matrix(), b, lb, ub)
 
