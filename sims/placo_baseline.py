@@ -27,24 +27,33 @@ from typing import Any
 
 import numpy as np
 
+from acmpc.exceptions import ConfigError
+
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-FOOT_LINKS = {"left_foot": "left_sole_link", "right_foot": "right_sole_link", "trunk": "torso_2_link"}
+def placo_frames(spec, torso: str) -> dict[str, tuple[str, tuple[float, float, float]]]:
+    """The fixed frames placo's HumanoidRobot needs ({name: (parent link, origin [m] in it)}): its feet at the
+    robot's sole frames (plus `sole_offset`, the sole plane's centre), its trunk at the torso link."""
+    off = tuple(float(x) for x in spec.sole_offset)
+    return {"left_foot": (spec.left_sole_frame, off), "right_foot": (spec.right_sole_frame, off), "trunk": (torso, (0.0, 0.0, 0.0))}
 
 
-def placo_urdf_text(urdf_path: str, share_dir: str) -> str:
-    """The URDF with absolute mesh paths and the fixed frames placo's HumanoidRobot needs."""
+def placo_urdf_text(urdf_path: str, share_dir: str, frames: dict[str, tuple[str, tuple[float, float, float]]]) -> str:
+    """The URDF with absolute mesh paths and the fixed frames placo's HumanoidRobot needs (`placo_frames`)."""
     text = Path(urdf_path).read_text()
     text = text.replace("package://", share_dir.rstrip("/") + "/")
     extra = []
-    for name, parent in FOOT_LINKS.items():
+    for name, (parent, xyz) in frames.items():
         if re.search(rf'<link\s+name="{name}"', text):
             continue
+        if not re.search(rf'<link\s+name="{re.escape(parent)}"', text):
+            raise ConfigError("robot", f"the placo baseline attaches its frame {name!r} to the link {parent!r}, which "
+                                       f"{Path(urdf_path).name} does not have (a sole or torso frame that is not a link)")
         extra.append(
             f'<link name="{name}"><inertial><origin xyz="0 0 0"/><mass value="0"/>'
             f'<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>'
             f'<joint name="{name}_fixed" type="fixed"><parent link="{parent}"/><child link="{name}"/>'
-            f'<origin xyz="0 0 0" rpy="0 0 0"/></joint>'
+            f'<origin xyz="{xyz[0]:.6g} {xyz[1]:.6g} {xyz[2]:.6g}" rpy="0 0 0"/></joint>'
         )
     i = text.rindex("</robot>")
     return text[:i] + "\n".join(extra) + "\n" + text[i:]
@@ -56,11 +65,11 @@ class PlacoWalker:
     def __init__(self, sc, env, params):
         import placo
 
-        from acmpc.robot import _share_dir, resolve_robot_path
+        from acmpc.robot import _share_dir, resolve_robot_path, torso_link
 
         self.sc, self.env, self.params = sc, env, params
         urdf = resolve_robot_path(env.spec.urdf)
-        text = placo_urdf_text(urdf, str(_share_dir()))
+        text = placo_urdf_text(urdf, str(_share_dir()), placo_frames(env.spec, torso_link(env.model, env.spec)))
         self.robot = placo.HumanoidRobot(str(Path(urdf).parent), 0, text)
         q, v = env.state()
         names_placo = list(self.robot.joint_names())

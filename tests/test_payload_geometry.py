@@ -126,3 +126,25 @@ def test_the_push_lands_in_the_same_gait_phase_for_placo_and_the_mpc() -> None:
         assert (t_mpc - t0) / (t1 - t0) == pytest.approx(phase)
         assert (t_placo - stepping_placo[0]) / (stepping_placo[1] - stepping_placo[0]) == pytest.approx(phase)
         assert both_placo == both_mpc, (phase, t_mpc, t_placo)
+
+
+def test_placo_frames_follow_the_robots_soles_and_torso(tmp_path: Path) -> None:
+    """placo's HumanoidRobot needs frames named left_foot, right_foot and trunk.  The baseline hung them on Talos's link
+    names, so on G1 its URDF did not parse ("parent link [left_sole_link] ... not found").  They now hang on the robot's
+    sole frames (plus the sole offset) and its torso link; Talos's are the same as before."""
+    from acmpc.exceptions import ConfigError
+    from acmpc.robot import load_pinocchio_model, resolve_robot_path, robot_preset, torso_link
+    from acmpc_sims.placo_baseline import placo_frames, placo_urdf_text
+
+    talos, g1 = robot_preset("talos"), robot_preset("g1")
+    assert placo_frames(talos, "torso_2_link") == {"left_foot": ("left_sole_link", (0.0, 0.0, 0.0)),
+                                                   "right_foot": ("right_sole_link", (0.0, 0.0, 0.0)),
+                                                   "trunk": ("torso_2_link", (0.0, 0.0, 0.0))}
+    text = placo_urdf_text(resolve_robot_path(talos.urdf), "/share", placo_frames(talos, "torso_2_link"))
+    assert '<parent link="left_sole_link"/><child link="left_foot"/><origin xyz="0 0 0" rpy="0 0 0"/>' in text
+    g1_torso = torso_link(load_pinocchio_model(g1), g1)
+    text = placo_urdf_text(resolve_robot_path(g1.urdf), "/share", placo_frames(g1, g1_torso))
+    assert '<parent link="left_ankle_roll_link"/><child link="left_foot"/><origin xyz="0.035 0 -0.035" rpy="0 0 0"/>' in text
+    assert f'<parent link="{g1_torso}"/><child link="trunk"/>' in text
+    with pytest.raises(ConfigError, match="does not have"):
+        placo_urdf_text(resolve_robot_path(g1.urdf), "/share", {"left_foot": ("no_such_link", (0.0, 0.0, 0.0))})
