@@ -7,13 +7,15 @@ placo's LIPM walk as shipped or with its joint limits on), masses 0, 5,
 10, ... kg are walked until the first fall.  Runs go to worker
 processes (default 2: this machine has 2 cores).
 
-    python sims/payload_sweep.py [--masses 0,5,...] [--workers 2] [--out out/sweep]
+    python sims/payload_sweep.py [--masses 0,5,...] [--kinds box,front] [--scenario box=CFG] [--set k=v] [--workers 2]
+        [--out out/sweep]
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import os
 import sys
@@ -22,6 +24,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 
+from acmpc.exceptions import ConfigError  # noqa: E402
 from acmpc.validation import cli_names, cli_number, cli_numbers  # noqa: E402
 from acmpc_sims.ladder import run_ladders  # noqa: E402
 
@@ -41,11 +44,13 @@ CONTROLLERS = {
 }
 
 
-def one_run(kind: str, controller: str, mass: float) -> dict:
+def one_run(scenarios: tuple[tuple[str, str], ...], overrides: tuple[str, ...], kind: str, controller: str, mass: float) -> dict:
+    """One walk of ``kind``'s scenario (``scenarios``: (kind, path) pairs) with ``overrides`` and ``mass`` [kg]."""
     from acmpc.config import load_scenario
     from acmpc_sims.pybullet_loop import build_pybullet, run_pybullet
 
-    sc = load_scenario(KINDS[kind], [*CONTROLLERS[controller], f"payload.mass={mass}", "output.plots=false", "output.progress=false", "output.video=false"])
+    sc = load_scenario(dict(scenarios)[kind], [*overrides, *CONTROLLERS[controller], f"payload.mass={mass}", "output.plots=false",
+                                               "output.progress=false", "output.video=false"])
     if controller.startswith("placo"):
         from acmpc_sims.placo_baseline import run_placo
 
@@ -66,13 +71,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kinds", type=cli_names(tuple(KINDS)), default="box,front")
     ap.add_argument("--controllers", type=cli_names(tuple(CONTROLLERS)), default="adaptive,nominal,placo")
     ap.add_argument("--workers", type=cli_number(lo=1, integer=True), default=2)
+    ap.add_argument("--scenario", action="append", default=[], metavar="KIND=PATH",
+                    help="walk this config for a kind instead of the shipped one, e.g. box=configs/pybullet/g1_walk_payload.toml "
+                         "(repeatable)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override for every run, e.g. walk.forward_speed=0.1 (repeatable)")
     ap.add_argument("--out", default=str(ROOT / "out" / "sweep"))
     args = ap.parse_args(argv)
     masses = list(args.masses)
+    scenarios = {k: str(v) for k, v in KINDS.items()}
+    for item in args.scenario:
+        kind, sep, path = item.partition("=")
+        if not sep or kind not in KINDS or not path:
+            ap.error(f"--scenario: expected KIND=PATH with KIND one of {', '.join(KINDS)}, got {item!r}")
+        scenarios[kind] = path
+    try:  # a bad config or override: one line naming it, before any worker starts
+        from acmpc.config import load_scenario
+
+        for kind in args.kinds:
+            load_scenario(scenarios[kind], list(args.overrides))
+    except (ConfigError, ValueError, OSError) as exc:
+        ap.error(str(exc))
+    run = functools.partial(one_run, tuple(scenarios.items()), tuple(args.overrides))
     # placo's LIPM walk is a biped walker: no quadruped lines for it
     lines = [(k, c) for k in args.kinds for c in args.controllers if not (k in QUADRUPED_KINDS and c.startswith("placo"))]
     out_dir = Path(args.out)
-    rows = run_ladders(lines, masses, one_run, out_dir / "sweep.jsonl", args.workers, describe=lambda r: (
+    rows = run_ladders(lines, masses, run, out_dir / "sweep.jsonl", args.workers, describe=lambda r: (
         f"{r['kind']:5s} {r['controller']:8s} {r['mass_kg']:5.1f} kg fell={r['fell']} t={r['duration_s']:.2f}s "
         f"h_err={r['com_height_err_final_m']:.4f} theta_err={r['theta_rel_err']} sat={r['saturated']}"),
         error_row=lambda line, mass: dict(kind=line[0], controller=line[1], mass_kg=mass, duration_s=None, distance_m=None,

@@ -5,12 +5,14 @@ is pushed at the torso at t = 5 s on the MPC's clock, in the same gait phase on 
 (`push.walk_phase`), to the left, to the right, forwards and backwards; each (controller,
 direction) line raises the magnitude until the first fall.  Runs go to worker processes.
 
-    python sims/push_limits.py [--levels 100,125,...] [--controllers adaptive,nominal,placo] [--out out/push_limits]
+    python sims/push_limits.py [--levels 100,125,...] [--controllers adaptive,nominal,placo] [--config CFG] [--set k=v]
+        [--push-at 5.0] [--out out/push_limits]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -19,6 +21,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 
+from acmpc.exceptions import ConfigError  # noqa: E402
 from acmpc.validation import cli_names, cli_number, cli_numbers  # noqa: E402
 from acmpc_sims.ladder import run_ladders  # noqa: E402
 CONFIG = ROOT / "configs" / "pybullet" / "walk_push.toml"
@@ -29,17 +32,21 @@ CONTROLLERS = {
     "placo": [],
 }
 PUSH_AT_S = 5.0
+PUSH_DURATION_S = 0.2  # [s] (walk_push.toml's own)
 
 
-def one_run(controller: str, direction: str, magnitude: float) -> dict:
+def one_run(config: str, overrides: tuple[str, ...], push_at_s: float, controller: str, direction: str, magnitude: float) -> dict:
+    """One walk of ``config`` (with ``overrides``) pushed at ``push_at_s`` [s] on the MPC's clock (the same gait phase on
+    placo's) with ``magnitude`` [N] in ``direction``."""
     from acmpc.config import load_scenario
     from acmpc.planning import stepping_interval
 
-    base = load_scenario(CONFIG)
+    base = load_scenario(config, list(overrides))
     t0, t1 = stepping_interval(base.walk)
     dx, dy = DIRECTIONS[direction]
-    sc = load_scenario(CONFIG, [*CONTROLLERS[controller], f"push.force=[{magnitude * dx}, {magnitude * dy}, 0.0]",
-                                f"push.start_s={PUSH_AT_S}", f"push.walk_phase={(PUSH_AT_S - t0) / (t1 - t0):.6f}",
+    sc = load_scenario(config, [*overrides, *CONTROLLERS[controller], f"push.force=[{magnitude * dx}, {magnitude * dy}, 0.0]",
+                                f"push.start_s={push_at_s}", f"push.duration_s={PUSH_DURATION_S}",
+                                f"push.walk_phase={(push_at_s - t0) / (t1 - t0):.6f}",
                                 "output.plots=false", "output.progress=false", "output.video=false"])
     if controller == "placo":
         from acmpc_sims.placo_baseline import run_placo
@@ -59,11 +66,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controllers", type=cli_names(tuple(CONTROLLERS)), default="adaptive,nominal,placo")
     ap.add_argument("--directions", type=cli_names(tuple(DIRECTIONS)), default=",".join(DIRECTIONS))
     ap.add_argument("--workers", type=cli_number(lo=1, integer=True), default=2)
+    ap.add_argument("--config", default=str(CONFIG), help="the pushed walk (default: Talos, configs/pybullet/walk_push.toml)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override for every run, e.g. payload.mass=20 (repeatable)")
+    ap.add_argument("--push-at", type=cli_number(lo=0.0), default=PUSH_AT_S, help="push start [s] on the MPC's clock")
     ap.add_argument("--out", default=str(ROOT / "out" / "push_limits"))
     args = ap.parse_args(argv)
     levels = list(args.levels)
+    try:  # a bad config or override: one line naming it, before any worker starts
+        from acmpc.config import load_scenario
+        from acmpc.planning import stepping_interval
+
+        t0, t1 = stepping_interval(load_scenario(args.config, list(args.overrides)).walk)
+    except (ConfigError, ValueError, OSError) as exc:
+        ap.error(str(exc))
+    if not t0 <= args.push_at <= t1:
+        ap.error(f"--push-at: {args.push_at} s is outside the walk's stepping part, {t0:.2f}-{t1:.2f} s")
     lines = [(c, d) for c in args.controllers for d in args.directions]
-    rows = run_ladders(lines, levels, one_run, Path(args.out) / "push_limits.jsonl", args.workers,
+    run = functools.partial(one_run, str(args.config), tuple(args.overrides), float(args.push_at))
+    rows = run_ladders(lines, levels, run, Path(args.out) / "push_limits.jsonl", args.workers,
                        describe=lambda r: f"{r['controller']:8s} {r['direction']:8s} {r['push_N']:5.0f} N fell={r['fell']}",
                        error_row=lambda line, level: dict(controller=line[0], direction=line[1], push_N=level,
                                                           duration_s=None, com_height_err_final_m=None))
@@ -71,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "push_limits.json").write_text(json.dumps(rows, indent=1) + "\n")
     ctls = args.controllers
-    table = ["| push at t = 5 s, 0.2 s | " + " | ".join(f"{c}: largest survived [N] (first fall)" for c in ctls) + " |", "|" + "---|" * (1 + len(ctls))]
+    table = [f"| push at t = {args.push_at:g} s, 0.2 s | " + " | ".join(f"{c}: largest survived [N] (first fall)" for c in ctls) + " |", "|" + "---|" * (1 + len(ctls))]
     for d in args.directions:
         cells = []
         for c in ctls:

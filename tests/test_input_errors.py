@@ -295,3 +295,18 @@ def test_qp_inputs_of_the_wrong_shape_name_the_field(field, change) -> None:
     for build in (qp.build, qp.build_full):
         with pytest.raises(ValueError, match=rf"^{field.replace('.', '[.]')}: expected "):
             build(bad_tick, bad_lin)
+
+
+def test_a_config_error_survives_a_worker_process() -> None:
+    """ConfigError pickles with its field and message: raised in a ProcessPoolExecutor worker (the payload sweep's and
+    push limits' ladders), it reaches the parent as itself.  It could not be unpickled before, which broke the pool:
+    every later run of the ladder failed as BrokenProcessPool."""
+    import pickle
+    from concurrent.futures import ProcessPoolExecutor
+
+    e = pickle.loads(pickle.dumps(ConfigError("push.duration_s", "must be > 0")))
+    assert isinstance(e, ConfigError) and e.field == "push.duration_s" and str(e) == "push.duration_s: must be > 0"
+    with ProcessPoolExecutor(max_workers=1) as pool:
+        with pytest.raises(ConfigError, match="^horizon: must be an integer >= 2"):
+            pool.submit(MpcSettings, horizon=1).result()
+        assert pool.submit(abs, -2).result() == 2  # the pool still works

@@ -17,6 +17,12 @@ CASES = [
     ("acmpc_sims.push_limits", ["--levels", "1,x"], "--levels"),
     ("acmpc_sims.push_limits", ["--directions", "up"], "--directions"),
     ("acmpc_sims.push_limits", ["--controllers", "bogus"], "--controllers"),
+    ("acmpc_sims.push_limits", ["--set", "payload.mass=-1"], "payload.mass"),
+    ("acmpc_sims.push_limits", ["--config", "/no/such.toml"], "/no/such.toml"),
+    ("acmpc_sims.push_limits", ["--push-at", "0.1"], "--push-at"),  # before the first lift-off
+    ("acmpc_sims.payload_sweep", ["--scenario", "boxx=configs/pybullet/walk.toml"], "--scenario"),
+    ("acmpc_sims.payload_sweep", ["--scenario", "box"], "--scenario"),
+    ("acmpc_sims.payload_sweep", ["--set", "walk.bogus=1"], "walk.bogus"),
     ("acmpc_sims.soak", ["--minutes", "-1"], "--minutes"),
     ("acmpc_sims.soak", ["--mass", "-1"], "--mass"),
     ("acmpc_sims.soak", ["--minutes", "100"], "walk.n_steps"),  # a plan longer than an hour

@@ -16,7 +16,13 @@ class ConfigError(AcmpcError, ValueError):
 
     def __init__(self, field: str, message: str):
         self.field = field
+        self.message = message
         super().__init__(f"{field}: {message}")
+
+    def __reduce__(self):
+        # picklable with its two arguments: a worker process's error reaches the parent (a ProcessPoolExecutor
+        # could not unpickle it, and its pool broke for every run after)
+        return (type(self), (self.field, self.message))
 
 
 class Terminated(KeyboardInterrupt):
