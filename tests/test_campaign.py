@@ -192,6 +192,24 @@ def test_quadruped_cells_put_the_box_on_the_trunk():
     assert seeds == {2000, 2001, 2002}
 
 
+def test_pushes_heavier_than_the_robot_are_warned_about(tmp_path, capsys) -> None:
+    """The default random pushes (up to 80 N) are 3.3x Solo12's weight: measured on seed 71, its centroidal trunk cells
+    at 30 / 60 % stood in 50 / 60 % of 10 trials, the same trials falling in both, and in 100 / 100 % with
+    `--push-max-weight 0.5`.  The campaign says so before it starts (and in campaign.json); not for Talos (9 %)."""
+    root = Path(__file__).resolve().parents[1] / "configs"
+    solo = camp.CampaignSpec(config=str(root / "solo12_trot_payload.toml"), trials=1, kinds=("trunk",), fractions=(0.3,),
+                             controllers=("adaptive",), overrides=("duration_s=0.2",))
+    (w,) = camp.push_warnings(solo, camp.trial_specs(solo))
+    assert w.startswith("--push-max: random pushes up to 80 N are 3.3x the robot's weight") and "--push-max-weight" in w
+    camp.run_campaign(solo, tmp_path, progress=False)
+    assert "acmpc campaign: warning: --push-max" in capsys.readouterr().err
+    assert json.loads((tmp_path / "campaign.json").read_text())["warnings"] == [w]
+    scaled = dataclasses.replace(solo, push_max_weight=0.5)
+    assert camp.push_warnings(scaled, camp.trial_specs(scaled)) == []
+    talos = camp.CampaignSpec(config=str(root / "walk_payload.toml"), trials=1, kinds=("box",), fractions=(0.1,))
+    assert camp.push_warnings(talos, camp.trial_specs(talos)) == []
+
+
 def test_cells_the_robot_cannot_have_are_refused_before_any_trial() -> None:
     """A trunk box on a two-foot robot (it would be a box in the hands under another name) and placo's biped walk on a
     point-foot robot (every trial was an error naming the robot "not a preset") are refused, naming the flag."""

@@ -168,6 +168,21 @@ def push_max_newtons(c: "CampaignSpec", m_body: float) -> float:
     return float(w) * m_body * GRAVITY_ACC
 
 
+def push_warnings(c: "CampaignSpec", specs: list[dict]) -> list[str]:
+    """What to say before the trials: random pushes in newtons (``--push-max``) larger than the robot's weight, which
+    knock a small robot over whatever the controller (80 N, the default, is 9 % of Talos's weight but 3.3x Solo12's)."""
+    if c.push_max_weight is not None or not specs or not any(sp["kind"] in KINDS for sp in specs):
+        return []
+    m_body = c.body_mass_kg if c.body_mass_kg is not None else body_mass(c.config, c.overrides)
+    weight = m_body * GRAVITY_ACC
+    push = float(specs[0]["push_max_N"])
+    if push <= weight:
+        return []
+    return [f"--push-max: random pushes up to {push:g} N are {push / weight:.1f}x the robot's weight ({weight:.0f} N, "
+            f"{m_body:.1f} kg); --push-max-weight F draws them up to F times the weight instead (the quadruped campaigns "
+            "use 0.5)"]
+
+
 def body_mass(config: str, overrides: Iterable[str] = ()) -> float:
     """The robot's mass [kg] from its URDF (Pinocchio; no pybullet)."""
     from .config import load_scenario
@@ -520,13 +535,16 @@ def run_campaign(c: CampaignSpec, out_dir: Path, workers: int = 1, backend: str 
         old = load_records(out_dir / "trials.jsonl")
         seen = {_key(r) for r in old}
         specs = [s for s in specs if _key(s) not in seen]
+    warnings = push_warnings(c, every_spec)
+    for w in warnings:
+        print(f"acmpc campaign: warning: {w}", file=sys.stderr)
     (out_dir / "campaign.json").write_text(json.dumps(dict(
         config=str(c.config), sim=c.sim, trials=c.trials, seed=c.seed, kinds=list(c.kinds), fractions=list(c.fractions),
         controllers=list(c.controllers), overrides=list(c.overrides), jitter_m=c.jitter_m,
         push_max_N=next((sp["push_max_N"] for sp in every_spec), c.push_max_N), push_max_weight=c.push_max_weight,
         push_levels=list(c.push_levels), speed_range=list(c.speed_range), lateral_max=c.lateral_max,
         body_mass_kg=next((s["mass_kg"] / s["fraction"] for s in every_spec if s["fraction"]), c.body_mass_kg),
-        workers=workers, backend=backend, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        workers=workers, backend=backend, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), warnings=warnings,
     ), indent=1) + "\n")
     jsonl = open(out_dir / "trials.jsonl", "a" if resume else "w")
     records: list[dict] = list(old)
