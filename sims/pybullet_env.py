@@ -317,7 +317,10 @@ class HumanoidEnv:
                 flags |= p.URDF_USE_SELF_COLLISION | p.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS
             elif leg_collisions and not self.quadruped:
                 flags |= p.URDF_USE_SELF_COLLISION  # every pair but the lower legs' is filtered out below
-            self.robot = p.loadURDF(self.urdf_path, [0.0, 0.0, 1.0], flags=flags, physicsClientId=c)
+            try:
+                self.robot = p.loadURDF(self.urdf_path, [0.0, 0.0, 1.0], flags=flags, physicsClientId=c)
+            except p.error:  # meshes PyBullet does not find on its own: absolute names (`_load_urdf_resolved`)
+                self.robot = _load_urdf_resolved(self.urdf_path, flags, c)
 
             # links and joints
             self.num_links = p.getNumJoints(self.robot, physicsClientId=c)
@@ -1123,6 +1126,65 @@ class TalosEnv(HumanoidEnv):
 # ---------------------------------------------------------------------------
 # Render scene (a light copy of the world for headless images)
 # ---------------------------------------------------------------------------
+
+
+def resolve_mesh_uri(uri: str, urdf_path: str | Path, share_dir: str | Path) -> Path | None:
+    """The file a URDF's mesh ``filename`` names, or None: ``package://<pkg>/<rest>`` is looked up under an ancestor
+    of the URDF named ``<pkg>`` (the ROS layout), under ``<ancestor>/<pkg>``, then under ``share_dir/<pkg>`` (an
+    installed example-robot-data); a relative name is relative to the URDF's folder."""
+    base = Path(urdf_path).resolve().parent
+    if uri.startswith("file://"):
+        uri = uri[len("file://"):]
+    if not uri.startswith("package://"):
+        path = Path(uri) if Path(uri).is_absolute() else base / uri
+        return path if path.is_file() else None
+    pkg, _, rest = uri[len("package://"):].partition("/")
+    candidates = [a / rest for a in (base, *base.parents) if a.name == pkg]
+    candidates += [a / pkg / rest for a in (base, *base.parents)]
+    candidates.append(Path(share_dir) / pkg / rest)
+    return next((c for c in candidates if c.is_file()), None)
+
+
+def _resolved_urdf_text(urdf_path: str | Path, share_dir: str | Path) -> tuple[str, list[str]]:
+    """The URDF's text with every mesh filename made absolute (`resolve_mesh_uri`), and the names not found."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(str(urdf_path)).getroot()
+    missing = []
+    for mesh in root.iter("mesh"):
+        uri = mesh.get("filename", "")
+        found = resolve_mesh_uri(uri, urdf_path, share_dir)
+        if found is None:
+            missing.append(uri)
+        else:
+            mesh.set("filename", str(found))
+    return ET.tostring(root, encoding="unicode"), missing
+
+
+def _load_urdf_resolved(urdf_path: str, flags: int, client: int) -> int:
+    """Load a URDF PyBullet could not load as it is (its meshes named by ``package://`` paths PyBullet does not find,
+    e.g. a copy of an example-robot-data robot outside its install): from a copy whose mesh names are absolute.
+    A mesh found nowhere is a ConfigError naming it."""
+    import os
+    import tempfile
+
+    from acmpc.robot import _share_dir
+
+    text, missing = _resolved_urdf_text(urdf_path, _share_dir())
+    if missing:
+        raise ConfigError("robot.urdf", f"{urdf_path}: PyBullet cannot load it: {len(missing)} mesh file(s) not found, "
+                                        f"e.g. {missing[0]!r} (package://<pkg>/... is looked up under an ancestor folder "
+                                        "named <pkg>, under <ancestor>/<pkg>, and in example-robot-data's install)")
+    fd, path = tempfile.mkstemp(prefix="acmpc_robot_", suffix=".urdf")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        try:
+            return p.loadURDF(path, [0.0, 0.0, 1.0], flags=flags, physicsClientId=client)
+        except p.error as exc:
+            raise ConfigError("robot.urdf", f"{urdf_path}: PyBullet cannot load it ({exc}), its meshes found") from None
+    finally:
+        os.unlink(path)
 
 
 def _collision_as_visual_urdf(urdf_path: str, share_dir: str) -> str:

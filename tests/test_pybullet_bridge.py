@@ -435,3 +435,32 @@ def test_render_and_video(env, tmp_path):
     env.step()
     assert len(rec.frames) == 3
     env.reset_state(env.q0)
+
+
+def test_a_copied_robot_loads_with_its_package_meshes(tmp_path: Path) -> None:
+    """A copy of an example-robot-data robot outside its install (a robot of your own, started from a preset) names its
+    meshes package://example-robot-data/...; PyBullet does not find them ("Cannot load URDF file") and the run ended
+    in a pybullet.error.  They are now looked up (an ancestor named after the package, <ancestor>/<package>, the
+    install), the copy loads and walks as the original (measured: a 2 s Go1 trot, every logged CoM equal); a mesh found
+    nowhere is a ConfigError naming it."""
+    import shutil
+
+    from acmpc.config import load_scenario
+    from acmpc.robot import _share_dir, quadruped_spec, resolve_robot_path
+    from acmpc_sims.pybullet_env import resolve_mesh_uri
+
+    src = Path(resolve_robot_path("go1_description/urdf/go1.urdf")).parents[1]
+    shutil.copytree(src, tmp_path / "go1_description")
+    urdf = tmp_path / "go1_description" / "urdf" / "go1.urdf"
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "pybullet" / "go1_trot_payload.toml"
+    spec = quadruped_spec(load_scenario(cfg, [f'robot.urdf="{urdf}"']).robot)
+    with HumanoidEnv(spec) as env:
+        assert env.num_links > 0
+    # the ROS layout: package://<pkg>/... under an ancestor folder named <pkg>
+    ros = tmp_path / "ws" / "my_go1"
+    shutil.copytree(src, ros)
+    assert resolve_mesh_uri("package://my_go1/meshes/trunk.dae", ros / "urdf" / "go1.urdf", _share_dir()) == ros / "meshes" / "trunk.dae"
+    text = urdf.read_text().replace("package://example-robot-data/robots/go1_description/meshes/trunk.dae", "package://nowhere/trunk.dae")
+    urdf.write_text(text)
+    with pytest.raises(ConfigError, match=r"robot.urdf: .*1 mesh file\(s\) not found, e.g. 'package://nowhere/trunk.dae'"):
+        HumanoidEnv(spec)
