@@ -39,9 +39,15 @@ def placo_frames(spec, torso: str) -> dict[str, tuple[str, tuple[float, float, f
 
 
 def placo_urdf_text(urdf_path: str, share_dir: str, frames: dict[str, tuple[str, tuple[float, float, float]]]) -> str:
-    """The URDF with absolute mesh paths and the fixed frames placo's HumanoidRobot needs (`placo_frames`)."""
-    text = Path(urdf_path).read_text()
-    text = text.replace("package://", share_dir.rstrip("/") + "/")
+    """The URDF with absolute mesh paths (`acmpc_sims.pybullet_env.resolve_meshes`) and the fixed frames placo's
+    HumanoidRobot needs (`placo_frames`)."""
+    import xml.etree.ElementTree as ET
+
+    from acmpc_sims.pybullet_env import resolve_meshes
+
+    root = ET.parse(urdf_path).getroot()
+    resolve_meshes(root, urdf_path, share_dir)
+    text = ET.tostring(root, encoding="unicode")
     extra = []
     for name, (parent, xyz) in frames.items():
         if re.search(rf'<link\s+name="{name}"', text):

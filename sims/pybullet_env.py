@@ -1145,11 +1145,9 @@ def resolve_mesh_uri(uri: str, urdf_path: str | Path, share_dir: str | Path) -> 
     return next((c for c in candidates if c.is_file()), None)
 
 
-def _resolved_urdf_text(urdf_path: str | Path, share_dir: str | Path) -> tuple[str, list[str]]:
-    """The URDF's text with every mesh filename made absolute (`resolve_mesh_uri`), and the names not found."""
-    import xml.etree.ElementTree as ET
-
-    root = ET.parse(str(urdf_path)).getroot()
+def resolve_meshes(root, urdf_path: str | Path, share_dir: str | Path) -> list[str]:
+    """Make every mesh filename of the URDF element tree ``root`` (read from ``urdf_path``) absolute
+    (`resolve_mesh_uri`); return the names not found, which are left as they are."""
     missing = []
     for mesh in root.iter("mesh"):
         uri = mesh.get("filename", "")
@@ -1158,6 +1156,15 @@ def _resolved_urdf_text(urdf_path: str | Path, share_dir: str | Path) -> tuple[s
             missing.append(uri)
         else:
             mesh.set("filename", str(found))
+    return missing
+
+
+def _resolved_urdf_text(urdf_path: str | Path, share_dir: str | Path) -> tuple[str, list[str]]:
+    """The URDF's text with every mesh filename made absolute (`resolve_meshes`), and the names not found."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(str(urdf_path)).getroot()
+    missing = resolve_meshes(root, urdf_path, share_dir)
     return ET.tostring(root, encoding="unicode"), missing
 
 
@@ -1188,7 +1195,7 @@ def _load_urdf_resolved(urdf_path: str, flags: int, client: int) -> int:
 
 
 def _collision_as_visual_urdf(urdf_path: str, share_dir: str) -> str:
-    """URDF text whose visuals are the collision geometries (``package://`` made absolute)."""
+    """URDF text whose visuals are the collision geometries (mesh names made absolute, `resolve_meshes`)."""
     import copy
     import xml.etree.ElementTree as ET
 
@@ -1210,7 +1217,8 @@ def _collision_as_visual_urdf(urdf_path: str, share_dir: str) -> str:
             mat = ET.SubElement(vis, "material", {"name": f"m_{name}_{k}"})
             ET.SubElement(mat, "color", {"rgba": rgba})
             link.append(vis)
-    return ET.tostring(root, encoding="unicode").replace("package://", share_dir.rstrip("/") + "/")
+    resolve_meshes(root, urdf_path, share_dir)  # the copy is read from a temporary file: no name may stay relative
+    return ET.tostring(root, encoding="unicode")
 
 
 class _RenderScene:
