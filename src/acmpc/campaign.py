@@ -168,12 +168,20 @@ def push_max_newtons(c: "CampaignSpec", m_body: float) -> float:
     return float(w) * m_body * GRAVITY_ACC
 
 
+def spec_body_mass(c: "CampaignSpec", specs: list[dict]) -> float | None:
+    """The robot's mass [kg] the trials were made with, read back from a loaded cell (mass / fraction), else
+    ``c.body_mass_kg`` (None: neither; what campaign.json records)."""
+    return next((s["mass_kg"] / s["fraction"] for s in specs if s["fraction"]), c.body_mass_kg)
+
+
 def push_warnings(c: "CampaignSpec", specs: list[dict]) -> list[str]:
     """What to say before the trials: random pushes in newtons (``--push-max``) larger than the robot's weight, which
     knock a small robot over whatever the controller (80 N, the default, is 9 % of Talos's weight but 3.3x Solo12's)."""
     if c.push_max_weight is not None or not specs or not any(sp["kind"] in KINDS for sp in specs):
         return []
-    m_body = c.body_mass_kg if c.body_mass_kg is not None else body_mass(c.config, c.overrides)
+    m_body = spec_body_mass(c, specs)  # the mass `trial_specs` used; the URDF's only when no cell carries a load
+    if m_body is None:
+        m_body = body_mass(c.config, c.overrides)
     weight = m_body * GRAVITY_ACC
     push = float(specs[0]["push_max_N"])
     if push <= weight:
@@ -543,7 +551,7 @@ def run_campaign(c: CampaignSpec, out_dir: Path, workers: int = 1, backend: str 
         controllers=list(c.controllers), overrides=list(c.overrides), jitter_m=c.jitter_m,
         push_max_N=next((sp["push_max_N"] for sp in every_spec), c.push_max_N), push_max_weight=c.push_max_weight,
         push_levels=list(c.push_levels), speed_range=list(c.speed_range), lateral_max=c.lateral_max,
-        body_mass_kg=next((s["mass_kg"] / s["fraction"] for s in every_spec if s["fraction"]), c.body_mass_kg),
+        body_mass_kg=spec_body_mass(c, every_spec),
         workers=workers, backend=backend, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), warnings=warnings,
     ), indent=1) + "\n")
     jsonl = open(out_dir / "trials.jsonl", "a" if resume else "w")
