@@ -38,7 +38,7 @@ def placo_frames(spec, torso: str) -> dict[str, tuple[str, tuple[float, float, f
     return {"left_foot": (spec.left_sole_frame, off), "right_foot": (spec.right_sole_frame, off), "trunk": (torso, (0.0, 0.0, 0.0))}
 
 
-def placo_urdf_text(urdf_path: str, share_dir: str, frames: dict[str, tuple[str, tuple[float, float, float]]]) -> str:
+def placo_urdf_text(urdf_path: str, frames: dict[str, tuple[str, tuple[float, float, float]]]) -> str:
     """The URDF with absolute mesh paths (`acmpc_sims.pybullet_env.resolve_meshes`) and the fixed frames placo's
     HumanoidRobot needs (`placo_frames`)."""
     import xml.etree.ElementTree as ET
@@ -46,7 +46,7 @@ def placo_urdf_text(urdf_path: str, share_dir: str, frames: dict[str, tuple[str,
     from acmpc_sims.pybullet_env import resolve_meshes
 
     root = ET.parse(urdf_path).getroot()
-    resolve_meshes(root, urdf_path, share_dir)
+    resolve_meshes(root, urdf_path)
     text = ET.tostring(root, encoding="unicode")
     extra = []
     for name, (parent, xyz) in frames.items():
@@ -71,11 +71,11 @@ class PlacoWalker:
     def __init__(self, sc, env, params):
         import placo
 
-        from acmpc.robot import _share_dir, resolve_robot_path, torso_link
+        from acmpc.robot import resolve_robot_path, torso_link
 
         self.sc, self.env, self.params = sc, env, params
         urdf = resolve_robot_path(env.spec.urdf)
-        text = placo_urdf_text(urdf, str(_share_dir()), placo_frames(env.spec, torso_link(env.model, env.spec)))
+        text = placo_urdf_text(urdf, placo_frames(env.spec, torso_link(env.model, env.spec)))
         self.robot = placo.HumanoidRobot(str(Path(urdf).parent), 0, text)
         q, v = env.state()
         names_placo = list(self.robot.joint_names())

@@ -1128,30 +1128,28 @@ class TalosEnv(HumanoidEnv):
 # ---------------------------------------------------------------------------
 
 
-def resolve_mesh_uri(uri: str, urdf_path: str | Path, share_dir: str | Path) -> Path | None:
-    """The file a URDF's mesh ``filename`` names, or None: ``package://<pkg>/<rest>`` is looked up under an ancestor
-    of the URDF named ``<pkg>`` (the ROS layout), under ``<ancestor>/<pkg>``, then under ``share_dir/<pkg>`` (an
-    installed example-robot-data); a relative name is relative to the URDF's folder."""
-    base = Path(urdf_path).resolve().parent
+def resolve_mesh_uri(uri: str, urdf_path: str | Path) -> Path | None:
+    """The file a URDF's mesh ``filename`` names, or None: ``package://<pkg>/<rest>`` is ``<dir>/<pkg>/<rest>`` for the
+    first of `acmpc.robot.mesh_package_dirs` that has it (as Pinocchio looks it up); a relative name is relative to
+    the URDF's folder."""
+    from acmpc.robot import mesh_package_dirs
+
     if uri.startswith("file://"):
         uri = uri[len("file://"):]
     if not uri.startswith("package://"):
-        path = Path(uri) if Path(uri).is_absolute() else base / uri
+        path = Path(uri) if Path(uri).is_absolute() else Path(urdf_path).resolve().parent / uri
         return path if path.is_file() else None
     pkg, _, rest = uri[len("package://"):].partition("/")
-    candidates = [a / rest for a in (base, *base.parents) if a.name == pkg]
-    candidates += [a / pkg / rest for a in (base, *base.parents)]
-    candidates.append(Path(share_dir) / pkg / rest)
-    return next((c for c in candidates if c.is_file()), None)
+    return next((d / pkg / rest for d in mesh_package_dirs(urdf_path) if (d / pkg / rest).is_file()), None)
 
 
-def resolve_meshes(root, urdf_path: str | Path, share_dir: str | Path) -> list[str]:
+def resolve_meshes(root, urdf_path: str | Path) -> list[str]:
     """Make every mesh filename of the URDF element tree ``root`` (read from ``urdf_path``) absolute
     (`resolve_mesh_uri`); return the names not found, which are left as they are."""
     missing = []
     for mesh in root.iter("mesh"):
         uri = mesh.get("filename", "")
-        found = resolve_mesh_uri(uri, urdf_path, share_dir)
+        found = resolve_mesh_uri(uri, urdf_path)
         if found is None:
             missing.append(uri)
         else:
@@ -1159,12 +1157,12 @@ def resolve_meshes(root, urdf_path: str | Path, share_dir: str | Path) -> list[s
     return missing
 
 
-def _resolved_urdf_text(urdf_path: str | Path, share_dir: str | Path) -> tuple[str, list[str]]:
+def _resolved_urdf_text(urdf_path: str | Path) -> tuple[str, list[str]]:
     """The URDF's text with every mesh filename made absolute (`resolve_meshes`), and the names not found."""
     import xml.etree.ElementTree as ET
 
     root = ET.parse(str(urdf_path)).getroot()
-    missing = resolve_meshes(root, urdf_path, share_dir)
+    missing = resolve_meshes(root, urdf_path)
     return ET.tostring(root, encoding="unicode"), missing
 
 
@@ -1175,13 +1173,11 @@ def _load_urdf_resolved(urdf_path: str, flags: int, client: int) -> int:
     import os
     import tempfile
 
-    from acmpc.robot import _share_dir
-
-    text, missing = _resolved_urdf_text(urdf_path, _share_dir())
+    text, missing = _resolved_urdf_text(urdf_path)
     if missing:
         raise ConfigError("robot.urdf", f"{urdf_path}: PyBullet cannot load it: {len(missing)} mesh file(s) not found, "
-                                        f"e.g. {missing[0]!r} (package://<pkg>/... is looked up under an ancestor folder "
-                                        "named <pkg>, under <ancestor>/<pkg>, and in example-robot-data's install)")
+                                        f"e.g. {missing[0]!r} (package://<pkg>/<rest> is looked up as <dir>/<pkg>/<rest> in "
+                                        "example-robot-data's install and in the URDF's folder and each of its parents)")
     fd, path = tempfile.mkstemp(prefix="acmpc_robot_", suffix=".urdf")
     try:
         with os.fdopen(fd, "w") as f:
@@ -1194,7 +1190,7 @@ def _load_urdf_resolved(urdf_path: str, flags: int, client: int) -> int:
         os.unlink(path)
 
 
-def _collision_as_visual_urdf(urdf_path: str, share_dir: str) -> str:
+def _collision_as_visual_urdf(urdf_path: str) -> str:
     """URDF text whose visuals are the collision geometries (mesh names made absolute, `resolve_meshes`)."""
     import copy
     import xml.etree.ElementTree as ET
@@ -1217,7 +1213,7 @@ def _collision_as_visual_urdf(urdf_path: str, share_dir: str) -> str:
             mat = ET.SubElement(vis, "material", {"name": f"m_{name}_{k}"})
             ET.SubElement(mat, "color", {"rgba": rgba})
             link.append(vis)
-    resolve_meshes(root, urdf_path, share_dir)  # the copy is read from a temporary file: no name may stay relative
+    resolve_meshes(root, urdf_path)  # the copy is read from a temporary file: no name may stay relative
     return ET.tostring(root, encoding="unicode")
 
 
@@ -1230,12 +1226,10 @@ class _RenderScene:
         import os
         import tempfile
 
-        from acmpc.robot import robots_dir
-
         self.env = env
         self.client = p.connect(p.DIRECT)
         c = self.client
-        text = _collision_as_visual_urdf(env.urdf_path, str(robots_dir().parents[1]))
+        text = _collision_as_visual_urdf(env.urdf_path)
         fd, path = tempfile.mkstemp(prefix="acmpc_render_", suffix=".urdf")
         try:
             with os.fdopen(fd, "w") as f:

@@ -140,11 +140,11 @@ def test_placo_frames_follow_the_robots_soles_and_torso(tmp_path: Path) -> None:
     assert placo_frames(talos, "torso_2_link") == {"left_foot": ("left_sole_link", (0.0, 0.0, 0.0)),
                                                    "right_foot": ("right_sole_link", (0.0, 0.0, 0.0)),
                                                    "trunk": ("torso_2_link", (0.0, 0.0, 0.0))}
-    text = placo_urdf_text(resolve_robot_path(talos.urdf), "/share", placo_frames(talos, "torso_2_link"))
+    text = placo_urdf_text(resolve_robot_path(talos.urdf), placo_frames(talos, "torso_2_link"))
     assert '<parent link="left_sole_link"/><child link="left_foot"/><origin xyz="0 0 0" rpy="0 0 0"/>' in text
     g1_torso = torso_link(load_pinocchio_model(g1), g1)
-    text = placo_urdf_text(resolve_robot_path(g1.urdf), "/share", placo_frames(g1, g1_torso))
+    text = placo_urdf_text(resolve_robot_path(g1.urdf), placo_frames(g1, g1_torso))
     assert '<parent link="left_ankle_roll_link"/><child link="left_foot"/><origin xyz="0.035 0 -0.035" rpy="0 0 0"/>' in text
     assert f'<parent link="{g1_torso}"/><child link="trunk"/>' in text
     with pytest.raises(ConfigError, match="does not have"):
-        placo_urdf_text(resolve_robot_path(g1.urdf), "/share", {"left_foot": ("no_such_link", (0.0, 0.0, 0.0))})
+        placo_urdf_text(resolve_robot_path(g1.urdf), {"left_foot": ("no_such_link", (0.0, 0.0, 0.0))})

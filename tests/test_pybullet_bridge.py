@@ -8,6 +8,7 @@ readings (link states, masses, inertias, contact forces) with Pinocchio.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -446,7 +447,7 @@ def test_a_copied_robot_loads_with_its_package_meshes(tmp_path: Path) -> None:
     import shutil
 
     from acmpc.config import load_scenario
-    from acmpc.robot import _share_dir, quadruped_spec, resolve_robot_path
+    from acmpc.robot import quadruped_spec, resolve_robot_path
     from acmpc_sims.pybullet_env import resolve_mesh_uri
 
     src = Path(resolve_robot_path("go1_description/urdf/go1.urdf")).parents[1]
@@ -459,7 +460,17 @@ def test_a_copied_robot_loads_with_its_package_meshes(tmp_path: Path) -> None:
     # the ROS layout: package://<pkg>/... under an ancestor folder named <pkg>
     ros = tmp_path / "ws" / "my_go1"
     shutil.copytree(src, ros)
-    assert resolve_mesh_uri("package://my_go1/meshes/trunk.dae", ros / "urdf" / "go1.urdf", _share_dir()) == ros / "meshes" / "trunk.dae"
+    assert resolve_mesh_uri("package://my_go1/meshes/trunk.dae", ros / "urdf" / "go1.urdf") == ros / "meshes" / "trunk.dae"
+    # Pinocchio's collision meshes are looked up in the same folders: Talos in a package of its own, package://my_talos/
+    # (measured before: "Mesh package://my_talos/meshes/torso/base_link_collision.STL could not be found")
+    from acmpc.robot import _load_collision_model, load_pinocchio_model
+
+    talos_src = Path(resolve_robot_path("talos_data/robots/talos_reduced_box.urdf")).parents[1]
+    shutil.copytree(talos_src, tmp_path / "ws" / "my_talos")
+    mine = tmp_path / "ws" / "my_talos" / "robots" / "talos_reduced_box.urdf"
+    mine.write_text(mine.read_text().replace("package://example-robot-data/robots/talos_data/", "package://my_talos/"))
+    talos = dataclasses.replace(robot_preset("talos"), urdf=str(mine))
+    assert _load_collision_model(talos.urdf, load_pinocchio_model(talos)).ngeoms > 0
     text = urdf.read_text().replace("package://example-robot-data/robots/go1_description/meshes/trunk.dae", "package://nowhere/trunk.dae")
     urdf.write_text(text)
     with pytest.raises(ConfigError, match=r"robot.urdf: .*1 mesh file\(s\) not found, e.g. 'package://nowhere/trunk.dae'"):

@@ -239,11 +239,18 @@ def _free_flyer_model(urdf: str) -> pin.Model:
         raise ConfigError("robot.urdf", f"{path} is not a URDF model Pinocchio can read ({exc})") from None
 
 
+def mesh_package_dirs(urdf_path: str | Path) -> list[Path]:
+    """Where a URDF's ``package://<pkg>/<rest>`` mesh is looked for, as ``<dir>/<pkg>/<rest>``, in order: the folder
+    holding example-robot-data (its robots), then the URDF's folder and each of its parents (a robot in a ROS package
+    of its own, ``<ws>/src/<pkg>/urdf/robot.urdf``, or a copied preset beside an ``example-robot-data`` folder)."""
+    base = Path(urdf_path).resolve().parent
+    return [_share_dir(), base, *base.parents]
+
+
 def _load_collision_model(urdf: str, model: pin.Model) -> pin.GeometryModel:
     """The collision geometry of ``urdf`` (a `RobotSpec` / `QuadrupedSpec` path) for ``model``."""
-    return pin.buildGeomFromUrdf(
-        model, resolve_robot_path(urdf), pin.COLLISION, package_dirs=[str(_share_dir())]
-    )
+    path = resolve_robot_path(urdf)
+    return pin.buildGeomFromUrdf(model, path, pin.COLLISION, package_dirs=[str(d) for d in mesh_package_dirs(path)])
 
 
 # ---------------------------------------------------------------------------
